@@ -1,0 +1,1 @@
+"""Machinery shared by every layer: atomic file writes, hashing, run provenance."""

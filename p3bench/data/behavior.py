@@ -1,0 +1,362 @@
+"""Behaviour policies: training with Stable-Baselines3, a checkpoint series, and the medium / expert choice.
+
+A training run of one environment lives in a directory with:
+
+- ``config.json``: the :class:`BehaviorTrainingConfig` and seed it runs with;
+- ``checkpoints/step_XXXXXXXXX.pt``: the exported policy every ``checkpoint_interval`` steps, from step 0
+  (the untrained policy, whose data opens medium-replay) on;
+- ``manifest.json``: every checkpoint with its evaluated returns and normalized scores, and the choice of
+  ``expert`` (the best checkpoint by the return of its stochastic policy) and ``medium`` (the checkpoint
+  whose stochastic return is nearest to one third of D4RL's REF_MAX, so that 'medium' means one level
+  whatever our expert reaches);
+- ``resume/``: the full SB3 state (model, replay buffer or normalizer) to continue an interrupted run.
+
+The stochastic policy is scored because it is the one that collects the data (as D4RL did).
+Datasets are built from the run in ``$P3BENCH_HOME/behavior/<env>`` if there is one, else from the series
+shipped in the package (``p3bench/behavior_policies/<env>``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from p3bench import paths
+from p3bench.common.files import atomic_path, read_json, write_json
+from p3bench.data.policies import BehaviorPolicy, export_sb3_policy, file_sha256, save_policy
+from p3bench.data.rollouts import evaluate_returns
+from p3bench.errors import P3BenchError
+from p3bench.tasks import Task, get_task, normalized_score
+
+SHIPPED_DIRECTORY = Path(__file__).resolve().parent.parent / "behavior_policies"
+MANIFEST = "manifest.json"
+
+
+@dataclass(frozen=True)
+class BehaviorTrainingConfig:
+    """How a behaviour policy is trained (SB3 hyperparameters use SB3's names).
+
+    :param algorithm: ``sac`` or ``ppo``.
+    :param total_steps: environment steps of training.
+    :param checkpoint_interval: steps between exported checkpoints (medium-replay's granularity).
+    :param evaluation_episodes: episodes per checkpoint evaluation (stochastic and deterministic each).
+    :param n_envs: parallel training environments.
+    :param net_arch: hidden sizes of actor and critic.
+    """
+
+    algorithm: str = "sac"
+    total_steps: int = 1_000_000
+    checkpoint_interval: int = 10_000
+    evaluation_episodes: int = 10
+    n_envs: int = 1
+    net_arch: tuple[int, ...] = (256, 256)
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    batch_size: int = 256
+    # SAC only
+    buffer_size: int = 1_000_000
+    learning_starts: int = 10_000
+    train_freq: int = 1
+    gradient_steps: int = 1
+    # PPO only
+    n_steps: int = 512
+    n_epochs: int = 10
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    log_std_init: float = 0.0
+    normalize: bool = True
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            key: list(value) if isinstance(value, tuple) else value
+            for key, value in dataclasses.asdict(self).items()
+        }
+
+
+#: Named presets: ``quick`` proves the machinery in seconds; ``sac`` is SB3's default SAC.
+BEHAVIOR_PRESETS: dict[str, BehaviorTrainingConfig] = {
+    "sac": BehaviorTrainingConfig(),
+    "ppo": BehaviorTrainingConfig(
+        algorithm="ppo", total_steps=3_000_000, checkpoint_interval=50_000, n_envs=8, batch_size=64
+    ),
+    "quick": BehaviorTrainingConfig(
+        algorithm="ppo",
+        total_steps=4_096,
+        checkpoint_interval=1_024,
+        evaluation_episodes=2,
+        n_envs=2,
+        n_steps=256,
+        batch_size=64,
+        n_epochs=2,
+        net_arch=(32, 32),
+    ),
+}
+
+
+def _make_model(task: Task, config: BehaviorTrainingConfig, seed: int) -> tuple[Any, Any]:
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    environment = make_vec_env(task.gym_id, n_envs=config.n_envs, seed=seed)
+    normalizer = None
+    if config.algorithm == "sac":
+        model = SAC(
+            "MlpPolicy",
+            environment,
+            learning_rate=config.learning_rate,
+            buffer_size=config.buffer_size,
+            learning_starts=config.learning_starts,
+            batch_size=config.batch_size,
+            gamma=config.gamma,
+            train_freq=config.train_freq,
+            gradient_steps=config.gradient_steps,
+            policy_kwargs={"net_arch": list(config.net_arch)},
+            seed=seed,
+            device="cpu",
+        )
+    elif config.algorithm == "ppo":
+        if config.normalize:
+            environment = normalizer = VecNormalize(environment, gamma=config.gamma)
+        model = PPO(
+            "MlpPolicy",
+            environment,
+            learning_rate=config.learning_rate,
+            n_steps=config.n_steps,
+            batch_size=config.batch_size,
+            n_epochs=config.n_epochs,
+            gamma=config.gamma,
+            gae_lambda=config.gae_lambda,
+            clip_range=config.clip_range,
+            ent_coef=config.ent_coef,
+            policy_kwargs={
+                "net_arch": {"pi": list(config.net_arch), "vf": list(config.net_arch)},
+                "log_std_init": config.log_std_init,
+            },
+            seed=seed,
+            device="cpu",
+        )
+    else:
+        raise P3BenchError(f"Unknown behaviour algorithm '{config.algorithm}'.", "use 'sac' or 'ppo'.")
+    return model, normalizer
+
+
+def _resume_model(task: Task, config: BehaviorTrainingConfig, seed: int, resume: Path) -> tuple[Any, Any]:
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    environment = make_vec_env(task.gym_id, n_envs=config.n_envs, seed=seed + 1)
+    normalizer = None
+    if config.algorithm == "sac":
+        model = SAC.load(resume / "model.zip", env=environment, device="cpu")
+        model.load_replay_buffer(resume / "replay_buffer.pkl")
+    else:
+        if config.normalize:
+            environment = normalizer = VecNormalize.load(str(resume / "normalizer.pkl"), environment)
+        model = PPO.load(resume / "model.zip", env=environment, device="cpu")
+    return model, normalizer
+
+
+def _save_resume_state(model: Any, normalizer: Any, resume: Path) -> None:
+    resume.mkdir(parents=True, exist_ok=True)
+    with atomic_path(resume / "model.zip") as temporary:
+        model.save(temporary.with_suffix(".zip"))
+        temporary.with_suffix(".zip").replace(temporary)
+    if hasattr(model, "replay_buffer") and model.replay_buffer is not None:
+        with atomic_path(resume / "replay_buffer.pkl") as temporary:
+            model.save_replay_buffer(temporary)
+    if normalizer is not None:
+        with atomic_path(resume / "normalizer.pkl") as temporary:
+            normalizer.save(str(temporary))
+
+
+def evaluate_policy(env: str, policy: BehaviorPolicy, episodes: int, seed: int) -> dict[str, float]:
+    """Mean returns of the stochastic and the deterministic policy over ``episodes`` episodes each."""
+    task = get_task(env)
+    stochastic = evaluate_returns(
+        env,
+        lambda obs, rng: policy.act(obs, rng.standard_normal((len(obs), task.action_dim))),
+        episodes,
+        seed,
+    )
+    deterministic = evaluate_returns(env, lambda obs, rng: policy.act(obs), episodes, seed + 10_000)
+    return {
+        "stochastic_return": float(stochastic.mean()),
+        "stochastic_return_std": float(stochastic.std()),
+        "deterministic_return": float(deterministic.mean()),
+        "stochastic_score": float(normalized_score(task, stochastic.mean())),
+        "deterministic_score": float(normalized_score(task, deterministic.mean())),
+    }
+
+
+def select_levels(env: str, checkpoints: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Choose ``expert`` (best stochastic return) and ``medium`` (stochastic return nearest REF_MAX / 3).
+
+    Ties go to the earlier checkpoint. Each choice records its rule.
+    """
+    task = get_task(env)
+    returns = np.array([entry["stochastic_return"] for entry in checkpoints])
+    expert = int(np.argmax(returns))
+    target = task.ref_max_score / 3.0
+    medium = int(np.argmin(np.abs(returns - target)))
+    return {
+        "expert": {"step": checkpoints[expert]["step"], "rule": "best checkpoint by stochastic return"},
+        "medium": {
+            "step": checkpoints[medium]["step"],
+            "rule": f"stochastic return nearest to REF_MAX / 3 = {target:.1f}",
+        },
+    }
+
+
+def train_behavior(
+    env: str, config: BehaviorTrainingConfig, seed: int = 0, directory: Path | None = None
+) -> dict[str, Any]:
+    """Train (or resume training of) the behaviour policy of ``env``; return the final manifest.
+
+    Interrupting is safe at any point: every file is written atomically, and a rerun continues from the
+    last checkpoint (the SB3 state saved with it; the environments restart their episodes).
+    """
+    import torch
+
+    task = get_task(env)
+    directory = directory or paths.behavior_dir() / env
+    stored_config = directory / "config.json"
+    wanted = {"config": config.as_dict(), "seed": seed}
+    if stored_config.exists() and read_json(stored_config) != wanted:
+        raise P3BenchError(
+            f"{directory} holds a behaviour training with another config or seed.",
+            "pass the same preset and seed to resume, or remove that directory to start afresh.",
+        )
+    write_json(stored_config, wanted)
+    manifest_path = directory / MANIFEST
+    manifest: dict[str, Any] = (
+        read_json(manifest_path)
+        if manifest_path.exists()
+        else {"env": env, "gym_id": task.gym_id, "config": wanted["config"], "seed": seed, "checkpoints": []}
+    )
+    resume = directory / "resume"
+    torch.manual_seed(seed)
+    if manifest["checkpoints"] and (resume / "model.zip").exists():
+        model, normalizer = _resume_model(task, config, seed, resume)
+    else:
+        model, normalizer = _make_model(task, config, seed)
+        manifest["checkpoints"] = []
+    checkpoint_directory = directory / "checkpoints"
+
+    def record_checkpoint(elapsed: float) -> None:
+        step = int(model.num_timesteps)
+        policy = export_sb3_policy(model, normalizer)
+        scores = evaluate_policy(env, policy, config.evaluation_episodes, seed=seed * 7919 + step)
+        file_name = f"step_{step:09d}.pt"
+        provenance = {"env": env, "algorithm": config.algorithm, "step": step, "seed": seed, **scores}
+        sha256 = save_policy(policy, checkpoint_directory / file_name, provenance)
+        manifest["checkpoints"].append(
+            {
+                "step": step,
+                "file": f"checkpoints/{file_name}",
+                "sha256": sha256,
+                "wall_seconds": elapsed,
+                **scores,
+            }
+        )
+        manifest["levels"] = select_levels(env, manifest["checkpoints"])
+        _save_resume_state(model, normalizer, resume)
+        write_json(manifest_path, manifest)
+
+    start = time.perf_counter()
+    previous_wall = manifest["checkpoints"][-1]["wall_seconds"] if manifest["checkpoints"] else 0.0
+    if not manifest["checkpoints"]:
+        record_checkpoint(0.0)
+    with tqdm(
+        total=config.total_steps, initial=int(model.num_timesteps), desc=f"behavior {env}", unit="step"
+    ) as bar:
+        while model.num_timesteps < config.total_steps:
+            chunk = min(config.checkpoint_interval, config.total_steps - model.num_timesteps)
+            model.learn(total_timesteps=chunk, reset_num_timesteps=False, progress_bar=False)
+            record_checkpoint(previous_wall + time.perf_counter() - start)
+            last = manifest["checkpoints"][-1]
+            bar.set_postfix(
+                score=f"{last['stochastic_score']:.1f}", best=manifest["levels"]["expert"]["step"]
+            )
+            bar.update(int(model.num_timesteps) - bar.n)
+    return manifest
+
+
+def behavior_source(env: str) -> Path | None:
+    """The directory whose policies build datasets of ``env``: the user's training run, else the shipped one."""
+    for directory in (paths.behavior_dir() / env, SHIPPED_DIRECTORY / env):
+        if (directory / MANIFEST).is_file():
+            return directory
+    return None
+
+
+def load_manifest(env: str) -> tuple[Path, dict[str, Any]]:
+    """The behaviour manifest of ``env`` and its directory, or an error saying how to get one."""
+    directory = behavior_source(env)
+    if directory is None:
+        raise P3BenchError(
+            f"No behaviour policy for {env}: neither {paths.behavior_dir() / env} nor the package has one.",
+            f"train one with 'p3bench behavior train {env}' (or install a p3bench release that ships them).",
+        )
+    return directory, read_json(directory / MANIFEST)
+
+
+def checkpoint_entry(manifest: dict[str, Any], step: int) -> dict[str, Any]:
+    """The manifest entry of the checkpoint at ``step``."""
+    for entry in manifest["checkpoints"]:
+        if entry["step"] == step:
+            return entry
+    raise P3BenchError(
+        f"The behaviour manifest has no checkpoint at step {step}.", "retrain or reinstall it."
+    )
+
+
+def replay_checkpoints(manifest: dict[str, Any]) -> list[tuple[dict[str, Any], int]]:
+    """Checkpoints that open medium-replay, each with the training steps it covered.
+
+    Checkpoint ``j`` (at step ``s_j``) acted from ``s_j`` until the next checkpoint, so the series before
+    the medium checkpoint covers exactly the training steps up to medium: a deterministic stand-in for
+    the replay buffer of the agent until it reached medium.
+    """
+    medium_step = manifest["levels"]["medium"]["step"]
+    series = sorted(
+        (entry for entry in manifest["checkpoints"] if entry["step"] <= medium_step), key=lambda e: e["step"]
+    )
+    if len(series) < 2:
+        raise P3BenchError(
+            "The medium checkpoint is the first one, so there is no training history for medium-replay.",
+            "train the behaviour policy longer, with checkpoints before it reaches medium.",
+        )
+    return [
+        (entry, following["step"] - entry["step"])
+        for entry, following in zip(series[:-1], series[1:], strict=True)
+    ]
+
+
+def ship_behavior(env: str, source: Path | None = None) -> Path:
+    """Copy the checkpoints that a fresh-clone build needs (the replay series, medium, expert) into the package."""
+    source = source or paths.behavior_dir() / env
+    manifest = read_json(source / MANIFEST)
+    needed = {step for step in (manifest["levels"]["medium"]["step"], manifest["levels"]["expert"]["step"])}
+    needed |= {entry["step"] for entry, _ in replay_checkpoints(manifest)}
+    destination = SHIPPED_DIRECTORY / env
+    (destination / "checkpoints").mkdir(parents=True, exist_ok=True)
+    for entry in manifest["checkpoints"]:
+        entry["shipped"] = entry["step"] in needed
+        if entry["shipped"]:
+            shutil.copy2(source / entry["file"], destination / entry["file"])
+            if file_sha256(destination / entry["file"]) != entry["sha256"]:
+                raise P3BenchError(
+                    f"Checkpoint {entry['file']} does not match its recorded hash.", "retrain it."
+                )
+    write_json(destination / MANIFEST, manifest)
+    return destination

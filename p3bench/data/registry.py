@@ -1,0 +1,117 @@
+"""Finding, loading and listing datasets in the cache: the one entry point later layers use."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from p3bench import paths
+from p3bench.data.build import build_dataset, plan_build
+from p3bench.data.dataset import OfflineDataset
+from p3bench.data.hdf5 import read_hdf5
+from p3bench.data.names import ALL_NAMES, DatasetName, parse_dataset_name
+from p3bench.data.validation import validate_dataset
+from p3bench.errors import DatasetError, P3BenchError
+
+
+def imported_path(name: DatasetName) -> Path:
+    """Where an imported dataset lives: ``datasets/<name>/<name>@<source>.hdf5``."""
+    return paths.datasets_dir() / name.base / f"{name}.hdf5"
+
+
+def dataset_path(reference: str | DatasetName, size: int | None = None, seed: int = 0) -> Path:
+    """The cache path of a dataset reference (built: by its build plan; imported: by its source)."""
+    name = reference if isinstance(reference, DatasetName) else parse_dataset_name(reference)
+    if name.source is not None:
+        return imported_path(name)
+    return plan_build(name, size, seed).path
+
+
+def read_dataset(path: Path, name: DatasetName) -> OfflineDataset:
+    """Read and validate a cached file; a stored content hash that no longer matches is corruption."""
+    dataset = read_hdf5(path)
+    validate_dataset(dataset, name.task, str(path))
+    stored = dataset.metadata.get("content_hash")
+    if stored and stored != dataset.content_hash():
+        raise DatasetError(
+            f"{path} does not match its recorded content hash (the file was modified or is corrupt).",
+            "delete it and rebuild or re-import it.",
+        )
+    return dataset
+
+
+def load_dataset(
+    reference: str, size: int | None = None, seed: int = 0, build_if_missing: bool = False
+) -> OfflineDataset:
+    """Load a dataset by reference (``hopper-medium``, ``hopper-medium@d4rl``), validated.
+
+    :param build_if_missing: build a missing local dataset instead of raising.
+    """
+    name = parse_dataset_name(reference)
+    path = dataset_path(name, size, seed)
+    if not path.exists():
+        if name.source is None and build_if_missing:
+            path = build_dataset(name, size, seed)
+        else:
+            how = (
+                f"p3bench data import --{name.source} ... --name {name.base}"
+                if name.source
+                else f"p3bench data build {name}"
+                + (f" --size {size}" if size else "")
+                + (f" --seed {seed}" if seed else "")
+            )
+            raise P3BenchError(f"Dataset '{name}' is not in the cache ({path}).", f"run '{how}'.")
+    return read_dataset(path, name)
+
+
+@dataclass(frozen=True)
+class DatasetState:
+    """One row of ``p3bench data list``."""
+
+    name: str
+    state: str
+    path: Path | None
+    detail: str
+
+
+def _summary(path: Path) -> str:
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as handle:
+            attributes: dict[str, Any] = dict(handle.attrs)
+            length = handle["rewards"].shape[0]
+    except (OSError, KeyError):
+        return "unreadable: delete and rebuild"
+    score = attributes.get("behavior_normalized_score", float("nan"))
+    return f"{length} steps, {attributes.get('num_episodes', '?')} episodes, behaviour score {score:.1f}, hash {str(attributes.get('content_hash', '?'))[:12]}"
+
+
+def list_datasets() -> list[DatasetState]:
+    """The 15 names with their state (built / can be built / needs a behaviour policy), then imported
+    datasets and non-default builds found in the cache."""
+    rows: list[DatasetState] = []
+    default_paths: set[Path] = set()
+    for base in ALL_NAMES:
+        try:
+            path = plan_build(base).path
+        except P3BenchError:
+            rows.append(
+                DatasetState(
+                    base, "needs a behaviour policy", None, f"p3bench behavior train {base.split('-')[0]}"
+                )
+            )
+            continue
+        default_paths.add(path)
+        if path.exists():
+            rows.append(DatasetState(base, "built", path, _summary(path)))
+        else:
+            rows.append(DatasetState(base, "can be built", None, f"p3bench data build {base}"))
+    root = paths.datasets_dir()
+    for path in sorted(root.glob("*/*.hdf5")) if root.exists() else []:
+        if path in default_paths:
+            continue
+        state = "imported" if "@" in path.stem else "built (non-default size/seed/version)"
+        rows.append(DatasetState(path.stem, state, path, _summary(path)))
+    return rows

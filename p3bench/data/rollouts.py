@@ -1,0 +1,217 @@
+"""Rollouts in the real Gymnasium MuJoCo environments: transition collection and return evaluation.
+
+Collection splits every job into :data:`LANES_PER_JOB` lanes (independent environment instances, each with
+its own seeds and step budget) run as Gymnasium ``SyncVectorEnv`` groups of :data:`LANES_PER_GROUP`, with one
+batched policy forward per step and group. Groups are spread over worker processes (both cores), and the
+content depends only on the jobs and seeds, never on the number of workers.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from tqdm import tqdm
+
+from p3bench.data.dataset import OfflineDataset
+from p3bench.tasks import get_task
+
+LANES_PER_GROUP = 8
+GROUPS_PER_JOB = 2
+LANES_PER_JOB = LANES_PER_GROUP * GROUPS_PER_JOB
+#: Gymnasium's time limit for all three tasks.
+MAX_EPISODE_STEPS = 1000
+
+
+@dataclass(frozen=True)
+class CollectionJob:
+    """Collect ``steps`` transitions of one policy.
+
+    :param env: task name.
+    :param policy_path: a behaviour-policy file, or ``None`` for uniform random actions.
+    :param steps: number of transitions.
+    :param seed: the build seed.
+    :param part: distinguishes jobs of one build (the checkpoints of medium-replay), so seeds differ.
+    """
+
+    env: str
+    policy_path: str | None
+    steps: int
+    seed: int
+    part: int = 0
+
+
+def lane_budgets(steps: int) -> np.ndarray:
+    """Split ``steps`` over :data:`LANES_PER_JOB` lanes as evenly as possible (earlier lanes take the rest)."""
+    budgets = np.full(LANES_PER_JOB, steps // LANES_PER_JOB, dtype=np.int64)
+    budgets[: steps % LANES_PER_JOB] += 1
+    return budgets
+
+
+_progress_counter = None
+
+
+def _initialize_worker(counter: object) -> None:
+    global _progress_counter
+    _progress_counter = counter
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _collect_group(job: CollectionJob, group: int) -> dict[str, np.ndarray]:
+    """Run one group of lanes to their budgets; return its transitions, lanes concatenated in order."""
+    task = get_task(job.env)
+    lanes = range(group * LANES_PER_GROUP, (group + 1) * LANES_PER_GROUP)
+    budgets = lane_budgets(job.steps)[list(lanes)]
+    sequences = [np.random.SeedSequence([job.seed, job.part, lane]) for lane in lanes]
+    generators = [np.random.default_rng(sequence) for sequence in sequences]
+    env_seeds = [int(sequence.generate_state(1)[0]) for sequence in sequences]
+    policy = None
+    if job.policy_path is not None:
+        from p3bench.data.policies import load_policy
+
+        policy, _ = load_policy(job.policy_path)
+
+    count, capacity = len(budgets), int(budgets.max(initial=0))
+    observations = np.zeros((count, capacity, task.observation_dim), np.float32)
+    next_observations = np.zeros_like(observations)
+    actions = np.zeros((count, capacity, task.action_dim), np.float32)
+    rewards = np.zeros((count, capacity), np.float32)
+    terminals = np.zeros((count, capacity), bool)
+    timeouts = np.zeros((count, capacity), bool)
+    cursor = np.zeros(count, np.int64)
+    active = budgets > 0
+    envs = SyncVectorEnv(
+        [lambda: gym.make(task.gym_id) for _ in range(count)], autoreset_mode=AutoresetMode.SAME_STEP
+    )
+    observation, _ = envs.reset(seed=env_seeds)
+    unreported = 0
+    while active.any():
+        if policy is None:
+            action = np.stack([rng.uniform(-1.0, 1.0, task.action_dim) for rng in generators])
+        else:
+            noise = np.stack([rng.standard_normal(task.action_dim) for rng in generators])
+            action = policy.act(observation, noise)
+        action = np.clip(action, -1.0, 1.0).astype(np.float32)  # the executed action is what is stored
+        next_observation, reward, terminated, truncated, info = envs.step(action)
+        final = next_observation.copy()
+        if "_final_obs" in info:
+            for lane in np.flatnonzero(info["_final_obs"]):
+                final[lane] = info["final_obs"][lane]
+        rows = np.flatnonzero(active)
+        columns = cursor[rows]
+        observations[rows, columns] = observation[rows]
+        actions[rows, columns] = action[rows]
+        rewards[rows, columns] = reward[rows]
+        next_observations[rows, columns] = final[rows]
+        terminals[rows, columns] = terminated[rows]
+        timeouts[rows, columns] = truncated[rows] & ~terminated[rows]
+        cursor[rows] += 1
+        finished = rows[cursor[rows] == budgets[rows]]
+        # the end of a lane's budget truncates its last episode: a time-out, not a termination
+        last = cursor[finished] - 1
+        timeouts[finished, last] |= ~terminals[finished, last]
+        active[finished] = False
+        observation = next_observation
+        unreported += rows.size
+        if _progress_counter is not None and unreported >= 2000:
+            with _progress_counter.get_lock():
+                _progress_counter.value += unreported
+            unreported = 0
+    envs.close()
+    if _progress_counter is not None:
+        with _progress_counter.get_lock():
+            _progress_counter.value += unreported
+    return {
+        name: np.concatenate([array[lane, : budgets[lane]] for lane in range(count)])
+        for name, array in (
+            ("observations", observations),
+            ("actions", actions),
+            ("rewards", rewards),
+            ("next_observations", next_observations),
+            ("terminals", terminals),
+            ("timeouts", timeouts),
+        )
+    }
+
+
+def default_workers() -> int:
+    """Both cores of the target machine; fewer where fewer exist."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def collect_transitions(
+    jobs: list[CollectionJob], workers: int | None = None, description: str = "collect"
+) -> list[OfflineDataset]:
+    """Collect every job; return one dataset per job (no metadata), episodes intact.
+
+    :param workers: processes to use (default: :func:`default_workers`); 1 runs in this process.
+    """
+    workers = workers or default_workers()
+    tasks = [(job, group) for job in jobs for group in range(GROUPS_PER_JOB)]
+    total = sum(job.steps for job in jobs)
+    context = multiprocessing.get_context("spawn")
+    counter = context.Value("q", 0)
+    with tqdm(total=total, desc=description, unit="step", unit_scale=True, mininterval=1.0) as bar:
+        if workers == 1:
+            _initialize_worker(counter)
+            results = []
+            for task in tasks:
+                results.append(_collect_group(*task))
+                bar.update(counter.value - bar.n)
+            _initialize_worker(None)
+        else:
+            with context.Pool(workers, initializer=_initialize_worker, initargs=(counter,)) as pool:
+                pending = pool.starmap_async(_collect_group, tasks, chunksize=1)
+                while not pending.ready():
+                    pending.wait(1.0)
+                    bar.update(counter.value - bar.n)
+                results = pending.get()
+        bar.update(total - bar.n)
+    datasets = []
+    for index in range(len(jobs)):
+        groups = results[index * GROUPS_PER_JOB : (index + 1) * GROUPS_PER_JOB]
+        datasets.append(
+            OfflineDataset(**{key: np.concatenate([g[key] for g in groups]) for key in groups[0]})
+        )
+    return datasets
+
+
+def evaluate_returns(
+    env: str,
+    act: Callable[[np.ndarray, np.random.Generator], np.ndarray],
+    episodes: int,
+    seed: int,
+) -> np.ndarray:
+    """Undiscounted returns of ``episodes`` full episodes, all run side by side in one vector env.
+
+    :param act: maps a batch of observations (and a generator, for stochastic policies) to actions.
+    """
+    task = get_task(env)
+    envs = SyncVectorEnv(
+        [lambda: gym.make(task.gym_id) for _ in range(episodes)], autoreset_mode=AutoresetMode.SAME_STEP
+    )
+    generator = np.random.default_rng(seed)
+    observation, _ = envs.reset(seed=[seed + lane for lane in range(episodes)])
+    returns = np.zeros(episodes)
+    running = np.ones(episodes, bool)
+    while running.any():
+        observation, reward, terminated, truncated, _ = envs.step(np.clip(act(observation, generator), -1, 1))
+        returns += np.where(running, reward, 0.0)
+        running &= ~(terminated | truncated)
+    envs.close()
+    return returns
+
+
+def timed(function: Callable[[], object]) -> tuple[object, float]:
+    """Run ``function`` and return its result with the wall time in seconds."""
+    start = time.perf_counter()
+    result = function()
+    return result, time.perf_counter() - start

@@ -1,0 +1,102 @@
+"""Local dataset builds: deterministic, keyed by their inputs, physically consistent, and never half-written."""
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from p3bench.cli import main
+from p3bench.data.build import build_dataset, plan_build
+from p3bench.data.registry import load_dataset
+from p3bench.errors import P3BenchError
+
+
+def test_random_build_is_deterministic_and_keyed(p3bench_home: Path):
+    path = build_dataset("hopper-random", size=400, seed=3, workers=1)
+    first = load_dataset("hopper-random", size=400, seed=3)
+    rebuilt = build_dataset("hopper-random", size=400, seed=3, workers=1, force=True)
+    assert (
+        rebuilt == path
+        and load_dataset("hopper-random", size=400, seed=3).content_hash() == first.content_hash()
+    )
+    other_seed = build_dataset("hopper-random", size=400, seed=4, workers=1)
+    assert other_seed != path
+    assert load_dataset("hopper-random", size=400, seed=4).content_hash() != first.content_hash()
+    # the default dataset (1M, seed 0) is a different cache entry: a small build never passes for it
+    assert plan_build("hopper-random").path != path and not plan_build("hopper-random").path.exists()
+    for key in ("n400", "s3", "g1", "uniform"):
+        assert key in path.name
+
+
+def test_build_content_is_a_consistent_d4rl_dataset():
+    path = build_dataset("hopper-random", size=3000, seed=0, workers=1)
+    with h5py.File(path, "r") as handle:
+        assert set(handle) == {
+            "observations",
+            "actions",
+            "rewards",
+            "next_observations",
+            "terminals",
+            "timeouts",
+        }
+        assert handle["observations"].shape == (3000, 11) and handle["actions"].shape == (3000, 3)
+        assert handle.attrs["env_id"] == "Hopper-v5" and handle.attrs["dataset_type"] == "random"
+        assert handle.attrs["behavior_policy"].startswith("uniform random")
+    dataset = load_dataset("hopper-random", size=3000)
+    assert np.all(np.abs(dataset.actions) <= 1.0)
+    # within an episode, s' of step t is s of step t + 1
+    inside = np.setdiff1d(np.arange(len(dataset) - 1), dataset.episode_ends)
+    np.testing.assert_array_equal(dataset.next_observations[inside], dataset.observations[inside + 1])
+    # a terminal step leaves Hopper's healthy region (in observation space), a non-terminal one does not
+    z, angle, rest = (
+        dataset.next_observations[:, 0],
+        dataset.next_observations[:, 1],
+        dataset.next_observations[:, 1:],
+    )
+    healthy = (z > 0.7) & (np.abs(angle) < 0.2) & np.all(np.abs(rest) < 100, axis=1)
+    np.testing.assert_array_equal(dataset.terminals, ~healthy)
+    assert not (dataset.terminals & dataset.timeouts).any()
+    # uniform random hopper: REFERENCE measures +18.8 return on v5; normalized score near 1
+    assert 0.0 < dataset.metadata["behavior_normalized_score"] < 3.0
+
+
+def test_two_workers_build_the_same_content_as_one():
+    one = build_dataset("halfcheetah-random", size=2000, seed=1, workers=1)
+    hash_one = load_dataset("halfcheetah-random", size=2000, seed=1).content_hash()
+    build_dataset("halfcheetah-random", size=2000, seed=1, workers=2, force=True)
+    assert load_dataset("halfcheetah-random", size=2000, seed=1).content_hash() == hash_one
+    dataset = load_dataset("halfcheetah-random", size=2000, seed=1)
+    assert not dataset.terminals.any()  # halfcheetah never terminates
+    assert one.exists()
+
+
+def test_interrupted_build_leaves_no_file_and_rerun_succeeds(
+    monkeypatch: pytest.MonkeyPatch, p3bench_home: Path
+):
+    original = h5py.Group.create_dataset
+    calls = {"count": 0}
+
+    def interrupted(self, *args, **kwargs):
+        calls["count"] += 1
+        if calls["count"] == 3:
+            raise KeyboardInterrupt
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", interrupted)
+    assert main(["data", "build", "hopper-random", "--size", "200", "--workers", "1"]) == 130
+    assert not [p for p in p3bench_home.rglob("*") if p.is_file()], (
+        "nothing half-written may stay in the cache"
+    )
+    monkeypatch.setattr(h5py.Group, "create_dataset", original)
+    assert main(["data", "build", "hopper-random", "--size", "200", "--workers", "1"]) == 0
+    assert len(load_dataset("hopper-random", size=200)) == 200
+
+
+def test_bad_build_arguments():
+    with pytest.raises(P3BenchError, match="too small"):
+        plan_build("hopper-random", size=3)
+    with pytest.raises(P3BenchError, match="imported dataset and cannot be built"):
+        plan_build("hopper-random@d4rl")
+    with pytest.raises(P3BenchError, match="p3bench behavior train hopper"):
+        plan_build("hopper-medium")
