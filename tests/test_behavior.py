@@ -1,0 +1,124 @@
+"""Behaviour policies: exported actors act as SB3's, training checkpoints and resumes, and the datasets that
+need a behaviour policy build from its series."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from p3bench.cli import main
+from p3bench.common.files import read_json
+from p3bench.data import behavior
+from p3bench.data.behavior import BEHAVIOR_PRESETS, replay_checkpoints, select_levels, train_behavior
+from p3bench.data.build import plan_build
+from p3bench.data.policies import export_sb3_policy, load_policy, save_policy
+from p3bench.data.registry import list_datasets, load_dataset
+from p3bench.errors import P3BenchError
+from p3bench.tasks import get_task
+
+
+def test_exported_sac_actor_acts_like_sb3(tmp_path: Path):
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", "Hopper-v5", policy_kwargs={"net_arch": [16, 16]}, seed=0, device="cpu")
+    observations = np.random.default_rng(0).standard_normal((32, 11)).astype(np.float32)
+    policy = export_sb3_policy(model)
+    expected, _ = model.predict(observations, deterministic=True)
+    np.testing.assert_allclose(policy.act(observations), expected, atol=1e-6)
+    save_policy(policy, tmp_path / "policy.pt", {"step": 0})
+    loaded, provenance = load_policy(tmp_path / "policy.pt")
+    np.testing.assert_allclose(loaded.act(observations), expected, atol=1e-6)
+    assert provenance == {"step": 0}
+    # stochastic actions: tanh(mu + sigma * eps), the same eps gives the same action
+    noise = np.random.default_rng(1).standard_normal((32, 3))
+    mean, log_std = model.actor.get_action_dist_params(torch.as_tensor(observations))[:2]
+    sampled = torch.tanh(mean + log_std.exp() * torch.as_tensor(noise, dtype=torch.float32)).detach().numpy()
+    np.testing.assert_allclose(loaded.act(observations, noise), sampled, atol=1e-5)
+
+
+def test_exported_ppo_actor_includes_the_observation_normalizer():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    environment = VecNormalize(make_vec_env("Hopper-v5", n_envs=2, seed=0))
+    model = PPO("MlpPolicy", environment, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(128)  # moves the normalizer's statistics away from (0, 1)
+    observations = np.random.default_rng(0).standard_normal((16, 11)).astype(np.float32)
+    expected, _ = model.predict(environment.normalize_obs(observations), deterministic=True)
+    policy = export_sb3_policy(model, environment)
+    np.testing.assert_allclose(policy.act(observations), np.clip(expected, -1, 1), atol=1e-5)
+
+
+def test_level_selection_rules():
+    hopper = get_task("hopper")
+    third = hopper.ref_max_score / 3
+    checkpoints = [
+        {"step": s, "stochastic_return": r}
+        for s, r in [(0, 10), (10, third - 50), (20, third + 20), (30, 2500), (40, 2400)]
+    ]
+    levels = select_levels("hopper", checkpoints)
+    assert levels["expert"]["step"] == 30 and levels["medium"]["step"] == 20
+    assert "REF_MAX / 3" in levels["medium"]["rule"]
+    manifest = {"checkpoints": checkpoints, "levels": levels}
+    # medium-replay: checkpoints before medium, each covering the steps until the next one
+    assert [(entry["step"], covered) for entry, covered in replay_checkpoints(manifest)] == [
+        (0, 10),
+        (10, 10),
+    ]
+
+
+def test_training_checkpoints_resumes_and_feeds_every_dataset_type(
+    monkeypatch: pytest.MonkeyPatch, p3bench_home: Path
+):
+    config = BEHAVIOR_PRESETS["quick"]
+    original = behavior.export_sb3_policy
+    exports = {"count": 0}
+
+    def interrupt_after_two_checkpoints(*args, **kwargs):
+        exports["count"] += 1
+        if exports["count"] == 3:
+            raise KeyboardInterrupt
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(behavior, "export_sb3_policy", interrupt_after_two_checkpoints)
+    with pytest.raises(KeyboardInterrupt):
+        train_behavior("hopper", config, seed=0)
+    directory = p3bench_home / "behavior" / "hopper"
+    assert [entry["step"] for entry in read_json(directory / "manifest.json")["checkpoints"]] == [0, 1024]
+    monkeypatch.setattr(behavior, "export_sb3_policy", original)
+    manifest = train_behavior("hopper", config, seed=0)
+    steps = [entry["step"] for entry in manifest["checkpoints"]]
+    assert steps == [0, 1024, 2048, 3072, 4096], "a resumed run continues from its last checkpoint"
+    assert all((directory / entry["file"]).exists() for entry in manifest["checkpoints"])
+    assert set(manifest["levels"]) == {"medium", "expert"}
+    with pytest.raises(P3BenchError, match="another config or seed"):
+        train_behavior("hopper", dataclasses.replace(config, learning_rate=1e-3), seed=0)
+
+    states = {row.name: row.state for row in list_datasets()}
+    assert (
+        states["hopper-medium"] == "can be built" and states["walker2d-medium"] == "needs a behaviour policy"
+    )
+    medium_step = manifest["levels"]["medium"]["step"]
+    if (
+        medium_step == 0
+    ):  # a 4k-step run may stay below REF_MAX / 3 everywhere; force a later medium for the test
+        manifest["levels"]["medium"] = {"step": 2048, "rule": "test"}
+        from p3bench.common.files import write_json
+
+        write_json(directory / "manifest.json", manifest)
+        medium_step = 2048
+    for name in ("hopper-medium", "hopper-expert", "hopper-medium-replay", "hopper-medium-expert"):
+        assert main(["data", "build", name, "--size", "320", "--workers", "1"]) == 0
+        dataset = load_dataset(name, size=320)
+        assert len(dataset) == 320 and np.all(np.abs(dataset.actions) <= 1)
+        assert "checkpoint step" in dataset.metadata["behavior_policy"]
+    replay = plan_build("hopper-medium-replay")
+    assert replay.size == medium_step, "medium-replay's default size is the training steps up to medium"
+    assert [entry["step"] for entry, _ in replay.parts] == [s for s in steps if s < medium_step]
+    mixed = plan_build("hopper-medium-expert", size=320)
+    assert [count for _, count in mixed.parts] == [160, 160]
+    # a different policy series is a different cache entry
+    assert plan_build("hopper-medium", size=320).policy_key in plan_build("hopper-medium", size=320).path.name
