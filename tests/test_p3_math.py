@@ -163,7 +163,7 @@ def test_algorithm_2_reaches_every_targeted_region_including_the_concave_part():
     # the middle vector targets J_1 = J_2 on the concave part of the front: x = 0, J = (e^-1, e^-1)
     np.testing.assert_allclose(finals[2].numpy(), [np.exp(-1), np.exp(-1)], atol=0.02)
     # the pool is ordered along the front as the reference vectors are
-    assert all(a[0] > b[0] and a[1] < b[1] for a, b in zip(finals[:-1], finals[1:]))
+    assert all(a[0] > b[0] and a[1] < b[1] for a, b in zip(finals[:-1], finals[1:], strict=True))
 
 
 def test_weighted_sum_cannot_reach_the_concave_part():
