@@ -16,8 +16,6 @@ from p3bench import __version__, paths
 from p3bench.errors import P3BenchError
 
 NOT_BUILT = {
-    "model": "train and inspect dynamics ensembles (issue #3)",
-    "run": "run a learner (P3 or a baseline) on a dataset (issues #4, #5)",
     "eval": "score a run's pool in the real environment, FQE selection (issue #6)",
     "report": "regenerate the comparison tables and plots (issue #6)",
     "viz": "write rerun recordings of rollouts (issue #6)",
@@ -151,6 +149,93 @@ def command_behavior_ship(arguments: argparse.Namespace) -> None:
     print(f"shipped to {ship_behavior(arguments.env)}")
 
 
+def command_model_train(arguments: argparse.Namespace) -> None:
+    from p3bench.data.registry import load_dataset
+    from p3bench.dynamics.config import get_preset
+    from p3bench.dynamics.training import load_or_train
+
+    dataset = load_dataset(arguments.dataset, arguments.size, build_if_missing=True)
+    trained = load_or_train(
+        dataset, get_preset(arguments.preset), seed=arguments.seed, device=arguments.device
+    )
+    meta = trained.metadata
+    print(f"model of {arguments.dataset} ({len(dataset)} transitions): {trained.directory}")
+    print(
+        f"elite holdout MSE {np.mean(meta['holdout_mse'][: meta['config']['elites']]):.5f}, {meta['epochs']} epochs "
+        f"(stopped by {meta['stopped_by']}), {meta['wall_time_s']:.0f} s, "
+        f"Spearman(u, error) {meta['uncertainty_error_spearman']:.3f}"
+    )
+
+
+def command_model_info(arguments: argparse.Namespace) -> None:
+    from p3bench.dynamics.training import list_models
+
+    rows = []
+    for entry in list_models():
+        meta = entry.metadata
+        if entry.state != "trained":
+            rows.append([entry.directory.name, "", entry.state, "", "", "", "", ""])
+            continue
+        elites = meta["config"]["elites"]
+        rows.append(
+            [
+                entry.directory.name,
+                str(meta.get("dataset_name")),
+                entry.state,
+                f"{np.mean(meta['holdout_mse'][:elites]):.5f}",
+                str(meta["epochs"]),
+                str(meta["stopped_by"]),
+                f"{meta['wall_time_s']:.0f}",
+                f"{meta['uncertainty_error_spearman']:.3f}",
+            ]
+        )
+    print(f"models under {paths.models_dir()}")
+    _print_table(
+        rows,
+        ["model", "dataset", "state", "elite MSE", "epochs", "stopped by", "seconds", "Spearman(u, err)"],
+    )
+
+
+def command_run(arguments: argparse.Namespace) -> None:
+    from p3bench.experiment import run_learner
+
+    if arguments.algo not in ("p3", "scalarized"):
+        raise P3BenchError(
+            f"--algo {arguments.algo} is not built yet (baselines: issue #5).",
+            "use --algo p3 or --algo scalarized.",
+        )
+    outcome = run_learner(
+        arguments.algo,
+        arguments.dataset,
+        arguments.preset,
+        arguments.seed,
+        arguments.device,
+        arguments.resume,
+    )
+    rows = [
+        [
+            str(index),
+            str(entry["policy"]),
+            entry["phase"],
+            str(entry["update"]),
+            "(" + ", ".join(f"{value:.2f}" for value in entry["reference"]) + ")",
+            f"{entry['objectives'][0]:.1f}",
+            f"{entry['objectives'][1]:.1f}",
+            f"{entry['constraint']:.4f}",
+        ]
+        for index, entry in enumerate(outcome.result.entries)
+    ]
+    _print_table(rows, ["#", "pi_i", "phase", "update", "reference v", "J^r", "J^u", "Psi"])
+    record = outcome.record
+    shares = ", ".join(f"{stage} {share:.0%}" for stage, share in record["stage_shares"].items())
+    print(f"pool of {record['pool_size']} policies in {outcome.directory}")
+    print(
+        f"stages: {shares}; model steps {record['budget']['model_steps']:,}; "
+        f"P3 {record['budget']['learner_wall_seconds']:.0f} s, model {record['budget']['model_wall_seconds']:.0f} s"
+    )
+    print("real-environment scores and FQE selection: not built yet (issue #6)")
+
+
 def _not_built(name: str) -> Callable[[argparse.Namespace], None]:
     def command(arguments: argparse.Namespace) -> None:
         raise P3BenchError(
@@ -207,6 +292,29 @@ def build_parser() -> argparse.ArgumentParser:
         sub = behavior.add_parser(verb, help=help_text)
         sub.add_argument("env")
         sub.set_defaults(function=function)
+
+    model = commands.add_parser("model", help="train and list dynamics ensembles").add_subparsers(
+        dest="model_command", required=True
+    )
+    model_train = model.add_parser("train", help="train (or load) the ensemble of a dataset; resumable")
+    model_train.add_argument("--dataset", required=True)
+    model_train.add_argument("--size", type=int, default=None, help="dataset size (default: the dataset's)")
+    model_train.add_argument("--seed", type=int, default=0)
+    model_train.add_argument("--preset", default="paper", help="paper (Table 3), quick or lineage")
+    model_train.add_argument("--device", default="cpu")
+    model_train.set_defaults(function=command_model_train)
+    model.add_parser("info", help="cached models with holdout metrics").set_defaults(
+        function=command_model_info
+    )
+
+    run = commands.add_parser("run", help="run a learner on a dataset and save its pool")
+    run.add_argument("--algo", default="p3", help="p3 or scalarized (baselines: not built yet)")
+    run.add_argument("--dataset", required=True)
+    run.add_argument("--preset", default="paper", help="paper (Tables 3, 4) or quick (minutes, a smoke run)")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--device", default="cpu")
+    run.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
+    run.set_defaults(function=command_run)
 
     for name, help_text in NOT_BUILT.items():
         sub = commands.add_parser(name, help=f"(not built yet) {help_text}")

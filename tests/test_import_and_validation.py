@@ -123,7 +123,7 @@ def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path: Path, capsys):
     assert "Did you mean 'hopper-medium'" in capsys.readouterr().err
     assert main(["data", "info", "hopper-random"]) == 1
     assert "p3bench data build hopper-random" in capsys.readouterr().err
-    assert main(["model", "train"]) == 1
+    assert main(["eval", "some-run"]) == 1
     assert "not built yet" in capsys.readouterr().err
 
 

@@ -1,0 +1,230 @@
+"""Learned-model environments: the multi-reward MDP of the paper's Eq. (4), as Gymnasium environments.
+
+One step of trajectory ``b`` takes its next state and reward from one randomly chosen elite's Gaussian
+(appendix A.5) and reports the vector reward ``[r_hat, exp(-u / kappa)]`` (Eq. 4, MO-Gymnasium's convention:
+a ``reward_space`` Box of shape (2,)), with ``u(s, a) = max_i ||sigma_i(s, a)||_2`` over the elites
+(section 4.1). ``info`` carries the raw ``reward``, ``uncertainty`` and ``disagreement`` (MOReL's
+``max_{i,j} ||mu_i - mu_j||``) of every trajectory.
+
+- Start states: the dataset's initial states (rho_0 hat) by default, or any dataset state (``start="any"``,
+  the branched rollouts of MOPO-style training, with a short ``horizon``).
+- ``horizon`` (default 1000) truncates; the task's termination function terminates; a non-finite or
+  exploding prediction terminates that trajectory too (counted in ``info["invalid"]``), so no NaN is passed on.
+- Actions outside [-1, 1] are clipped into the action space before the model sees them (as MuJoCo's
+  ``ctrlrange`` clamps them in the real environment).
+- Optional halting (MOReL's pessimistic MDP): a step whose ensemble disagreement exceeds a threshold ends
+  the episode as terminated, with the penalty as its reward.
+
+Randomness: every trajectory (lane) owns a ``torch.Generator`` seeded from ``(seed, lane)`` and draws its
+noise in blocks, so lane ``b`` of a vector env and a single env seeded the same give the same trajectory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from p3bench.dynamics.termination import termination_function
+
+#: Steps of noise a lane draws at once (amortizes the per-lane generator call).
+NOISE_BLOCK = 64
+
+
+@dataclass(frozen=True)
+class HaltingRule:
+    """MOReL's halt: terminate with ``reward = -penalty`` when disagreement exceeds ``threshold``."""
+
+    threshold: float
+    penalty: float
+
+
+class ModelVectorEnv(VectorEnv):
+    """``num_envs`` trajectories through a learned model, stepped as one tensor batch on ``device``.
+
+    Finished trajectories reset in the same step (``AutoresetMode.SAME_STEP``): the returned observation
+    is the new episode's first, and ``info["final_obs"]`` / ``info["_final_obs"]`` hold the last one.
+
+    :param model: a trained ensemble (:class:`p3bench.dynamics.ensemble.GaussianEnsemble`).
+    :param env: the task name, for its termination function and spaces.
+    :param start_observations: the pool of start states, shape ``(N, observation_dim)``.
+    :param kappa: the temperature of the uncertainty reward ``exp(-u / kappa)`` (Table 4: 1.5).
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(
+        self,
+        model: Any,
+        env: str,
+        start_observations: np.ndarray,
+        num_envs: int = 1,
+        horizon: int = 1000,
+        kappa: float = 1.5,
+        halting: HaltingRule | None = None,
+        device: str | torch.device | None = None,
+    ) -> None:
+        self.model = model
+        self.device = torch.device(device) if device is not None else next(model.parameters()).device
+        self.num_envs = int(num_envs)
+        self.horizon = int(horizon)
+        self.kappa = float(kappa)
+        self.halting = halting
+        self.terminated_fn = termination_function(env)
+        self.start_observations = torch.as_tensor(start_observations, dtype=torch.float32, device=self.device)
+        observation_dim = self.start_observations.shape[1]
+        action_dim = int(model.action_dim)
+        if int(model.observation_dim) != observation_dim:
+            raise ValueError(
+                f"the model predicts {model.observation_dim}-dimensional observations, the start states have "
+                f"{observation_dim}"
+            )
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (observation_dim,), np.float32)
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.reward_space = gym.spaces.Box(
+            np.array([-np.inf, 0.0], np.float32), np.array([np.inf, 1.0], np.float32), dtype=np.float32
+        )
+        self._noise_width = observation_dim + 1
+        self._generators: list[torch.Generator] = []
+        self._noise = torch.zeros(self.num_envs, NOISE_BLOCK, self._noise_width + 2, device=self.device)
+        self._noise_cursor = torch.zeros(self.num_envs, dtype=torch.long)
+        self._observations = torch.zeros(self.num_envs, observation_dim, device=self.device)
+        self._elapsed = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+        self._lanes = torch.arange(self.num_envs, device=self.device)
+
+    # -- randomness ------------------------------------------------------------------------------------
+    def _seed_lanes(self, seed: int | list[int] | None) -> None:
+        if seed is None:
+            seeds = [int(s) for s in np.random.SeedSequence().generate_state(self.num_envs)]
+        elif isinstance(seed, int):
+            seeds = [seed + lane for lane in range(self.num_envs)]
+        else:
+            seeds = [int(s) for s in seed]
+        self._generators = [torch.Generator(device=self.device).manual_seed(s) for s in seeds]
+        self._noise_cursor[:] = NOISE_BLOCK
+
+    def _draw(self, lanes: torch.Tensor) -> torch.Tensor:
+        """One row of noise per lane in ``lanes``: ``[uniform start, uniform elite, normal x (obs + 1)]``."""
+        cursor = self._noise_cursor[lanes.cpu()]
+        for lane in lanes[cursor >= NOISE_BLOCK].tolist():
+            block = torch.randn(
+                NOISE_BLOCK, self._noise_width + 2, generator=self._generators[lane], device=self.device
+            )
+            self._noise[lane] = block
+            self._noise_cursor[lane] = 0
+        cursor = self._noise_cursor[lanes.cpu()]
+        rows = self._noise[lanes, cursor.to(self.device)]
+        self._noise_cursor[lanes.cpu()] += 1
+        return rows
+
+    @staticmethod
+    def _normal_to_index(normal: torch.Tensor, count: int) -> torch.Tensor:
+        uniform = 0.5 * (1.0 + torch.erf(normal / np.sqrt(2.0)))
+        return (uniform * count).long().clamp_(0, count - 1)
+
+    def _start(self, lanes: torch.Tensor) -> None:
+        draws = self._draw(lanes)
+        index = self._normal_to_index(draws[:, 0], self.start_observations.shape[0])
+        self._observations[lanes] = self.start_observations[index]
+        self._elapsed[lanes] = 0
+
+    # -- Gymnasium API --------------------------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
+        if seed is not None or not self._generators:
+            self._seed_lanes(seed)
+        self._start(self._lanes)
+        return self._observations.cpu().numpy().copy(), {}
+
+    @torch.no_grad()
+    def step(
+        self, actions: np.ndarray | torch.Tensor
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        actions = torch.as_tensor(actions, dtype=torch.float32, device=self.device).reshape(self.num_envs, -1)
+        actions = actions.clamp(-1.0, 1.0)
+        draws = self._draw(self._lanes)
+        elite_choice = self._normal_to_index(draws[:, 1], int(self.model.elites))
+        outcome = self.model.step(self._observations, actions, elite_choice, draws[:, 2:])
+        self._elapsed += 1
+        terminated = self.terminated_fn(outcome.next_observations) | outcome.invalid
+        rewards = outcome.rewards
+        uncertainty_reward = torch.exp(-outcome.uncertainty / self.kappa)
+        if self.halting is not None:
+            halted = outcome.disagreement > self.halting.threshold
+            terminated = terminated | halted
+            rewards = torch.where(halted, torch.full_like(rewards, -self.halting.penalty), rewards)
+        else:
+            halted = torch.zeros_like(terminated)
+        truncated = (self._elapsed >= self.horizon) & ~terminated
+        done = terminated | truncated
+        final_observations = outcome.next_observations
+        self._observations = final_observations.clone()
+        info: dict[str, Any] = {
+            "reward": rewards.cpu().numpy(),
+            "uncertainty": outcome.uncertainty.cpu().numpy(),
+            "disagreement": outcome.disagreement.cpu().numpy(),
+            "invalid": int(outcome.invalid.sum()),
+            "halted": halted.cpu().numpy(),
+        }
+        if done.any():
+            finished = torch.nonzero(done).flatten()
+            mask = done.cpu().numpy()
+            final = np.empty(self.num_envs, dtype=object)
+            finals = final_observations[finished].cpu().numpy()
+            for slot, lane in enumerate(finished.tolist()):
+                final[lane] = finals[slot]
+            info["final_obs"], info["_final_obs"] = final, mask
+            self._start(finished)
+        vector_reward = torch.stack([rewards, uncertainty_reward], dim=1)
+        return (
+            self._observations.cpu().numpy().copy(),
+            vector_reward.cpu().numpy().astype(np.float32),
+            terminated.cpu().numpy(),
+            truncated.cpu().numpy(),
+            info,
+        )
+
+
+class ModelEnv(gym.Env):
+    """A single learned-model environment: lane 0 of a one-lane :class:`ModelVectorEnv`.
+
+    Passes ``gymnasium.utils.env_checker.check_env``; its reward is the vector of Eq. (4).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, model: Any, env: str, start_observations: np.ndarray, **options: Any) -> None:
+        self.vector = ModelVectorEnv(model, env, start_observations, num_envs=1, **options)
+        self.observation_space = self.vector.single_observation_space
+        self.action_space = self.vector.single_action_space
+        self.reward_space = self.vector.reward_space
+        # after an episode ends the vector env has already drawn the next start state; reset() hands it out
+        # instead of drawing again, so a single env stays in step with lane 0 of a vector env
+        self._next_start: np.ndarray | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        if seed is None and self._next_start is not None:
+            observation, self._next_start = self._next_start, None
+            return observation, {}
+        if seed is None and not self.vector._generators:
+            seed = int(self.np_random.integers(2**31))
+        observation, _ = self.vector.reset(seed=seed)
+        self._next_start = None
+        return observation[0], {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, bool, dict]:
+        observation, reward, terminated, truncated, info = self.vector.step(np.asarray(action)[None])
+        if terminated[0] or truncated[0]:
+            self._next_start = observation[0]
+            observation = info["final_obs"][:1]  # a single env returns the final state; the user resets
+        single_info = {key: info[key][0] for key in ("reward", "uncertainty", "disagreement", "halted")}
+        single_info["invalid"] = info["invalid"]
+        return observation[0], reward[0], bool(terminated[0]), bool(truncated[0]), single_info

@@ -1,0 +1,447 @@
+"""Training the dynamics ensemble on an offline dataset, with checkpoints, resume and a cache (Appendix A.5).
+
+Recipe (Table 3, and the MBPO / MOPO lineage where the paper is silent):
+
+1. hold out ``holdout_ratio`` of the transitions (a seeded permutation); inputs ``[s, a]`` and targets
+   ``[s' - s, r]`` are standardized with the training split's statistics;
+2. each member draws its own bootstrap resample of the training split once, reshuffled every epoch; one epoch
+   is one pass of ``ceil(n_train / batch_size)`` minibatches, every member stepping on its own minibatch in the
+   same batched product;
+3. loss: the Gaussian negative log-likelihood (summed over members, so each member's gradient is the one it
+   would get alone) plus ``0.01 * (sum max_logvar - sum min_logvar)``; Adam with L2 weight decay on the
+   weight matrices;
+4. after every epoch each member's holdout MSE (standardized target units) is measured; a member that improved
+   by more than 1% keeps a snapshot of its weights; training stops after ``patience`` epochs without any such
+   improvement, or at ``max_epochs`` / ``max_minutes`` (checked between epochs); each member returns to its best
+   snapshot;
+5. members are sorted by holdout MSE, best first: the elites are the first ``elites`` members.
+
+A finished model lives in ``models_dir()/<dataset name>-<key>/`` (``model.pt``, ``config.json``,
+``metadata.json``), where the key hashes the dataset's content hash, the config and the seed. An interrupted
+training leaves ``checkpoint.pt`` there (written atomically after every epoch) and the next call resumes from it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.stats import spearmanr
+from tqdm import tqdm
+
+from p3bench import paths
+from p3bench.common.files import atomic_path, read_json, write_json
+from p3bench.common.provenance import package_versions
+from p3bench.data.dataset import OfflineDataset
+from p3bench.dynamics.config import EnsembleConfig
+from p3bench.dynamics.ensemble import ProbabilisticEnsemble
+from p3bench.errors import P3BenchError
+
+#: Bump when a change to the recipe changes what training produces (it is part of the cache key).
+TRAINING_VERSION = 1
+MODEL_FILE = "model.pt"
+CONFIG_FILE = "config.json"
+METADATA_FILE = "metadata.json"
+CHECKPOINT_FILE = "checkpoint.pt"
+#: Rows per chunk when evaluating the holdout split (bounds memory on 1M-transition datasets).
+EVALUATION_CHUNK = 8192
+
+
+@dataclass
+class TrainedModel:
+    """A trained ensemble with where it is stored and what its training recorded.
+
+    :param metadata: the contents of ``metadata.json`` (see :func:`train_ensemble`).
+    """
+
+    model: ProbabilisticEnsemble
+    directory: Path | None
+    metadata: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class ModelEntry:
+    """One cached model for ``p3bench model info``: ``state`` is ``trained`` or ``interrupted``."""
+
+    directory: Path
+    state: str
+    metadata: dict[str, Any]
+
+
+def transition_arrays(dataset: OfflineDataset) -> tuple[np.ndarray, np.ndarray]:
+    """Inputs ``[s, a]`` and targets ``[s' - s, r]`` of every transition, float32."""
+    observations = dataset.observations.astype(np.float32)
+    inputs = np.concatenate([observations, dataset.actions.astype(np.float32)], axis=1)
+    targets = np.concatenate(
+        [
+            dataset.next_observations.astype(np.float32) - observations,
+            dataset.rewards.astype(np.float32)[:, None],
+        ],
+        axis=1,
+    )
+    return inputs, targets
+
+
+def model_key(dataset_hash: str, config: EnsembleConfig, seed: int) -> str:
+    """The cache key of a training: SHA-256 of the dataset content hash, the config, the seed and the recipe."""
+    payload = {"dataset": dataset_hash, "config": config.to_dict(), "seed": seed, "version": TRAINING_VERSION}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def model_directory(dataset: OfflineDataset, config: EnsembleConfig, seed: int) -> Path:
+    """Where the model of ``(dataset, config, seed)`` is cached."""
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(dataset.metadata.get("name", "dataset")))
+    return paths.models_dir() / f"{name}-{model_key(dataset.content_hash(), config, seed)[:16]}"
+
+
+def _check_dimensions(model: ProbabilisticEnsemble, dataset: OfflineDataset, source: Path | str) -> None:
+    observation_dim, action_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+    if (model.observation_dim, model.action_dim) != (observation_dim, action_dim):
+        raise P3BenchError(
+            f"The model at {source} was trained for observations of size {model.observation_dim} and actions of "
+            f"size {model.action_dim}, but the dataset has {observation_dim} and {action_dim}.",
+            "use a model trained on this dataset's environment, or train one with load_or_train.",
+        )
+
+
+def _split(length: int, config: EnsembleConfig, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    holdout = max(1, int(round(config.holdout_ratio * length)))
+    if length - holdout < 2:
+        raise P3BenchError(
+            f"A dataset of {length} transitions is too small to train a dynamics ensemble.",
+            "use a dataset with at least a few hundred transitions.",
+        )
+    permutation = np.random.default_rng([seed, 1]).permutation(length)
+    return np.sort(permutation[holdout:]), np.sort(permutation[:holdout])
+
+
+def _bootstrap(train_size: int, config: EnsembleConfig, seed: int) -> np.ndarray:
+    generator = np.random.default_rng([seed, 2])
+    if config.bootstrap:
+        return generator.integers(0, train_size, size=(config.members, train_size))
+    return np.tile(np.arange(train_size), (config.members, 1))
+
+
+def make_optimizer(model: ProbabilisticEnsemble, config: EnsembleConfig) -> torch.optim.Adam:
+    """Adam (Table 3) with each layer's weight decay on its weight matrix; biases and logvar bounds undecayed."""
+    groups: list[dict[str, Any]] = [
+        {"params": [weight], "weight_decay": decay}
+        for weight, decay in zip(model.weights, config.layer_weight_decay(), strict=True)
+    ]
+    groups.append(
+        {"params": [*model.biases, model.max_logvar, model.min_logvar], "weight_decay": 0.0},
+    )
+    return torch.optim.Adam(groups, lr=config.learning_rate)
+
+
+def _member_parameters(model: ProbabilisticEnsemble) -> list[torch.Tensor]:
+    return [*model.weights, *model.biases, model.max_logvar, model.min_logvar]
+
+
+@torch.no_grad()
+def holdout_mse(model: ProbabilisticEnsemble, inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Every member's mean squared error on ``(inputs, targets)`` in the standardized target units of training.
+
+    :return: ``[members]`` on the model's device.
+    """
+    total = torch.zeros(model.members, device=model.device, dtype=torch.float64)
+    for start in range(0, inputs.shape[0], EVALUATION_CHUNK):
+        mean, _ = model(inputs[start : start + EVALUATION_CHUNK])
+        error = mean - model.standardize_targets(targets[start : start + EVALUATION_CHUNK])
+        total += error.square().sum(dim=(1, 2)).double()
+    return (total / (inputs.shape[0] * model.target_dim)).float()
+
+
+@torch.no_grad()
+def uncertainty_error_correlation(
+    model: ProbabilisticEnsemble, inputs: torch.Tensor, targets: torch.Tensor
+) -> float:
+    """Spearman rank correlation, over ``(inputs, targets)``, between the uncertainty ``u(s, a)`` of Section 4.1
+    (max over the elites of ``||sigma_i||_2``) and the real error ``||mean of the elites' means - truth||_2``,
+    both in raw units. High values mean ``u`` ranks transitions by how wrong the model really is."""
+    uncertainties, errors = [], []
+    elites = list(range(model.elites))
+    for start in range(0, inputs.shape[0], EVALUATION_CHUNK):
+        chunk = inputs[start : start + EVALUATION_CHUNK]
+        mean, std = model.predict(
+            chunk[:, : model.observation_dim], chunk[:, model.observation_dim :], elites
+        )
+        uncertainties.append(torch.linalg.vector_norm(std, dim=-1).amax(0).cpu())
+        errors.append(
+            torch.linalg.vector_norm(mean.mean(0) - targets[start : start + EVALUATION_CHUNK], dim=-1).cpu()
+        )
+    uncertainty, error = torch.cat(uncertainties).numpy(), torch.cat(errors).numpy()
+    if uncertainty.size < 3 or np.ptp(uncertainty) == 0 or np.ptp(error) == 0:
+        return float("nan")
+    return float(spearmanr(uncertainty, error).statistic)
+
+
+def training_step(
+    model: ProbabilisticEnsemble,
+    optimizer: torch.optim.Optimizer,
+    inputs: torch.Tensor,
+    targets: torch.Tensor,
+) -> float:
+    """One Adam step on one minibatch per member; returns the loss.
+
+    :param inputs: raw ``[members, batch, in]``.
+    :param targets: raw ``[members, batch, obs_dim + 1]``.
+    """
+    mean, logvar = model(inputs)
+    target = model.standardize_targets(targets)
+    # Gaussian NLL up to a constant; summed over members so that each member trains as if alone
+    nll = ((mean - target).square() * torch.exp(-logvar) + logvar).mean(dim=(1, 2)).sum()
+    bounds = model.config.logvar_bound_coefficient * (model.max_logvar.sum() - model.min_logvar.sum())
+    loss = nll + bounds
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach())
+
+
+def _save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """Write the per-epoch training checkpoint atomically (a kill mid-write keeps the previous one)."""
+    with atomic_path(path) as temporary:
+        torch.save(payload, temporary)
+
+
+def _load_checkpoint(path: Path, key: str) -> dict[str, Any] | None:
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception:  # an unreadable checkpoint only costs the epochs it held
+        return None
+    return payload if payload.get("key") == key else None
+
+
+def train_ensemble(
+    dataset: OfflineDataset,
+    config: EnsembleConfig | None = None,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+    directory: Path | None = None,
+    progress: bool = True,
+) -> TrainedModel:
+    """Train an ensemble on ``dataset`` (see the module docstring for the recipe).
+
+    :param directory: where to checkpoint every epoch and, at the end, store the model; a checkpoint found
+        there is resumed. ``None`` trains in memory only.
+    :param progress: show a tqdm bar with the holdout MSE.
+    :return: the trained model (elites first) and its metadata: ``holdout_mse`` per member, ``elites``,
+        ``member_order`` (original index of each sorted member), ``epochs``, ``stopped_by`` (``early_stopping``,
+        ``max_epochs`` or ``max_minutes``), ``wall_time_s``, ``dataset_hash``, ``uncertainty_error_spearman``,
+        ``history`` (mean holdout MSE and training loss per epoch), ``package_versions`` and more.
+    """
+    config = config or EnsembleConfig()
+    device = torch.device(device)
+    dataset_hash = dataset.content_hash()
+    key = model_key(dataset_hash, config, seed)
+    inputs_array, targets_array = transition_arrays(dataset)
+    train_rows, holdout_rows = _split(len(dataset), config, seed)
+    train_inputs = torch.from_numpy(inputs_array[train_rows]).to(device)
+    train_targets = torch.from_numpy(targets_array[train_rows]).to(device)
+    holdout_inputs = torch.from_numpy(inputs_array[holdout_rows]).to(device)
+    holdout_targets = torch.from_numpy(targets_array[holdout_rows]).to(device)
+    bootstrap = _bootstrap(len(train_rows), config, seed)
+
+    torch_generator = torch.Generator().manual_seed(seed)
+    model = ProbabilisticEnsemble(
+        dataset.observations.shape[1], dataset.actions.shape[1], config, device, generator=torch_generator
+    )
+    model.set_normalization(train_inputs, train_targets)
+    optimizer = make_optimizer(model, config)
+    snapshot = [parameter.detach().clone() for parameter in _member_parameters(model)]
+    best = torch.full((config.members,), math.inf)
+    shuffle = np.random.default_rng([seed, 3])
+    epoch, epochs_since_update, elapsed, history, resumed_from = 0, 0, 0.0, [], []
+
+    checkpoint_path = directory / CHECKPOINT_FILE if directory is not None else None
+    if checkpoint_path is not None and checkpoint_path.exists():
+        state = _load_checkpoint(checkpoint_path, key)
+        if state is not None:
+            saved = ProbabilisticEnsemble.from_checkpoint(state["model"], device)
+            _check_dimensions(saved, dataset, checkpoint_path)
+            model.load_state_dict(saved.state_dict())
+            optimizer.load_state_dict(state["optimizer"])
+            snapshot = [tensor.to(device) for tensor in state["snapshot"]]
+            best = state["best"]
+            shuffle.bit_generator.state = state["shuffle_state"]
+            epoch, epochs_since_update = state["epoch"], state["epochs_since_update"]
+            elapsed, history = state["elapsed"], state["history"]
+            resumed_from = [*state["resumed_from"], epoch]
+
+    steps_per_epoch = math.ceil(len(train_rows) / config.batch_size)
+    stopped_by = _stop_reason(config, epoch, epochs_since_update, elapsed)
+    bar = tqdm(
+        total=config.max_epochs,
+        initial=epoch,
+        desc="train dynamics",
+        unit="epoch",
+        disable=not progress,
+        mininterval=1.0,
+    )
+    model.train()
+    try:
+        while stopped_by is None:
+            started = time.perf_counter()
+            # every member walks its own bootstrap resample in its own order
+            order = torch.from_numpy(shuffle.permuted(bootstrap, axis=1)).to(device)
+            loss_sum = 0.0
+            for step in range(steps_per_epoch):
+                batch = order[:, step * config.batch_size : (step + 1) * config.batch_size]
+                loss_sum += training_step(model, optimizer, train_inputs[batch], train_targets[batch])
+            mse = holdout_mse(model, holdout_inputs, holdout_targets).cpu()
+            improved = (best - mse) / best > config.improvement_threshold
+            improved |= torch.isinf(best)
+            with torch.no_grad():
+                for kept, parameter in zip(snapshot, _member_parameters(model), strict=True):
+                    kept[improved.to(device)] = parameter.detach()[improved.to(device)]
+            best = torch.where(improved, mse, best)
+            epochs_since_update = 0 if bool(improved.any()) else epochs_since_update + 1
+            epoch += 1
+            elapsed += time.perf_counter() - started
+            history.append({"holdout_mse": float(mse.mean()), "train_loss": loss_sum / steps_per_epoch})
+            bar.update(1)
+            bar.set_postfix(holdout_mse=f"{float(mse.mean()):.4f}", best=f"{float(best.min()):.4f}")
+            stopped_by = _stop_reason(config, epoch, epochs_since_update, elapsed)
+            if checkpoint_path is not None and stopped_by is None:
+                _save_checkpoint(
+                    checkpoint_path,
+                    {
+                        "key": key,
+                        "model": model.checkpoint(),
+                        "optimizer": optimizer.state_dict(),
+                        "snapshot": [tensor.cpu() for tensor in snapshot],
+                        "best": best,
+                        "shuffle_state": shuffle.bit_generator.state,
+                        "epoch": epoch,
+                        "epochs_since_update": epochs_since_update,
+                        "elapsed": elapsed,
+                        "history": history,
+                        "resumed_from": resumed_from,
+                    },
+                )
+    finally:
+        bar.close()
+
+    model.eval()
+    with torch.no_grad():
+        for kept, parameter in zip(snapshot, _member_parameters(model), strict=True):
+            parameter.copy_(kept)
+    final_mse = holdout_mse(model, holdout_inputs, holdout_targets).cpu()
+    order = select_elites(final_mse, config.members)
+    model.reorder_members(order)
+    metadata = {
+        "key": key,
+        "training_version": TRAINING_VERSION,
+        "dataset_name": dataset.metadata.get("name"),
+        "dataset_hash": dataset_hash,
+        "env": dataset.metadata.get("env"),
+        "observation_dim": model.observation_dim,
+        "action_dim": model.action_dim,
+        "seed": seed,
+        "config": config.to_dict(),
+        "train_size": len(train_rows),
+        "holdout_size": len(holdout_rows),
+        "holdout_mse": [float(final_mse[index]) for index in order],
+        "elites": list(range(config.elites)),
+        "member_order": order,
+        "epochs": epoch,
+        "stopped_by": stopped_by,
+        "wall_time_s": elapsed,
+        "resumed_from_epoch": resumed_from,
+        "uncertainty_error_spearman": uncertainty_error_correlation(model, holdout_inputs, holdout_targets),
+        "history": history,
+        "device": str(device),
+        "package_versions": package_versions(),
+    }
+    metadata = json.loads(json.dumps(metadata))  # the same plain-JSON values a cache hit reads back
+    if directory is not None:
+        _store(model, metadata, directory)
+    return TrainedModel(model, directory, metadata)
+
+
+def select_elites(holdout_mse: torch.Tensor, count: int) -> list[int]:
+    """Indices of the ``count`` members with the lowest holdout MSE, best first (Appendix A.5)."""
+    return torch.argsort(holdout_mse, stable=True)[:count].tolist()
+
+
+def _stop_reason(config: EnsembleConfig, epoch: int, epochs_since_update: int, elapsed: float) -> str | None:
+    if epoch > 0 and epochs_since_update >= config.patience:
+        return "early_stopping"
+    if config.max_epochs is not None and epoch >= config.max_epochs:
+        return "max_epochs"
+    if config.max_minutes is not None and elapsed >= 60.0 * config.max_minutes:
+        return "max_minutes"
+    return None
+
+
+def _store(model: ProbabilisticEnsemble, metadata: dict[str, Any], directory: Path) -> None:
+    # metadata.json is written last: its presence marks a complete model
+    with atomic_path(directory / MODEL_FILE) as temporary:
+        torch.save(model.checkpoint(), temporary)
+    write_json(directory / CONFIG_FILE, model.config.to_dict())
+    write_json(directory / METADATA_FILE, metadata)
+    (directory / CHECKPOINT_FILE).unlink(missing_ok=True)
+
+
+def load_model(
+    directory: str | Path, device: str | torch.device = "cpu", dataset: OfflineDataset | None = None
+) -> TrainedModel:
+    """Load a stored model; with ``dataset``, check that its dimensions fit.
+
+    :raises P3BenchError: when the directory holds no complete model, or its dimensions do not fit ``dataset``.
+    """
+    directory = Path(directory)
+    if not (directory / METADATA_FILE).exists() or not (directory / MODEL_FILE).exists():
+        raise P3BenchError(
+            f"{directory} holds no complete dynamics model.", "train one with load_or_train (or delete it)."
+        )
+    payload = torch.load(directory / MODEL_FILE, map_location="cpu", weights_only=False)
+    model = ProbabilisticEnsemble.from_checkpoint(payload, device)
+    if dataset is not None:
+        _check_dimensions(model, dataset, directory)
+    model.eval()
+    return TrainedModel(model, directory, read_json(directory / METADATA_FILE))
+
+
+def load_or_train(
+    dataset: OfflineDataset,
+    config: EnsembleConfig | None = None,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+) -> TrainedModel:
+    """The cached model of ``(dataset, config, seed)``: loaded when present, else trained (resuming an
+    interrupted training) and stored under :func:`p3bench.paths.models_dir`."""
+    config = config or EnsembleConfig()
+    directory = model_directory(dataset, config, seed)
+    if (directory / METADATA_FILE).exists():
+        return load_model(directory, device, dataset)
+    directory.mkdir(parents=True, exist_ok=True)
+    return train_ensemble(dataset, config, seed, device, directory, progress)
+
+
+def list_models() -> list[ModelEntry]:
+    """Every model directory under :func:`p3bench.paths.models_dir`: trained ones and interrupted trainings."""
+    root = paths.models_dir()
+    entries: list[ModelEntry] = []
+    for directory in sorted(root.iterdir()) if root.exists() else []:
+        if (directory / METADATA_FILE).exists():
+            entries.append(ModelEntry(directory, "trained", read_json(directory / METADATA_FILE)))
+        elif (directory / CHECKPOINT_FILE).exists():
+            entries.append(ModelEntry(directory, "interrupted", {}))
+    return entries
+
+
+def remove_model(directory: str | Path) -> None:
+    """Delete a cached model directory (for ``p3bench model`` housekeeping)."""
+    shutil.rmtree(directory, ignore_errors=True)

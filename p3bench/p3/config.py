@@ -1,0 +1,143 @@
+"""P3's hyperparameters: Table 4 of the paper per environment, and a quick preset for smoke runs."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from p3bench.errors import P3BenchError
+from p3bench.tasks import get_task, unknown_name_error
+
+#: Algorithm 1 updates pi_i in place, so read literally the v_i^- phase starts where the v_i^+ phase ended;
+#: section 4.2.2 says both phases fine-tune from pi_i. The default follows section 4.2.2.
+EXTENSION_STARTS = ("from-pareto-policy", "sequential")
+
+
+@dataclass(frozen=True)
+class P3Config:
+    """Everything that shapes a P3 run. Defaults are Table 4's Hopper column.
+
+    :param step_size: eta of Algorithm 2 (lines 5, 8, 12).
+    :param perturbations: k, antithetic pairs per ES estimate (Eq. 21).
+    :param perturbation_std: nu, the std of the ES perturbations.
+    :param horizon: H, model-rollout length.
+    :param reference_count: n, the number of reference vectors (Eq. 5).
+    :param guided_updates: T_g, updates per policy towards v_i.
+    :param extension_updates: T_l, updates per policy and extension vector (v_i^+ and v_i^-).
+    :param tau_a, tau_b: the range of Eq. (5).
+    :param kappa: temperature of the uncertainty objective (Eq. 4).
+    :param psi: the constraint threshold of Eq. (6).
+    :param epsilon: the local perturbation of Eq. (8).
+    :param hidden_sizes: the policy MLP (Table 4: (32, 32), tanh).
+    :param extension_start: ``from-pareto-policy`` (section 4.2.2, default) or ``sequential`` (Alg. 1 literally).
+    :param rank_shaping: A.6 (3); off: ES uses the normalized objective values themselves.
+    :param state_normalization: A.6 (2): the policy sees ``(s - mu_s) / sigma_s`` from the dataset.
+    :param pareto_extension: Alg. 1 lines 9-13; off: the T_g phase runs T_g + 2 T_l updates, and the pool holds
+        the policies of its last 2 T_l updates (the same budget and pool size).
+    :param behavior_cloning: A.6 (1); off: the policies start from a random initialization.
+    :param scalarization: the ablation of Table 2: each policy ascends a weighted sum of the normalized
+        objectives with random weights instead of Algorithm 2 (no constraint, no extension stage).
+    :param behavior_cloning_steps: Adam steps of behaviour cloning (MSE on the dataset's actions).
+    """
+
+    step_size: float = 2e-2
+    perturbations: int = 30
+    perturbation_std: float = 3e-2
+    horizon: int = 1000
+    reference_count: int = 5
+    guided_updates: int = 150
+    extension_updates: int = 25
+    tau_a: float = 0.1
+    tau_b: float = 0.9
+    kappa: float = 1.5
+    psi: float = -1e-3
+    epsilon: float = 5e-2
+    hidden_sizes: tuple[int, ...] = (32, 32)
+    extension_start: str = "from-pareto-policy"
+    rank_shaping: bool = True
+    state_normalization: bool = True
+    pareto_extension: bool = True
+    behavior_cloning: bool = True
+    scalarization: bool = False
+    behavior_cloning_steps: int = 5000
+    behavior_cloning_batch_size: int = 256
+    behavior_cloning_learning_rate: float = 1e-3
+    checkpoint_every: int = 5
+
+    def __post_init__(self) -> None:
+        if self.extension_start not in EXTENSION_STARTS:
+            raise unknown_name_error("extension start", self.extension_start, list(EXTENSION_STARTS))
+        if not 0 < self.epsilon < self.tau_a:
+            raise P3BenchError(
+                f"Eq. (8) needs 0 < epsilon < tau_a, got {self.epsilon}, {self.tau_a}.", "fix epsilon."
+            )
+
+    @property
+    def total_updates(self) -> int:
+        """T = n (T_g + 2 T_l) (Algorithm 1, line 2)."""
+        return self.reference_count * (self.guided_updates + 2 * self.extension_updates)
+
+    @property
+    def updates_per_policy(self) -> int:
+        return self.guided_updates + 2 * self.extension_updates
+
+    @property
+    def parallel_extension(self) -> bool:
+        """Whether the v_i^+ and v_i^- phases run side by side (both start from pi_i, section 4.2.2)."""
+        return (
+            self.pareto_extension and not self.scalarization and self.extension_start == "from-pareto-policy"
+        )
+
+    @property
+    def iterations(self) -> int:
+        """Batched ES steps of the run: ``T_g + T_l`` when the two extension phases run side by side (each step
+        then updates both branches of every policy), else ``T_g + 2 T_l``."""
+        return self.guided_updates + (1 if self.parallel_extension else 2) * self.extension_updates
+
+    @property
+    def pool_size(self) -> int:
+        """Policies stored by Algorithm 1 line 12: 2 T_l per reference vector."""
+        return self.reference_count * 2 * self.extension_updates
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, payload: dict[str, Any]) -> P3Config:
+        values = dict(payload)
+        values["hidden_sizes"] = tuple(values["hidden_sizes"])
+        return cls(**values)
+
+
+#: Table 4's per-environment values: (eta, k, nu).
+TABLE_4 = {
+    "halfcheetah": {"step_size": 2e-2, "perturbations": 30, "perturbation_std": 3e-2},
+    "hopper": {"step_size": 2e-2, "perturbations": 30, "perturbation_std": 3e-2},
+    "walker2d": {"step_size": 1.5e-2, "perturbations": 40, "perturbation_std": 2.5e-2},
+}
+
+#: A smoke preset: the whole pipeline in minutes on 2 cores, not for results.
+QUICK = {
+    "horizon": 100,
+    "perturbations": 8,
+    "reference_count": 3,
+    "guided_updates": 12,
+    "extension_updates": 3,
+    "behavior_cloning_steps": 500,
+    "checkpoint_every": 5,
+}
+
+PRESETS = ("paper", "quick")
+
+
+def p3_config(env: str, preset: str = "paper", **overrides: Any) -> P3Config:
+    """The P3 config of ``env`` for a preset (``paper``: Table 4; ``quick``: a smoke run), with overrides."""
+    get_task(env)
+    if preset not in PRESETS:
+        raise unknown_name_error("P3 preset", preset, list(PRESETS))
+    values: dict[str, Any] = dict(TABLE_4[env])
+    if preset == "quick":
+        values.update(QUICK)
+    values.update(overrides)
+    return P3Config(**values)

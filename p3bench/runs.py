@@ -1,0 +1,70 @@
+"""Run records: where a learner's run lives, and what it records about itself.
+
+A run directory ``$P3BENCH_HOME/runs/<run id>/`` holds ``run.json`` (the full config, seed, dataset and
+model identity, package versions, wall time and budget), the learner's checkpoint while it runs, and its
+result: ``pool.pt`` (weights) and ``pool.json`` (every policy's metadata).
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+from p3bench import paths
+from p3bench.common.files import read_json, write_json
+from p3bench.common.provenance import package_versions
+from p3bench.errors import P3BenchError
+
+RUN_RECORD = "run.json"
+
+
+def run_id(algorithm: str, dataset: str, preset: str, seed: int) -> str:
+    """The deterministic id of a run, so that ``--resume`` finds it: ``p3-hopper-random-quick-s0``."""
+    return f"{algorithm}-{dataset.replace('@', '_at_')}-{preset}-s{seed}"
+
+
+def run_directory(identifier: str) -> Path:
+    return paths.runs_dir() / identifier
+
+
+def resolve_run(reference: str) -> Path:
+    """A run by id (under ``$P3BENCH_HOME/runs``) or by path."""
+    candidate = Path(reference)
+    directory = candidate if (candidate / RUN_RECORD).exists() else run_directory(reference)
+    if not (directory / RUN_RECORD).exists():
+        known = (
+            sorted(p.name for p in paths.runs_dir().glob("*") if (p / RUN_RECORD).exists())
+            if paths.runs_dir().exists()
+            else []
+        )
+        raise P3BenchError(
+            f"No run '{reference}' (looked in {directory}).",
+            "pass a run id from 'p3bench run' output" + (f", e.g. {known[0]}" if known else "") + ".",
+        )
+    return directory
+
+
+def start_record(directory: Path, payload: dict[str, Any]) -> dict[str, Any]:
+    """Write the run record at the start of a run (status ``running``)."""
+    record = {
+        **payload,
+        "status": "running",
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "package_versions": package_versions(),
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine()},
+    }
+    write_json(directory / RUN_RECORD, record)
+    return record
+
+
+def finish_record(directory: Path, record: dict[str, Any], **results: Any) -> dict[str, Any]:
+    """Mark the run complete with its results (budget spent, wall time, summaries)."""
+    record = {**record, **results, "status": "complete", "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    write_json(directory / RUN_RECORD, record)
+    return record
+
+
+def read_record(directory: Path) -> dict[str, Any]:
+    return read_json(directory / RUN_RECORD)

@@ -1,0 +1,148 @@
+"""Speed of the dynamics ensemble (pytest-benchmark; not run by default).
+
+Run: ``python -m pytest tests/benchmarks/test_dynamics_speed.py -q --benchmark-only -s``. Threads:
+``P3BENCH_BENCH_THREADS`` (default 2). Every figure is also printed and stored in the benchmark's ``extra_info``.
+
+(a) a rollout step of 300 trajectories through the 5 elites of a paper-size ensemble (4 x 200, Hopper
+    dimensions), as the ratio of its analytically counted FLOP/s (elites x live rows x 2 x sum of layer
+    in x out) to a plain float32 ``torch.matmul`` GEMM (1024^3) measured in the same run, interleaved with it
+    so that both see the same machine load. Target: >= 0.8.
+(b) terminated trajectories cost nothing: a step of B/4 live rows against one of B.
+(c) training: one Adam step at batch 256 x 7 members, extrapolated to one epoch over 1M transitions
+    (target <= 150 s).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+
+import pytest
+import torch
+
+from p3bench.dynamics.config import PRESETS
+from p3bench.dynamics.ensemble import ProbabilisticEnsemble
+from p3bench.dynamics.training import make_optimizer, training_step
+
+OBSERVATION_DIM, ACTION_DIM = 11, 3  # Hopper
+ROWS = 300
+GEMM_SIZE = 1024
+
+
+@pytest.fixture(autouse=True)
+def threads():
+    previous = torch.get_num_threads()
+    count = int(os.environ.get("P3BENCH_BENCH_THREADS", "2"))
+    torch.set_num_threads(count)
+    yield count
+    torch.set_num_threads(previous)
+
+
+def best_time(function: Callable[[], object], repeats: int, rounds: int = 5) -> float:
+    """The fastest mean time per call over ``rounds`` rounds of ``repeats`` calls (least disturbed by load)."""
+    function()
+    best = math.inf
+    for _ in range(rounds):
+        started = time.perf_counter()
+        for _ in range(repeats):
+            function()
+        best = min(best, (time.perf_counter() - started) / repeats)
+    return best
+
+
+def paper_model() -> ProbabilisticEnsemble:
+    model = ProbabilisticEnsemble(
+        OBSERVATION_DIM, ACTION_DIM, PRESETS["paper"], generator=torch.Generator().manual_seed(0)
+    )
+    return model.eval()
+
+
+def step_arguments(model: ProbabilisticEnsemble, rows: int) -> tuple[torch.Tensor, ...]:
+    generator = torch.Generator().manual_seed(1)
+    return (
+        torch.randn(rows, OBSERVATION_DIM, generator=generator),
+        torch.rand(rows, ACTION_DIM, generator=generator) * 2 - 1,
+        torch.randint(0, model.elites, (rows,), generator=generator),
+        torch.randn(rows, OBSERVATION_DIM + 1, generator=generator),
+    )
+
+
+def step_flops(model: ProbabilisticEnsemble, rows: int) -> int:
+    """Multiply-adds of the layer products, counted for the elites and live rows only."""
+    per_evaluation = sum(2 * weight.shape[1] * weight.shape[2] for weight in model.weights)
+    return model.elites * rows * per_evaluation
+
+
+def test_rollout_step_reaches_gemm_throughput(benchmark, threads):
+    model = paper_model()
+    arguments = step_arguments(model, ROWS)
+    left, right = torch.randn(GEMM_SIZE, GEMM_SIZE), torch.randn(GEMM_SIZE, GEMM_SIZE)
+    product = torch.empty(GEMM_SIZE, GEMM_SIZE)
+    gemm_times, step_times = [], []
+    for _ in range(6):  # interleaved: both see the same load from other processes
+        gemm_times.append(best_time(lambda: torch.matmul(left, right, out=product), 10, rounds=2))
+        step_times.append(best_time(lambda: model.step(*arguments), 50, rounds=2))
+    gemm_rate = 2 * GEMM_SIZE**3 / min(gemm_times)
+    step_rate = step_flops(model, ROWS) / min(step_times)
+    ratio = step_rate / gemm_rate
+    benchmark.extra_info.update(
+        threads=threads,
+        gemm_gflops=gemm_rate / 1e9,
+        step_gflops=step_rate / 1e9,
+        step_ms=min(step_times) * 1e3,
+        ratio_to_gemm=ratio,
+        target=0.8,
+    )
+    print(
+        f"\n(a) step B={ROWS}, 5 elites, 4x200, {threads} threads: {min(step_times) * 1e3:.2f} ms, "
+        f"{step_rate / 1e9:.1f} GFLOP/s vs GEMM {gemm_rate / 1e9:.1f} GFLOP/s: ratio {ratio:.3f} (target 0.8)"
+    )
+    benchmark.pedantic(model.step, args=arguments, rounds=30, iterations=5, warmup_rounds=3)
+
+
+def test_terminated_trajectories_cost_nothing(benchmark, threads):
+    model = paper_model()
+    full = step_arguments(model, ROWS)
+    quarter = tuple(tensor[: ROWS // 4] for tensor in full)
+    full_times, quarter_times = [], []
+    for _ in range(4):
+        full_times.append(best_time(lambda: model.step(*full), 30, rounds=2))
+        quarter_times.append(best_time(lambda: model.step(*quarter), 30, rounds=2))
+    fraction = min(quarter_times) / min(full_times)
+    benchmark.extra_info.update(
+        threads=threads,
+        full_ms=min(full_times) * 1e3,
+        quarter_ms=min(quarter_times) * 1e3,
+        time_fraction=fraction,
+    )
+    print(
+        f"\n(b) B={ROWS} live: {min(full_times) * 1e3:.2f} ms; B/4 live: {min(quarter_times) * 1e3:.2f} ms "
+        f"({fraction:.2f} of the time; 0.25 is proportional)"
+    )
+    assert fraction < 0.5
+    benchmark.pedantic(model.step, args=quarter, rounds=30, iterations=5, warmup_rounds=3)
+
+
+def test_training_epoch_on_a_million_transitions(benchmark, threads):
+    config = PRESETS["paper"]
+    model = ProbabilisticEnsemble(
+        OBSERVATION_DIM, ACTION_DIM, config, generator=torch.Generator().manual_seed(0)
+    )
+    optimizer = make_optimizer(model, config)
+    generator = torch.Generator().manual_seed(2)
+    inputs = torch.randn(config.members, config.batch_size, OBSERVATION_DIM + ACTION_DIM, generator=generator)
+    targets = torch.randn(config.members, config.batch_size, OBSERVATION_DIM + 1, generator=generator)
+    seconds = best_time(lambda: training_step(model, optimizer, inputs, targets), 10, rounds=4)
+    steps = math.ceil(1_000_000 / config.batch_size)
+    benchmark.extra_info.update(
+        threads=threads, step_ms=seconds * 1e3, epoch_1m_seconds=seconds * steps, target_seconds=150
+    )
+    print(
+        f"\n(c) training step 7 x 256: {seconds * 1e3:.1f} ms; one epoch over 1M transitions "
+        f"({steps} steps): {seconds * steps:.0f} s (target 150 s)"
+    )
+    benchmark.pedantic(
+        training_step, args=(model, optimizer, inputs, targets), rounds=10, iterations=1, warmup_rounds=1
+    )

@@ -1,0 +1,169 @@
+"""The learned-model environments: Gymnasium's checker, single/vector agreement, rewards, bad input, SB3."""
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from envs.model_env import HaltingRule, ModelEnv, ModelVectorEnv
+from envs.sb3 import SB3VecEnvAdapter
+from envs.wrappers import SingleWeightedSumReward, WeightedSumReward
+from p3bench.dynamics.config import EnsembleConfig
+from p3bench.dynamics.ensemble import ProbabilisticEnsemble
+
+
+def _model(seed: int = 0) -> ProbabilisticEnsemble:
+    config = EnsembleConfig(members=3, elites=2, hidden_sizes=(16, 16))
+    return ProbabilisticEnsemble(11, 3, config, generator=torch.Generator().manual_seed(seed))
+
+
+def _starts(count: int = 20) -> np.ndarray:
+    starts = np.zeros((count, 11), np.float32)
+    starts[:, 0] = 1.25  # healthy hopper height
+    starts[:, 1:] = np.random.default_rng(0).uniform(-0.005, 0.005, (count, 10))
+    return starts
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_single_env_passes_gymnasiums_checker():
+    env = ModelEnv(_model(), "hopper", _starts(), horizon=50)
+    check_env(env, skip_render_check=True)
+    assert env.reward_space.shape == (2,)
+
+
+def test_single_and_vector_envs_give_the_same_trajectory_for_the_same_seed():
+    vector = ModelVectorEnv(_model(), "hopper", _starts(), num_envs=4, horizon=30)
+    single = ModelEnv(_model(), "hopper", _starts(), horizon=30)
+    vector_observation, _ = vector.reset(seed=7)
+    single_observation, _ = single.reset(seed=7)
+    np.testing.assert_array_equal(vector_observation[0], single_observation)
+    actions = np.random.default_rng(1).uniform(-1, 1, (60, 4, 3)).astype(np.float32)
+    for step in range(60):  # through at least one episode end and restart
+        vector_observation, vector_reward, terminated, truncated, info = vector.step(actions[step])
+        single_observation, single_reward, single_terminated, single_truncated, single_info = single.step(
+            actions[step, 0]
+        )
+        # batch size changes the float rounding of the model's products (1 ulp), never the random numbers
+        np.testing.assert_allclose(single_reward, vector_reward[0], rtol=1e-4, atol=1e-5)
+        assert (single_terminated, single_truncated) == (bool(terminated[0]), bool(truncated[0]))
+        if single_terminated or single_truncated:
+            np.testing.assert_allclose(single_observation, info["final_obs"][0], rtol=1e-4, atol=1e-5)
+            single_observation, _ = single.reset()
+        np.testing.assert_allclose(single_observation, vector_observation[0], rtol=1e-4, atol=1e-5)
+
+
+def test_vector_reward_is_eq4_and_info_has_the_raw_parts():
+    env = ModelVectorEnv(_model(), "hopper", _starts(), num_envs=5, horizon=10, kappa=1.5)
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(np.zeros((5, 3), np.float32))
+    assert reward.shape == (5, 2) and reward.dtype == np.float32
+    np.testing.assert_allclose(reward[:, 0], info["reward"], rtol=1e-6)
+    np.testing.assert_allclose(reward[:, 1], np.exp(-info["uncertainty"] / 1.5), rtol=1e-5)
+    assert np.all((reward[:, 1] > 0) & (reward[:, 1] <= 1))
+
+
+def test_horizon_truncates_and_termination_terminates():
+    env = ModelVectorEnv(_model(), "halfcheetah", np.zeros((4, 11), np.float32), num_envs=3, horizon=5)
+    env.reset(seed=0)
+    for _ in range(5):
+        _, _, terminated, truncated, info = env.step(np.zeros((3, 3), np.float32))
+        assert not terminated.any()
+    assert truncated.all() and info["_final_obs"].all()
+    fallen = np.zeros((4, 11), np.float32)  # z = 0: hopper is unhealthy from the first step
+    hopper = ModelVectorEnv(_model(), "hopper", fallen, num_envs=3, horizon=5)
+    hopper.reset(seed=0)
+    _, _, terminated, truncated, _ = hopper.step(np.zeros((3, 3), np.float32))
+    assert terminated.all() and not truncated.any()
+
+
+def test_actions_outside_the_action_space_are_clipped():
+    first, second = (ModelVectorEnv(_model(), "hopper", _starts(), num_envs=2, horizon=10) for _ in range(2))
+    first.reset(seed=3)
+    second.reset(seed=3)
+    out_of_bounds = np.array([[5.0, -7.0, 0.5], [1.5, 0.0, -2.0]], np.float32)
+    a = first.step(out_of_bounds)
+    b = second.step(np.clip(out_of_bounds, -1, 1))
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_nan_predictions_terminate_and_are_counted_never_passed_on():
+    model = _model()
+    with torch.no_grad():
+        model.weights[-1][:, 0, 0] = float("nan")  # poison the first output unit of every member
+    env = ModelVectorEnv(model, "halfcheetah", _starts(), num_envs=4, horizon=10)
+    env.reset(seed=0)
+    observation, reward, terminated, _, info = env.step(np.zeros((4, 3), np.float32))
+    assert info["invalid"] == 4 and terminated.all()
+    assert np.isfinite(observation).all() and np.isfinite(reward).all()
+    assert all(np.isfinite(final).all() for final in info["final_obs"])
+
+
+def test_morel_halting_is_exact_and_penalized():
+    probe = ModelVectorEnv(_model(), "halfcheetah", _starts(), num_envs=6, horizon=10)
+    probe.reset(seed=2)
+    _, _, _, _, info = probe.step(np.zeros((6, 3), np.float32))
+    threshold = float(np.median(info["disagreement"]))
+    env = ModelVectorEnv(
+        _model(), "halfcheetah", _starts(), num_envs=6, horizon=10, halting=HaltingRule(threshold, 100.0)
+    )
+    env.reset(seed=2)
+    _, reward, terminated, _, halted_info = env.step(np.zeros((6, 3), np.float32))
+    np.testing.assert_allclose(halted_info["disagreement"], info["disagreement"], rtol=1e-6)
+    expected = info["disagreement"] > threshold
+    np.testing.assert_array_equal(terminated, expected)
+    np.testing.assert_array_equal(halted_info["halted"], expected)
+    np.testing.assert_allclose(reward[expected, 0], -100.0)
+    np.testing.assert_allclose(reward[~expected, 0], info["reward"][~expected], rtol=1e-6)
+
+
+def test_weighted_sum_gives_mopos_penalized_reward():
+    env = WeightedSumReward(
+        ModelVectorEnv(_model(), "hopper", _starts(), num_envs=4, horizon=10), uncertainty_penalty=0.5
+    )
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(np.zeros((4, 3), np.float32))
+    np.testing.assert_allclose(reward, info["reward"] - 0.5 * info["uncertainty"], rtol=1e-5)
+    single = SingleWeightedSumReward(
+        ModelEnv(_model(), "hopper", _starts(), horizon=10), uncertainty_penalty=0.5
+    )
+    single.reset(seed=0)
+    _, scalar, _, _, single_info = single.step(np.zeros(3, np.float32))
+    assert scalar == pytest.approx(single_info["reward"] - 0.5 * single_info["uncertainty"], rel=1e-5)
+
+
+def test_unmodified_sb3_sac_trains_inside_the_model_environment():
+    from stable_baselines3 import SAC
+
+    vector = WeightedSumReward(
+        ModelVectorEnv(_model(), "hopper", _starts(), num_envs=4, horizon=50), uncertainty_penalty=1.0
+    )
+    adapter = SB3VecEnvAdapter(vector)
+    agent = SAC(
+        "MlpPolicy", adapter, learning_starts=50, batch_size=32, policy_kwargs={"net_arch": [32, 32]}, seed=0
+    )
+    agent.learn(300)
+    assert agent.num_timesteps >= 300 and agent.replay_buffer.size() > 0
+    actions, _ = agent.predict(adapter.reset(), deterministic=True)
+    assert actions.shape == (4, 3)
+
+
+def test_gymnasium_make_trains_and_caches_the_shared_model():
+    env = gymnasium.make("p3bench/Model-v0", dataset="hopper-random", dataset_size=2000, horizon=20)
+    observation, _ = env.reset(seed=0)
+    assert observation.shape == (11,)
+    _, reward, *_ = env.step(env.action_space.sample())
+    assert reward.shape == (2,)
+    vector = gymnasium.make_vec(
+        "p3bench/Model-v0",
+        num_envs=8,
+        vectorization_mode="vector_entry_point",
+        dataset="hopper-random",
+        dataset_size=2000,
+    )
+    assert vector.reset(seed=0)[0].shape == (8, 11)
+    # one cached model per (dataset, preset, seed): the vector env loaded the one the single env trained
+    from p3bench.dynamics.training import list_models
+
+    assert len(list_models()) == 1

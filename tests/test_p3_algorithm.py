@@ -1,0 +1,155 @@
+"""Algorithm 1 end to end on a tiny model: budget accounting, the pool, the extension switch, resume."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from p3bench.data.dataset import OfflineDataset
+from p3bench.dynamics.config import EnsembleConfig
+from p3bench.dynamics.ensemble import ProbabilisticEnsemble
+from p3bench.dynamics.termination import termination_function
+from p3bench.p3.algorithm import ParetoPolicyPool
+from p3bench.p3.config import P3Config, p3_config
+from p3bench.p3.objectives import ModelRandomness, rollout_objectives
+from p3bench.p3.policy import BatchedPolicy, PolicyShape
+
+
+def _dataset(length: int = 400, seed: int = 0) -> OfflineDataset:
+    rng = np.random.default_rng(seed)
+    observations = rng.standard_normal((length, 17)).astype(np.float32)
+    terminals = np.zeros(length, bool)
+    timeouts = np.zeros(length, bool)
+    timeouts[49::50] = True
+    return OfflineDataset(
+        observations=observations,
+        actions=np.tanh(rng.standard_normal((length, 6))).astype(np.float32),
+        rewards=rng.standard_normal(length).astype(np.float32),
+        next_observations=observations + 0.01,
+        terminals=terminals,
+        timeouts=timeouts,
+    )
+
+
+def _model() -> ProbabilisticEnsemble:
+    config = EnsembleConfig(members=3, elites=2, hidden_sizes=(16, 16))
+    return ProbabilisticEnsemble(17, 6, config, generator=torch.Generator().manual_seed(0))
+
+
+TINY = P3Config(
+    perturbations=3,
+    horizon=6,
+    reference_count=2,
+    guided_updates=3,
+    extension_updates=2,
+    behavior_cloning_steps=20,
+    checkpoint_every=2,
+    hidden_sizes=(8, 8),
+)
+
+
+def test_paper_budget_accounting():
+    config = p3_config("walker2d", "paper")
+    assert config.total_updates == 1000 and config.updates_per_policy == 200 and config.pool_size == 250
+    assert (config.step_size, config.perturbations, config.perturbation_std) == (1.5e-2, 40, 2.5e-2)
+    assert (config.reference_count, config.guided_updates, config.extension_updates) == (5, 150, 25)
+    assert (config.kappa, config.psi, config.epsilon, config.horizon) == (1.5, -1e-3, 5e-2, 1000)
+
+
+def test_batched_policy_matches_its_module_export():
+    shape = PolicyShape(5, 2, (8, 8))
+    parameters = torch.randn(4, shape.parameter_count)
+    policy = BatchedPolicy(shape, torch.randn(5), torch.rand(5) + 0.5)
+    observations = torch.randn(4, 5)
+    actions = policy(parameters, observations)
+    assert actions.shape == (4, 2) and actions.abs().max() <= 1
+    for row in range(4):
+        torch.testing.assert_close(
+            policy.to_module(parameters[row])(observations[row : row + 1])[0], actions[row]
+        )
+
+
+def test_antithetic_pairs_share_the_models_random_numbers():
+    model, shape = _model(), PolicyShape(17, 6, (8, 8))
+    policy = BatchedPolicy(shape, torch.zeros(17), torch.ones(17))
+    parameters = torch.randn(1, shape.parameter_count).expand(4, -1).contiguous()
+    starts = torch.randn(10, 17)
+    # rows 0, 1 share stream 0 and rows 2, 3 stream 1: identical policies give identical totals only within a stream
+    totals = rollout_objectives(
+        model,
+        termination_function("halfcheetah"),
+        policy,
+        parameters,
+        starts,
+        torch.tensor([0, 0, 1, 1]),
+        ModelRandomness(2, model.elites, model.target_dim, 0, torch.device("cpu")),
+        8,
+        1.5,
+    )
+    objectives = totals.objectives()
+    torch.testing.assert_close(objectives[0], objectives[1])
+    torch.testing.assert_close(objectives[2], objectives[3])
+    assert not torch.allclose(objectives[0], objectives[2])
+
+
+def test_algorithm_1_fills_the_pool_as_the_budget_says(tmp_path):
+    result = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), TINY, seed=0).run()
+    n, t_l = TINY.reference_count, TINY.extension_updates
+    assert result.parameters.shape[0] == len(result.entries) == TINY.pool_size == n * 2 * t_l
+    # T_g + 2 T_l updates per policy: T_g guided, then T_l steps that update both extension branches
+    assert len(result.history) == TINY.iterations == TINY.guided_updates + t_l
+    updates = sum(len(record["stages"]) for record in result.history)
+    assert updates == n * TINY.updates_per_policy == TINY.total_updates
+    phases = [entry["phase"] for entry in result.entries]
+    assert phases.count("v+") == phases.count("v-") == n * t_l
+    for entry in result.entries:
+        assert entry["update"] >= TINY.guided_updates and len(entry["objectives"]) == 2
+    # Eq. (8): the extension vectors are v_i +- (epsilon, -epsilon) around v_1 = (0.9, 0.1), v_2 = (0.1, 0.9)
+    first_policy = {entry["phase"]: entry["reference"] for entry in result.entries if entry["policy"] == 0}
+    np.testing.assert_allclose(first_policy["v+"], [0.95, 0.05], atol=1e-6)
+    np.testing.assert_allclose(first_policy["v-"], [0.85, 0.15], atol=1e-6)
+    # section 4.2.2 (default): both extension phases start from pi_i, so their first stored policies are equal
+    starts = {(e["policy"], e["phase"]): i for i, e in reversed(list(enumerate(result.entries)))}
+    torch.testing.assert_close(result.parameters[starts[(0, "v+")]], result.parameters[starts[(0, "v-")]])
+
+
+def test_sequential_extension_continues_from_the_v_plus_phase():
+    config = dataclasses.replace(TINY, extension_start="sequential")
+    result = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), config, seed=0).run()
+    entries = [(e["phase"], e["update"]) for e in result.entries if e["policy"] == 0]
+    assert [update for _, update in entries] == list(range(TINY.guided_updates, TINY.updates_per_policy))
+    assert [phase for phase, _ in entries] == ["v+"] * TINY.extension_updates + [
+        "v-"
+    ] * TINY.extension_updates
+    assert len(result.entries) == TINY.pool_size
+
+
+@pytest.mark.parametrize(
+    "switch", ["scalarization", "pareto_extension", "behavior_cloning", "rank_shaping", "state_normalization"]
+)
+def test_ablations_keep_the_budget_and_pool_size(switch):
+    value = switch == "scalarization"
+    config = dataclasses.replace(TINY, **{switch: value})
+    result = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), config, seed=1).run()
+    updates = sum(len(record["stages"]) for record in result.history)
+    assert updates == TINY.total_updates and len(result.entries) == TINY.pool_size
+
+
+def test_resume_ends_with_the_same_pool_as_an_uninterrupted_run(tmp_path):
+    reference = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), TINY, seed=3).run()
+
+    def interrupt(record):
+        if record["update"] == 2:  # after the checkpoint at 2 updates, before the next one
+            raise KeyboardInterrupt
+
+    checkpoint = tmp_path / "checkpoint.pt"
+    with pytest.raises(KeyboardInterrupt):
+        ParetoPolicyPool(_dataset(), "halfcheetah", _model(), TINY, seed=3, checkpoint_path=checkpoint).run(
+            on_update=interrupt
+        )
+    resumed = ParetoPolicyPool(
+        _dataset(), "halfcheetah", _model(), TINY, seed=3, checkpoint_path=checkpoint
+    ).run()
+    torch.testing.assert_close(resumed.parameters, reference.parameters)
+    assert [e["objectives"] for e in resumed.entries] == [e["objectives"] for e in reference.entries]
