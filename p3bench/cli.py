@@ -167,6 +167,11 @@ def command_model_train(arguments: argparse.Namespace) -> None:
     )
 
 
+def _model_caps(arguments: argparse.Namespace) -> dict:
+    caps = {"max_minutes": arguments.model_max_minutes, "max_epochs": arguments.model_max_epochs}
+    return {key: value for key, value in caps.items() if value is not None}
+
+
 def command_model_info(arguments: argparse.Namespace) -> None:
     from p3bench.dynamics.training import list_models
 
@@ -199,7 +204,7 @@ def command_model_info(arguments: argparse.Namespace) -> None:
 def command_run(arguments: argparse.Namespace) -> None:
     from p3bench.experiment import run_learner
 
-    if arguments.algo not in ("p3", "scalarized"):
+    if arguments.algo in ("mopo", "morel", "td3bc", "bc"):
         raise P3BenchError(
             f"--algo {arguments.algo} is not built yet (baselines: issue #5).",
             "use --algo p3 or --algo scalarized.",
@@ -243,6 +248,13 @@ def _not_built(name: str) -> Callable[[argparse.Namespace], None]:
         )
 
     return command
+
+
+def _add_model_caps(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--model-max-minutes", type=float, default=None, help="cap ensemble training (minutes)"
+    )
+    parser.add_argument("--model-max-epochs", type=int, default=None, help="cap ensemble training (epochs)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -302,6 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     model_train.add_argument("--seed", type=int, default=0)
     model_train.add_argument("--preset", default="paper", help="paper (Table 3), quick or lineage")
     model_train.add_argument("--device", default="cpu")
+    _add_model_caps(model_train)
     model_train.set_defaults(function=command_model_train)
     model.add_parser("info", help="cached models with holdout metrics").set_defaults(
         function=command_model_info
@@ -312,8 +325,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--dataset", required=True)
     run.add_argument("--preset", default="paper", help="paper (Tables 3, 4) or quick (minutes, a smoke run)")
     run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--size", type=int, default=None, help="dataset size (default: the preset's)")
     run.add_argument("--device", default="cpu")
     run.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
+    _add_model_caps(run)
     run.set_defaults(function=command_run)
 
     for name, help_text in NOT_BUILT.items():

@@ -55,8 +55,15 @@ def run_learner(
     device: str = "cpu",
     resume: bool = False,
     overrides: dict[str, Any] | None = None,
+    model_overrides: dict[str, Any] | None = None,
+    dataset_size: int | None = None,
 ) -> RunOutcome:
-    """Run P3 (or its scalarization ablation) on a dataset; return the run directory and the pool."""
+    """Run P3 (or its scalarization ablation) on a dataset; return the run directory and the pool.
+
+    :param overrides: P3 config fields to change (recorded in the run record).
+    :param model_overrides: ensemble config fields to change, e.g. ``{"max_minutes": 30}`` to cap training.
+    :param dataset_size: size of the locally built dataset (default: the preset's).
+    """
     if algorithm not in ALGORITHMS:
         raise unknown_name_error("algorithm", algorithm, list(ALGORITHMS))
     if preset not in PRESET_DATASET_SIZE:
@@ -69,11 +76,12 @@ def run_learner(
             f"Run {identifier} already has a checkpoint in {directory}.",
             "pass --resume to continue it, or delete that directory to start afresh.",
         )
-    dataset_size = PRESET_DATASET_SIZE[preset] if "@" not in dataset_name else None
+    if dataset_size is None and "@" not in dataset_name:
+        dataset_size = PRESET_DATASET_SIZE[preset]
     dataset = load_dataset(dataset_name, size=dataset_size, build_if_missing=True)
     env = dataset.metadata.get("env") or dataset_name.split("-")[0]
     start = time.perf_counter()
-    trained = load_or_train(dataset, get_preset(preset), seed=seed, device=device)
+    trained = load_or_train(dataset, get_preset(preset, **(model_overrides or {})), seed=seed, device=device)
     model, model_record = trained.model, {"directory": str(trained.directory), **trained.metadata}
     model_seconds = time.perf_counter() - start
     config = p3_config(

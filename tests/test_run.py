@@ -1,0 +1,75 @@
+"""``p3bench run``: the whole chain on tiny settings writes a complete, resumable run record."""
+
+import torch
+
+from p3bench.cli import main
+from p3bench.common.files import read_json
+from p3bench.experiment import run_learner
+from p3bench.p3.pool import load_pool
+
+TINY = {
+    "perturbations": 2,
+    "horizon": 5,
+    "reference_count": 2,
+    "guided_updates": 2,
+    "extension_updates": 1,
+    "behavior_cloning_steps": 10,
+    "hidden_sizes": (8, 8),
+}
+
+
+def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
+    outcome = run_learner(
+        "p3",
+        "hopper-random",
+        "quick",
+        seed=0,
+        overrides=TINY,
+        model_overrides={"max_epochs": 2},
+        dataset_size=600,
+    )
+    record = read_json(outcome.directory / "run.json")
+    assert record["status"] == "complete" and record["algorithm"] == "p3" and record["seed"] == 0
+    assert record["dataset"]["content_hash"] and record["dataset"]["size"] == 600
+    assert record["config"]["reference_count"] == 2 and record["package_versions"]["torch"]
+    assert record["model"]["stopped_by"] == "max_epochs"
+    assert record["budget"]["model_steps"] > 0 and record["pool_size"] == 4
+    assert abs(sum(record["stage_shares"].values()) - 1.0) < 1e-9
+    parameters, shape, _, _, entries = load_pool(outcome.directory)
+    assert parameters.shape == (4, shape.parameter_count) and len(entries) == 4
+    # a second run with the same id needs --resume (here: the run is complete, so resuming only re-saves it)
+    assert (
+        main(
+            [
+                "run",
+                "--dataset",
+                "hopper-random",
+                "--preset",
+                "quick",
+                "--size",
+                "600",
+                "--model-max-epochs",
+                "2",
+            ]
+        )
+        == 1
+    )
+    assert "--resume" in capsys.readouterr().err
+    again = run_learner(
+        "p3",
+        "hopper-random",
+        "quick",
+        seed=0,
+        resume=True,
+        overrides=TINY,
+        model_overrides={"max_epochs": 2},
+        dataset_size=600,
+    )
+    torch.testing.assert_close(load_pool(again.directory)[0], parameters)
+
+
+def test_unknown_algorithm_is_a_clear_error(capsys):
+    assert main(["run", "--algo", "mopo", "--dataset", "hopper-random"]) == 1
+    assert "not built yet" in capsys.readouterr().err
+    assert main(["run", "--algo", "p4", "--dataset", "hopper-random"]) == 1
+    assert "Unknown algorithm 'p4'. Did you mean 'p3'?" in capsys.readouterr().err
