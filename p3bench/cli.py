@@ -238,6 +238,19 @@ def command_run(arguments: argparse.Namespace) -> None:
         f"stages: {shares}; model steps {record['budget']['model_steps']:,}; "
         f"P3 {record['budget']['learner_wall_seconds']:.0f} s, model {record['budget']['model_wall_seconds']:.0f} s"
     )
+    outcome_of_guided = record.get("guided_outcome") or {}
+    if outcome_of_guided:
+        print(f"after {outcome_of_guided['update'] + 1} guided updates (normalized objectives, KL to v_i):")
+        for reference, objectives, kl in zip(
+            outcome_of_guided["references"],
+            outcome_of_guided["normalized_objectives"],
+            outcome_of_guided["kl"],
+            strict=True,
+        ):
+            print(
+                f"  v = ({reference[0]:.2f}, {reference[1]:.2f}): J = ({objectives[0]:.3f}, {objectives[1]:.3f}), KL {kl:.4f}"
+            )
+        print(f"  ordered as the reference vectors: {'yes' if outcome_of_guided['ordered'] else 'no'}")
     print("real-environment scores and FQE selection: not built yet (issue #6)")
 
 

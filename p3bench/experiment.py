@@ -20,8 +20,8 @@ from p3bench.dynamics.training import load_or_train
 from p3bench.errors import P3BenchError
 from p3bench.p3.algorithm import ParetoPolicyPool, PoolResult
 from p3bench.p3.config import p3_config
+from p3bench.p3.diagnostics import guided_outcome, stage_shares
 from p3bench.p3.pool import save_pool
-from p3bench.p3.two_stage import STAGE_NAMES
 from p3bench.runs import finish_record, run_directory, run_id, start_record
 from p3bench.tasks import unknown_name_error
 
@@ -35,16 +35,6 @@ class RunOutcome:
     directory: Path
     result: PoolResult
     record: dict[str, Any]
-
-
-def stage_shares(history: list[dict[str, Any]]) -> dict[str, float]:
-    """The share of policy-updates spent in each stage of Algorithm 2."""
-    counts = dict.fromkeys(STAGE_NAMES, 0)
-    for record in history:
-        for stage in record["stages"]:
-            counts[stage] += 1
-    total = max(sum(counts.values()), 1)
-    return {stage: count / total for stage, count in counts.items()}
 
 
 def run_learner(
@@ -124,6 +114,7 @@ def run_learner(
         },
         pool_size=len(result.entries),
         stage_shares=stage_shares(result.history),
+        guided_outcome=guided_outcome(result.history, config.psi) if not config.scalarization else {},
         behavior_cloning_loss=result.behavior_cloning_loss,
     )
     return RunOutcome(directory, result, record)

@@ -153,3 +153,25 @@ def test_resume_ends_with_the_same_pool_as_an_uninterrupted_run(tmp_path):
     ).run()
     torch.testing.assert_close(resumed.parameters, reference.parameters)
     assert [e["objectives"] for e in resumed.entries] == [e["objectives"] for e in reference.entries]
+
+
+def test_guided_outcome_reports_order_and_kl():
+    from p3bench.p3.diagnostics import guided_outcome, stage_shares
+
+    history = [
+        {
+            "update": 0,
+            "phase": "guided",
+            "stages": ["correction: J^r", "ascending: MGDA"],
+            "references": [[0.9, 0.1], [0.1, 0.9]],
+            "normalized_objectives": [[0.9, 0.1], [0.2, 0.8]],
+            "objectives": [[10.0, 1.0], [2.0, 8.0]],
+            "constraint": [0.0, -0.0106],
+        },
+        {"update": 1, "phase": "extension", "stages": ["ascending: MGDA"] * 4},
+    ]
+    outcome = guided_outcome(history, psi=-1e-3)
+    assert outcome["ordered"] and outcome["within_threshold"] == [True, False]
+    assert outcome["kl"] == pytest.approx([0.0, 0.0106])
+    shares = stage_shares(history)
+    assert shares["ascending: MGDA"] == pytest.approx(5 / 6) and shares["correction: J^r"] == pytest.approx(1 / 6)
