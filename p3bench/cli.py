@@ -101,10 +101,11 @@ def command_data_import(arguments: argparse.Namespace) -> None:
 
 
 def command_behavior_train(arguments: argparse.Namespace) -> None:
-    from p3bench.data.behavior import BEHAVIOR_PRESETS, train_behavior
+    from p3bench.data.behavior import BEHAVIOR_PRESETS, DEFAULT_PRESET, train_behavior
     from p3bench.tasks import get_task
 
     get_task(arguments.env)
+    arguments.preset = arguments.preset or DEFAULT_PRESET[arguments.env]
     if arguments.preset not in BEHAVIOR_PRESETS:
         from p3bench.tasks import unknown_name_error
 
@@ -306,7 +307,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train = behavior.add_parser("train", help="train with SB3, keeping a checkpoint series (resumable)")
     train.add_argument("env", help="halfcheetah, hopper or walker2d")
-    train.add_argument("--preset", default="sac", help="sac (default), ppo or quick")
+    train.add_argument(
+        "--preset",
+        default=None,
+        help="sac, sac-4env, ppo or quick (default: sac-4env for hopper/walker2d, ppo for halfcheetah)",
+    )
     train.add_argument("--steps", type=int, default=None, help="override the preset's total steps")
     train.add_argument("--seed", type=int, default=0)
     train.set_defaults(function=command_behavior_train)

@@ -36,6 +36,8 @@ from p3bench.errors import P3BenchError
 from p3bench.tasks import Task, get_task, normalized_score
 
 SHIPPED_DIRECTORY = Path(__file__).resolve().parent.parent / "behavior_policies"
+#: The preset ``p3bench behavior train ENV`` uses by default: the best per wall-clock minute measured here.
+DEFAULT_PRESET = {"hopper": "sac-4env", "walker2d": "sac-4env", "halfcheetah": "ppo"}
 MANIFEST = "manifest.json"
 
 
@@ -73,6 +75,9 @@ class BehaviorTrainingConfig:
     ent_coef: float = 0.0
     log_std_init: float = 0.0
     normalize: bool = True
+    activation: str = "tanh"
+    ortho_init: bool = True
+    max_grad_norm: float = 0.5
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -81,11 +86,25 @@ class BehaviorTrainingConfig:
         }
 
 
-#: Named presets: ``quick`` proves the machinery in seconds; ``sac`` is SB3's default SAC.
+#: Named presets (measurements behind them: README, "Behaviour policies"). ``sac``: SB3's default SAC;
+#: ``sac-4env``: SAC on 4 environments with one update per vector step (0.25 updates per env step, about 3x
+#: the env steps per second of ``sac``); ``ppo``: PPO with RL-Zoo-style MuJoCo settings on 8 environments;
+#: ``quick``: proves the machinery in seconds.
 BEHAVIOR_PRESETS: dict[str, BehaviorTrainingConfig] = {
     "sac": BehaviorTrainingConfig(),
+    "sac-4env": BehaviorTrainingConfig(total_steps=1_500_000, n_envs=4),
     "ppo": BehaviorTrainingConfig(
-        algorithm="ppo", total_steps=3_000_000, checkpoint_interval=50_000, n_envs=8, batch_size=64
+        algorithm="ppo",
+        total_steps=6_000_000,
+        checkpoint_interval=50_000,
+        n_envs=8,
+        batch_size=64,
+        net_arch=(256, 256),
+        activation="relu",
+        log_std_init=-2.0,
+        ortho_init=False,
+        max_grad_norm=0.7,
+        gae_lambda=0.9,
     ),
     "quick": BehaviorTrainingConfig(
         algorithm="ppo",
@@ -102,6 +121,7 @@ BEHAVIOR_PRESETS: dict[str, BehaviorTrainingConfig] = {
 
 
 def _make_model(task: Task, config: BehaviorTrainingConfig, seed: int) -> tuple[Any, Any]:
+    import torch
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
@@ -137,9 +157,12 @@ def _make_model(task: Task, config: BehaviorTrainingConfig, seed: int) -> tuple[
             gae_lambda=config.gae_lambda,
             clip_range=config.clip_range,
             ent_coef=config.ent_coef,
+            max_grad_norm=config.max_grad_norm,
             policy_kwargs={
                 "net_arch": {"pi": list(config.net_arch), "vf": list(config.net_arch)},
                 "log_std_init": config.log_std_init,
+                "ortho_init": config.ortho_init,
+                "activation_fn": torch.nn.ReLU if config.activation == "relu" else torch.nn.Tanh,
             },
             seed=seed,
             device="cpu",
