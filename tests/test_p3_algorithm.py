@@ -174,4 +174,6 @@ def test_guided_outcome_reports_order_and_kl():
     assert outcome["ordered"] and outcome["within_threshold"] == [True, False]
     assert outcome["kl"] == pytest.approx([0.0, 0.0106])
     shares = stage_shares(history)
-    assert shares["ascending: MGDA"] == pytest.approx(5 / 6) and shares["correction: J^r"] == pytest.approx(1 / 6)
+    assert shares["ascending: MGDA"] == pytest.approx(5 / 6) and shares["correction: J^r"] == pytest.approx(
+        1 / 6
+    )

@@ -181,7 +181,9 @@ def _resume_model(task: Task, config: BehaviorTrainingConfig, seed: int, resume:
     normalizer = None
     if config.algorithm == "sac":
         model = SAC.load(resume / "model.zip", env=environment, device="cpu")
-        model.load_replay_buffer(resume / "replay_buffer.pkl")
+        if (resume / "replay_buffer.pkl").exists():
+            model.load_replay_buffer(resume / "replay_buffer.pkl")
+        # else: the buffer was not kept (it is large); training continues on fresh experience
     else:
         if config.normalize:
             environment = normalizer = VecNormalize.load(str(resume / "normalizer.pkl"), environment)
