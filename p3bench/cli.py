@@ -16,7 +16,6 @@ from p3bench import __version__, paths
 from p3bench.errors import P3BenchError
 
 NOT_BUILT = {
-    "eval": "score a run's pool in the real environment, FQE selection (issue #6)",
     "report": "regenerate the comparison tables and plots (issue #6)",
     "viz": "write rerun recordings of rollouts (issue #6)",
 }
@@ -218,6 +217,20 @@ def command_run(arguments: argparse.Namespace) -> None:
         arguments.device,
         arguments.resume,
     )
+    evaluation = None
+    if arguments.eval:
+        from p3bench.evaluation.run import evaluate_run
+
+        evaluation = evaluate_run(
+            outcome.directory,
+            arguments.episodes,
+            arguments.selection_episodes,
+            arguments.fqe_preset or arguments.preset,
+            arguments.device,
+            arguments.seed,
+            arguments.workers,
+        )
+    scored = evaluation["policies"] if evaluation else [{}] * len(outcome.result.entries)
     rows = [
         [
             str(index),
@@ -228,10 +241,12 @@ def command_run(arguments: argparse.Namespace) -> None:
             f"{entry['objectives'][0]:.1f}",
             f"{entry['objectives'][1]:.1f}",
             f"{entry['constraint']:.4f}",
+            f"{score['score_mean']:.1f}" if score else "",
+            f"{score['fqe_value']:.1f}" if score and score.get("fqe_value") is not None else "",
         ]
-        for index, entry in enumerate(outcome.result.entries)
+        for index, (entry, score) in enumerate(zip(outcome.result.entries, scored, strict=True))
     ]
-    _print_table(rows, ["#", "pi_i", "phase", "update", "reference v", "J^r", "J^u", "Psi"])
+    _print_table(rows, ["#", "pi_i", "phase", "update", "reference v", "J^r", "J^u", "Psi", "score", "V_hat"])
     record = outcome.record
     shares = ", ".join(f"{stage} {share:.0%}" for stage, share in record["stage_shares"].items())
     print(f"pool of {record['pool_size']} policies in {outcome.directory}")
@@ -252,7 +267,76 @@ def command_run(arguments: argparse.Namespace) -> None:
                 f"  v = ({reference[0]:.2f}, {reference[1]:.2f}): J = ({objectives[0]:.3f}, {objectives[1]:.3f}), KL {kl:.4f}"
             )
         print(f"  ordered as the reference vectors: {'yes' if outcome_of_guided['ordered'] else 'no'}")
-    print("real-environment scores and FQE selection: not built yet (issue #6)")
+    if evaluation:
+        _print_evaluation(evaluation)
+    else:
+        print(f"not evaluated (--no-eval): run 'p3bench eval {outcome.directory.name}'")
+
+
+def _print_evaluation(payload: dict) -> None:
+    rows = []
+    for method in ("online", "held_out", "fqe"):
+        selection = payload["selections"][method]
+        rows.append(
+            [
+                method,
+                str(selection["policy"]),
+                f"{selection['score_mean']:.1f} +- {selection['score_std']:.1f}",
+                f"{len(selection['report_episodes'])} episodes",
+                f"{selection['selection_real_steps']:,}",
+            ]
+        )
+    _print_table(rows, ["selection", "policy", "score", "reported on", "real steps to select"])
+    pool, metrics, volume = payload["pool"], payload["metrics"], payload["hypervolume"]
+
+    def shown(value: float | None) -> str:
+        return "n/a" if value is None else f"{value:.3f}"
+
+    print(
+        f"pool: best {pool['score_best']:.1f} (oracle), mean {pool['score_mean']:.1f}, worst {pool['score_worst']:.1f}"
+    )
+    print(
+        f"FQE vs real: Spearman rho {shown(metrics['spearman_rho'])}, Kendall tau {shown(metrics['kendall_tau'])}, "
+        f"regret@1 {shown(metrics['regret_at_1'])}"
+    )
+    print(
+        "hypervolume: "
+        + ", ".join(
+            f"{label} {entry['value']:.4g} above {entry['reference']}" for label, entry in volume.items()
+        )
+    )
+    print(
+        f"real steps {payload['real_environment']['real_steps']:,} in {payload['wall_seconds']['real_environment']:.0f} s; "
+        f"FQE {payload['wall_seconds']['fqe']:.0f} s ({payload['fqe']['config']['steps']} steps)"
+    )
+
+
+def command_eval(arguments: argparse.Namespace) -> None:
+    from p3bench.evaluation.run import evaluate_run
+    from p3bench.runs import read_record, resolve_run
+
+    directory = resolve_run(arguments.run)
+    preset = arguments.fqe_preset or read_record(directory).get("preset", "paper")
+    payload = evaluate_run(
+        directory,
+        arguments.episodes,
+        arguments.selection_episodes,
+        preset,
+        arguments.device,
+        arguments.seed,
+        arguments.workers,
+    )
+    _print_evaluation(payload)
+    print(f"written to {directory / 'evaluation.json'}")
+
+
+def _add_evaluation_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--episodes", type=int, default=10, help="real episodes per policy (the paper: 10)")
+    parser.add_argument(
+        "--selection-episodes", type=int, default=3, help="episodes held-out selection chooses on"
+    )
+    parser.add_argument("--fqe-preset", default=None, help="paper or quick (default: the run's preset)")
+    parser.add_argument("--workers", type=int, default=None, help="MuJoCo worker processes (default: 2)")
 
 
 def _not_built(name: str) -> Callable[[argparse.Namespace], None]:
@@ -347,7 +431,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--device", default="cpu")
     run.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
     _add_model_caps(run)
+    run.add_argument(
+        "--eval", action=argparse.BooleanOptionalAction, default=True, help="score the pool at the end"
+    )
+    _add_evaluation_options(run)
     run.set_defaults(function=command_run)
+
+    evaluate = commands.add_parser("eval", help="score a run's pool in the real environment; FQE selection")
+    evaluate.add_argument("run", help="a run id (see 'p3bench run' output) or a run directory")
+    evaluate.add_argument("--device", default="cpu")
+    evaluate.add_argument("--seed", type=int, default=0)
+    _add_evaluation_options(evaluate)
+    evaluate.set_defaults(function=command_eval)
 
     for name, help_text in NOT_BUILT.items():
         sub = commands.add_parser(name, help=f"(not built yet) {help_text}")

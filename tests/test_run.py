@@ -66,6 +66,15 @@ def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
         dataset_size=600,
     )
     torch.testing.assert_close(load_pool(again.directory)[0], parameters)
+    # p3bench eval: real-environment scores, the three selections, FQE agreement, written beside the run
+    arguments = ["eval", outcome.directory.name, "--episodes", "2", "--selection-episodes", "1", "--fqe-preset", "quick"]
+    assert main([*arguments, "--workers", "1"]) == 0
+    printed = capsys.readouterr().out
+    for expected in ("online", "held_out", "fqe", "Spearman rho", "hypervolume", "evaluation.json"):
+        assert expected in printed
+    evaluation = read_json(outcome.directory / "evaluation.json")
+    assert len(evaluation["policies"]) == 4 and evaluation["real_environment"]["real_steps"] > 0
+    assert evaluation["selections"]["fqe"]["selection_real_steps"] == 0
 
 
 def test_unknown_algorithm_is_a_clear_error(capsys):

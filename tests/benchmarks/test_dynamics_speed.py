@@ -15,41 +15,17 @@ Run: ``python -m pytest tests/benchmarks/test_dynamics_speed.py -q --benchmark-o
 from __future__ import annotations
 
 import math
-import os
-import time
-from collections.abc import Callable
 
-import pytest
 import torch
 
 from p3bench.dynamics.config import PRESETS
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.dynamics.training import make_optimizer, training_step
+from tests.benchmarks.timing import best_time
 
 OBSERVATION_DIM, ACTION_DIM = 11, 3  # Hopper
 ROWS = 300
 GEMM_SIZE = 1024
-
-
-@pytest.fixture(autouse=True)
-def threads():
-    previous = torch.get_num_threads()
-    count = int(os.environ.get("P3BENCH_BENCH_THREADS", "2"))
-    torch.set_num_threads(count)
-    yield count
-    torch.set_num_threads(previous)
-
-
-def best_time(function: Callable[[], object], repeats: int, rounds: int = 5) -> float:
-    """The fastest mean time per call over ``rounds`` rounds of ``repeats`` calls (least disturbed by load)."""
-    function()
-    best = math.inf
-    for _ in range(rounds):
-        started = time.perf_counter()
-        for _ in range(repeats):
-            function()
-        best = min(best, (time.perf_counter() - started) / repeats)
-    return best
 
 
 def paper_model() -> ProbabilisticEnsemble:

@@ -1,0 +1,73 @@
+"""How well an estimate ranks a pool, and how much of the objective space a pool covers.
+
+- Spearman's rho and Kendall's tau between estimated and true values over the policies (paper A.7, Fig. 6;
+  DOPE's convention), from :mod:`scipy.stats`.
+- regret@k: ``(max true - max true among the top k by estimate) / max true`` (REFERENCE.md), and DOPE's
+  shift-invariant form that divides by ``max true - min true`` instead.
+- The hypervolume of a set of 2-D objective vectors under maximization: the area they dominate above a
+  reference point, by an exact sweep.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import stats
+
+
+def rank_correlations(estimates: np.ndarray, truths: np.ndarray) -> dict[str, float]:
+    """Spearman's rho and Kendall's tau (tau-b, which handles ties) of ``estimates`` against ``truths``.
+
+    :return: ``{"spearman_rho", "kendall_tau"}``; NaN where either side is constant or has fewer than two
+        policies (no ranking to compare).
+    """
+    estimates, truths = np.asarray(estimates, np.float64), np.asarray(truths, np.float64)
+    if estimates.size < 2 or np.ptp(estimates) == 0 or np.ptp(truths) == 0:
+        return {"spearman_rho": math.nan, "kendall_tau": math.nan}
+    return {
+        "spearman_rho": float(stats.spearmanr(estimates, truths).statistic),
+        "kendall_tau": float(stats.kendalltau(estimates, truths).statistic),
+    }
+
+
+def regret_at_k(estimates: np.ndarray, truths: np.ndarray, k: int = 1, normalization: str = "best") -> float:
+    """How much true value is lost by deploying the best of the top ``k`` policies by estimate.
+
+    :param normalization: ``"best"``: divide by the best true value (REFERENCE.md's definition; NaN when the
+        best true value is not positive, where the ratio has no meaning); ``"range"``: divide by
+        ``best - worst`` true value (DOPE's normalization, unchanged by shifting the values).
+    :return: 0 when the top-``k`` contain the truly best policy.
+    """
+    estimates, truths = np.asarray(estimates, np.float64), np.asarray(truths, np.float64)
+    top = np.argsort(-estimates, kind="stable")[:k]  # ties go to the lower index
+    best, chosen = truths.max(), truths[top].max()
+    if normalization == "best":
+        scale = best if best > 0 else math.nan
+    elif normalization == "range":
+        scale = best - truths.min()
+        if scale == 0:
+            return 0.0
+    else:
+        raise ValueError(f"normalization must be 'best' or 'range', not {normalization!r}")
+    return float((best - chosen) / scale)
+
+
+def hypervolume_2d(points: np.ndarray, reference: np.ndarray) -> float:
+    """The area dominated by ``points`` ``[K, 2]`` and bounded below by ``reference``, both objectives maximized.
+
+    Exact sweep: sort by the first objective, descending; each point adds the strip between its second
+    objective and the best second objective of the points before it, ``(x - ref_x) * max(0, y - y_best)``.
+    The running best is a cumulative maximum, so no loop runs over the points. Points that do not strictly
+    exceed the reference in both objectives add nothing.
+    """
+    points = np.asarray(points, np.float64).reshape(-1, 2)
+    reference = np.asarray(reference, np.float64)
+    points = points[np.all(points > reference, axis=1)]
+    if points.size == 0:
+        return 0.0
+    order = np.lexsort((-points[:, 1], -points[:, 0]))  # x descending, ties: y descending
+    x, y = points[order, 0], points[order, 1]
+    best_y = np.maximum.accumulate(y)
+    previous = np.concatenate([[reference[1]], best_y[:-1]])
+    return float(np.sum((x - reference[0]) * (best_y - previous)))

@@ -1,0 +1,321 @@
+"""Every policy of a pool in the real Gymnasium MuJoCo v5 environment, all episodes as one batch.
+
+``M`` policies x ``E`` episodes are ``M * E`` episodes (row ``m * E + e`` is episode ``e`` of policy ``m``),
+spread round-robin over W shards of environment slots
+(:class:`~p3bench.evaluation.environment_worker.EnvironmentShard`): this process steps one shard and W - 1
+spawned worker processes step the others, so W processes use W cores. Per round, this process makes ONE
+batched policy forward for every live episode of every shard (row ``b`` acting with its own policy's
+parameters), sends each worker its actions, steps its own shard while the workers step theirs, and collects
+their results. Actions are deterministic (P3's tanh MLP has no noise).
+
+Episode ``e`` has the same reset seed for every policy (common random numbers: all policies face the same
+``E`` start states), derived from ``seed`` alone, so a policy evaluated alone gets exactly the returns it gets
+inside a pool (a test checks it).
+
+The policy side is the :class:`BatchedActor` protocol, so that a baseline's policies (SB3 networks) can be
+scored by the same loop: anything that maps ``(policy_index[N], observations[N, d])`` to ``actions[N, a]``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from p3bench.data.rollouts import default_workers
+from p3bench.evaluation.environment_worker import EnvironmentShard, serve
+from p3bench.p3.policy import BatchedPolicy
+from p3bench.p3.pool import load_pool
+from p3bench.tasks import get_task, normalized_score
+
+#: Environment instances per worker: enough rows per batched forward that the forward and the pipe cost a
+#: few percent of the MuJoCo steps, few enough that memory stays small (about 1 MB per Walker2d instance).
+SLOTS_PER_WORKER = 256
+
+
+class BatchedActor(Protocol):
+    """Deterministic actions of many policies, each row with its own policy, in one call.
+
+    ``policy_count`` policies live on ``device``. :meth:`act` serves the real-environment loop (rows of
+    mixed policies); :meth:`act_grouped` serves FQE (every policy on its own batch of states).
+    """
+
+    @property
+    def policy_count(self) -> int: ...
+
+    @property
+    def device(self) -> torch.device: ...
+
+    def act(self, policy_index: torch.Tensor, observations: torch.Tensor) -> torch.Tensor:
+        """``actions[N, a]`` in [-1, 1] for ``observations[N, d]``, row ``b`` acting as ``policy_index[b]``."""
+        ...
+
+    def act_grouped(self, observations: torch.Tensor) -> torch.Tensor:
+        """``actions[M, B, a]`` for ``observations[M, B, d]``: policy ``m`` on its own ``B`` states."""
+        ...
+
+
+class PoolActor:
+    """A P3 pool (flat parameter rows) as a :class:`BatchedActor`, via :class:`~p3bench.p3.policy.BatchedPolicy`.
+
+    :param policy: the pool's policy shape and state normalizer.
+    :param parameters: ``[M, P]`` flat parameters, one row per policy.
+    """
+
+    def __init__(
+        self, policy: BatchedPolicy, parameters: torch.Tensor, device: str | torch.device = "cpu"
+    ) -> None:
+        self._device = torch.device(device)
+        self.policy = BatchedPolicy(
+            policy.shape, policy.observation_mean.to(self._device), policy.observation_std.to(self._device)
+        )
+        self.parameters = parameters.to(self._device, torch.float32)
+        self.layers = self.policy.unpack(self.parameters)  # views: [M, in, out] weights, [M, 1, out] biases
+
+    @classmethod
+    def from_pool(cls, directory: Path, device: str | torch.device = "cpu") -> PoolActor:
+        """The pool saved in a run directory by :func:`p3bench.p3.pool.save_pool`."""
+        parameters, shape, mean, std, _ = load_pool(directory)
+        return cls(BatchedPolicy(shape, mean, std), parameters, device)
+
+    @property
+    def policy_count(self) -> int:
+        return int(self.parameters.shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self._device
+
+    def subset(self, indices: list[int]) -> PoolActor:
+        """The actor of some of the pool's policies, in the order given."""
+        return PoolActor(self.policy, self.parameters[indices], self._device)
+
+    def act(self, policy_index: torch.Tensor, observations: torch.Tensor) -> torch.Tensor:
+        # gathering the rows' weights costs N x P floats, small beside the forward for P3's MLP(32, 32)
+        layers = [(weight[policy_index], bias[policy_index]) for weight, bias in self.layers]
+        return self.policy.act(layers, observations)
+
+    def act_grouped(self, observations: torch.Tensor) -> torch.Tensor:
+        hidden = (observations - self.policy.observation_mean) / self.policy.observation_std
+        for weight, bias in self.layers:
+            hidden = torch.tanh(torch.baddbmm(bias, hidden, weight))  # bias [M, 1, out] broadcasts over B
+        return hidden
+
+
+@dataclass(frozen=True)
+class RealEvaluation:
+    """Returns of ``M`` policies over ``E`` episodes each in the real environment.
+
+    :param env: task name.
+    :param returns: ``[M, E]`` undiscounted returns.
+    :param lengths: ``[M, E]`` episode lengths (real steps).
+    :param terminated: ``[M, E]`` the episode ended by termination (not by the 1000-step limit).
+    :param seeds: ``[E]`` the reset seed of each episode index, the same for every policy.
+    :param wall_seconds: wall time of the whole evaluation.
+    :param startup_seconds: the part of it spent starting the workers and resetting the first episodes.
+    :param workers: processes stepping MuJoCo, this one included (1: this process alone).
+    """
+
+    env: str
+    returns: np.ndarray
+    lengths: np.ndarray
+    terminated: np.ndarray
+    seeds: np.ndarray
+    wall_seconds: float
+    startup_seconds: float
+    workers: int
+
+    @property
+    def scores(self) -> np.ndarray:
+        """``[M, E]`` D4RL normalized scores (x100)."""
+        return np.asarray(normalized_score(self.env, self.returns))
+
+    @property
+    def real_steps(self) -> int:
+        """Real environment steps spent on all episodes."""
+        return int(self.lengths.sum())
+
+    def summary(self, episodes: slice = slice(None)) -> dict[str, np.ndarray]:
+        """Per-policy mean return, mean and std of the normalized score over ``episodes``."""
+        scores = self.scores[:, episodes]
+        return {
+            "return_mean": self.returns[:, episodes].mean(1),
+            "score_mean": scores.mean(1),
+            "score_std": scores.std(1),
+        }
+
+
+def episode_seeds(seed: int, episodes: int) -> np.ndarray:
+    """The reset seed of episode ``e`` (``0 <= e < episodes``), derived from ``seed`` and ``e`` alone.
+
+    The constant entry keeps these seeds apart from data collection's ``SeedSequence([seed, part, lane])``.
+    """
+    return np.array(
+        [int(np.random.SeedSequence([seed, 0xE7A1, e]).generate_state(1)[0]) for e in range(episodes)],
+        dtype=np.int64,
+    )
+
+
+class _LocalShard:
+    """A shard in this process, with the same send / receive interface as a worker."""
+
+    def __init__(self, *arguments: Any) -> None:
+        self.shard = EnvironmentShard(*arguments)
+        self.answer: Any = None
+
+    def send(self, message: tuple[Any, ...]) -> None:
+        self.answer = self.shard.reset() if message[0] == "reset" else self.shard.step(message[1])
+
+    def receive(self) -> Any:
+        return self.answer
+
+    def close(self) -> None:
+        self.shard.close()
+
+
+class _WorkerShard:
+    """A shard in a spawned worker process (which imports gymnasium, not torch)."""
+
+    def __init__(self, context: multiprocessing.context.SpawnContext, *arguments: Any) -> None:
+        self.connection, child = context.Pipe()
+        self.process = context.Process(target=serve, args=(child, *arguments), daemon=True)
+        self.process.start()
+        child.close()
+
+    def send(self, message: tuple[Any, ...]) -> None:
+        self.connection.send(message)
+
+    def receive(self) -> Any:
+        try:
+            status, payload = self.connection.recv()
+        except (EOFError, ConnectionResetError):
+            self.process.join(timeout=5)
+            raise RuntimeError(
+                f"a real-environment worker exited (exit code {self.process.exitcode}) before answering; "
+                "a script that starts an evaluation must guard it with `if __name__ == '__main__':`"
+            ) from None
+        if status == "error":
+            raise RuntimeError(f"a real-environment worker failed:\n{payload}")
+        return payload
+
+    def close(self) -> None:
+        if self.process.is_alive():
+            with suppress(BrokenPipeError, OSError):
+                self.connection.send(("close",))
+        self.process.join(timeout=10)
+        if self.process.is_alive():
+            self.process.terminate()
+        self.connection.close()
+
+
+@contextmanager
+def _single_thread_forward(device: torch.device) -> Iterator[None]:
+    # the forward is tiny; idle torch threads would otherwise spin on the cores the MuJoCo workers need
+    previous = torch.get_num_threads()
+    if device.type == "cpu":
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def evaluate_in_real_env(
+    env: str,
+    actor: BatchedActor,
+    episodes: int,
+    seed: int = 0,
+    workers: int | None = None,
+    slots_per_worker: int = SLOTS_PER_WORKER,
+    progress: bool = True,
+) -> RealEvaluation:
+    """Run ``episodes`` deterministic episodes of every policy of ``actor`` in ``env``'s Gymnasium v5 env.
+
+    :param env: task name (``hopper``).
+    :param actor: the policies; the forward runs on ``actor.device``.
+    :param episodes: episodes per policy, E.
+    :param seed: the seed the episodes' reset seeds come from (:func:`episode_seeds`).
+    :param workers: processes stepping MuJoCo (default: both cores), this one included: this process steps
+        one shard while ``workers - 1`` spawned workers step the others. The returns do not depend on it.
+    :param slots_per_worker: environment instances per worker.
+    """
+    task = get_task(env)
+    count = actor.policy_count
+    total = count * episodes
+    seeds = episode_seeds(seed, episodes)
+    workers = max(1, min(workers or default_workers(), total))
+    row_seeds = np.tile(seeds, count)  # row m * E + e has episode e's seed
+    started = time.perf_counter()
+    returns = np.zeros(total)
+    lengths = np.zeros(total, dtype=np.int64)
+    terminated = np.zeros(total, bool)
+    context = multiprocessing.get_context("spawn")
+    shards: list[_LocalShard | _WorkerShard] = []
+    try:
+        for worker in range(workers):
+            rows = list(
+                range(worker, total, workers)
+            )  # round-robin: both workers get early and late policies
+            arguments = (task.gym_id, rows, [int(row_seeds[r]) for r in rows], slots_per_worker)
+            # this process steps the first shard itself while the workers step theirs: W processes, not W + 1
+            shards.append(_LocalShard(*arguments) if worker == 0 else _WorkerShard(context, *arguments))
+        sending_order = [*shards[1:], shards[0]]  # the workers first, so that they run while this one steps
+        for shard in sending_order:
+            shard.send(("reset",))
+        answers = [shard.receive() for shard in shards]
+        startup_seconds = time.perf_counter() - started
+        live_rows = [answer[0] for answer in answers]
+        observations = [answer[1] for answer in answers]
+        with (
+            _single_thread_forward(actor.device),
+            tqdm(
+                total=total, desc=f"real {task.gym_id}", unit="episode", disable=not progress, mininterval=1.0
+            ) as bar,
+        ):
+            while any(rows.size for rows in live_rows):
+                rows = np.concatenate(live_rows)
+                with torch.no_grad():  # one batched forward for every live episode of every worker
+                    actions = actor.act(
+                        torch.as_tensor(rows // episodes, device=actor.device),
+                        torch.as_tensor(
+                            np.concatenate(observations), dtype=torch.float32, device=actor.device
+                        ),
+                    )
+                actions = actions.clamp(-1.0, 1.0).cpu().numpy()
+                splits = np.cumsum([part.size for part in live_rows])[:-1]
+                parts = dict(zip(map(id, shards), np.split(actions, splits), strict=True))
+                for shard in sending_order:
+                    shard.send(("step", parts[id(shard)]))
+                finished = 0
+                live_rows, observations = [], []
+                for shard in shards:
+                    stepped, rewards, ended, cut, next_rows, next_observations = shard.receive()
+                    returns[stepped] += rewards  # a row is stepped at most once per round
+                    lengths[stepped] += 1
+                    terminated[stepped] |= ended
+                    finished += int((ended | cut).sum())
+                    live_rows.append(next_rows)
+                    observations.append(next_observations)
+                bar.update(finished)
+                bar.set_postfix(real_steps=f"{int(lengths.sum()):,}", refresh=False)
+    finally:
+        for shard in shards:
+            shard.close()
+    return RealEvaluation(
+        env=task.name,
+        returns=returns.reshape(count, episodes),
+        lengths=lengths.reshape(count, episodes),
+        terminated=terminated.reshape(count, episodes),
+        seeds=seeds,
+        wall_seconds=time.perf_counter() - started,
+        startup_seconds=startup_seconds,
+        workers=workers,
+    )

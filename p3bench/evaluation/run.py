@@ -1,0 +1,224 @@
+"""``evaluate_run``: score a finished run's pool and write ``evaluation.json`` beside it.
+
+Steps: every policy x E deterministic episodes in the real environment (:mod:`~p3bench.evaluation.real_env`);
+online and held-out selection with their real-step cost (:mod:`~p3bench.evaluation.selection`); FQE on the
+run's own dataset (Algorithm 3, :mod:`~p3bench.evaluation.fqe`) and its selection, which costs no real
+steps; how well FQE ranks the pool against the real returns (Spearman rho, Kendall tau, regret@1); and the
+hypervolume of the pool's model-estimated objective vectors (:mod:`~p3bench.evaluation.metrics`).
+
+The "true value" of a policy, for the rank metrics and regret, is its mean undiscounted real return over all
+E episodes (as in the paper's Fig. 5 and 6), while V_hat is FQE's discounted estimate: rank metrics compare
+orders only, so the two scales need not agree.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from p3bench.common.files import write_json
+from p3bench.data.dataset import OfflineDataset
+from p3bench.data.names import parse_dataset_name
+from p3bench.data.registry import dataset_path, load_dataset
+from p3bench.errors import P3BenchError
+from p3bench.evaluation.fqe import FQEConfig, fitted_q_evaluation
+from p3bench.evaluation.fqe import fqe_config as preset_config
+from p3bench.evaluation.metrics import hypervolume_2d, rank_correlations, regret_at_k
+from p3bench.evaluation.real_env import PoolActor, evaluate_in_real_env
+from p3bench.evaluation.selection import held_out_selection, offline_selection, online_selection
+from p3bench.p3.policy import BatchedPolicy
+from p3bench.p3.pool import load_pool
+from p3bench.runs import RUN_RECORD, read_record
+from p3bench.tasks import get_task
+
+EVALUATION_FILE = "evaluation.json"
+
+
+def _finite(value: float) -> float | None:
+    """JSON has no NaN: undefined metrics are written as null."""
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def _run_dataset(directory: Path, record: dict[str, Any]) -> OfflineDataset:
+    """The dataset the run learned from, found by name and size, and checked by its content hash."""
+    info = record.get("dataset") or {}
+    name, expected = info.get("name"), info.get("content_hash")
+    if not name:
+        raise P3BenchError(
+            f"{directory / RUN_RECORD} names no dataset.", "evaluate a run made by 'p3bench run'."
+        )
+    sizes = [None] if "@" in name else [info.get("size"), None]
+    for size in dict.fromkeys(sizes):  # the recorded size first, then the default build
+        if dataset_path(name, size).exists():
+            dataset = load_dataset(name, size=size)
+            if not expected or dataset.content_hash() == expected:
+                return dataset
+    size = info.get("size")
+    raise P3BenchError(
+        f"The run's dataset '{name}' ({size} transitions, hash {str(expected)[:12]}) is not in the cache.",
+        f"rebuild it with 'p3bench data build {name} --size {size}' (or re-import it), then evaluate again."
+        if "@" not in name
+        else f"re-import it with 'p3bench data import ... --name {parse_dataset_name(name).base}'.",
+    )
+
+
+def _check_pool(directory: Path) -> None:
+    missing = [name for name in ("pool.pt", "pool.json") if not (directory / name).exists()]
+    if missing:
+        raise P3BenchError(
+            f"Run {directory} has no pool ({' and '.join(missing)} missing): the run has not finished.",
+            "finish it with 'p3bench run ... --resume' (same --algo, --dataset, --preset and --seed), "
+            "then evaluate it again.",
+        )
+
+
+def _hypervolumes(entries: list[dict[str, Any]]) -> dict[str, Any]:
+    """Hypervolume of the pool's normalized objectives above (0, 0), and of its raw objectives above the nadir.
+
+    The normalized objectives are P3's own (each fixed per ES step by that step's population), so their
+    hypervolume is a summary in P3's terms; the raw ``(J^r, J^u)`` with the pool's nadir as reference
+    compares pools of one run only.
+    """
+    result: dict[str, Any] = {}
+    for key, label in (("normalized_objectives", "normalized_objectives"), ("objectives", "objectives")):
+        if not all(key in entry for entry in entries):
+            result[label] = None
+            continue
+        points = np.array([entry[key] for entry in entries], dtype=np.float64)
+        reference = np.zeros(2) if key == "normalized_objectives" else points.min(0)
+        result[label] = {"reference": reference.tolist(), "value": hypervolume_2d(points, reference)}
+    return result
+
+
+def evaluate_run(
+    directory: str | Path,
+    episodes: int = 10,
+    selection_episodes: int = 3,
+    fqe_config: FQEConfig | str = "paper",
+    device: str | torch.device = "cpu",
+    seed: int = 0,
+    workers: int | None = None,
+    dataset: OfflineDataset | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Score a run's pool (real env, selections, FQE, metrics) and write ``evaluation.json`` atomically.
+
+    :param directory: the run directory (holding ``run.json``, ``pool.pt`` and ``pool.json``).
+    :param episodes: E, real episodes per policy.
+    :param selection_episodes: K, the episodes held-out selection chooses on (``1 <= K < E``).
+    :param fqe_config: an :class:`~p3bench.evaluation.fqe.FQEConfig` or a preset name (``paper``, ``quick``).
+    :param device: where the policy forwards and FQE run (MuJoCo always runs on the CPU).
+    :param seed: seeds the episodes' reset seeds and FQE's random numbers.
+    :param workers: MuJoCo worker processes (default: both cores).
+    :param dataset: the dataset for FQE (default: the run's, from ``run.json``).
+    :return: what was written to ``evaluation.json``.
+    """
+    directory = Path(directory)
+    _check_pool(directory)
+    config = preset_config(fqe_config) if isinstance(fqe_config, str) else fqe_config
+    if episodes < 2 or not 1 <= selection_episodes < episodes:
+        raise P3BenchError(
+            f"Evaluation needs E >= 2 episodes and 1 <= K < E selection episodes; got E = {episodes}, "
+            f"K = {selection_episodes}.",
+            "pass e.g. --episodes 10 --selection-episodes 3.",
+        )
+    record = read_record(directory) if (directory / RUN_RECORD).exists() else {}
+    if dataset is None:
+        dataset = _run_dataset(directory, record)
+    dataset_name = (record.get("dataset") or {}).get("name")
+    env = dataset.metadata.get("env") or (parse_dataset_name(dataset_name).env if dataset_name else None)
+    if env is None:
+        raise P3BenchError(f"Cannot tell the environment of run {directory}.", "pass a dataset with an env.")
+    task = get_task(env)
+    parameters, shape, mean, std, entries = load_pool(directory)
+    if parameters.shape[0] == 0:
+        raise P3BenchError(f"Run {directory} has an empty pool.", "rerun it: P3 stored no policies.")
+    if (shape.observation_dim, shape.action_dim) != (task.observation_dim, task.action_dim):
+        raise P3BenchError(
+            f"The pool's policies take {shape.observation_dim} observations and give {shape.action_dim} "
+            f"actions, but {task.gym_id} has {task.observation_dim} and {task.action_dim}.",
+            "evaluate the pool on the environment it was trained for.",
+        )
+    started = time.perf_counter()
+    actor = PoolActor(BatchedPolicy(shape, mean, std), parameters, device)
+
+    real = evaluate_in_real_env(env, actor, episodes, seed=seed, workers=workers, progress=progress)
+    estimate = fitted_q_evaluation(dataset, actor, config, device=device, seed=seed, progress=progress)
+
+    truths = real.returns.mean(1)
+    summary = real.summary()
+    selections = {
+        "online": online_selection(real).as_dict(),
+        "held_out": held_out_selection(real, selection_episodes).as_dict(),
+        "fqe": offline_selection(real, estimate.values, "fqe").as_dict(),
+    }
+    correlations = rank_correlations(estimate.values, truths)
+    metrics = {
+        "true_value": "mean undiscounted real return over all episodes",
+        "spearman_rho": _finite(correlations["spearman_rho"]),
+        "kendall_tau": _finite(correlations["kendall_tau"]),
+        "regret_at_1": _finite(regret_at_k(estimate.values, truths, 1, "best")),
+        "regret_at_1_range": _finite(regret_at_k(estimate.values, truths, 1, "range")),
+    }
+    policies = [
+        {
+            "index": index,
+            **{key: entry[key] for key in ("policy", "phase", "update", "reference") if key in entry},
+            "returns": real.returns[index].tolist(),
+            "lengths": real.lengths[index].tolist(),
+            "scores": real.scores[index].tolist(),
+            "return_mean": float(summary["return_mean"][index]),
+            "score_mean": float(summary["score_mean"][index]),
+            "score_std": float(summary["score_std"][index]),
+            "fqe_value": _finite(float(estimate.values[index])),
+            "fqe_final_loss": _finite(float(estimate.final_loss[index])),
+        }
+        for index, entry in enumerate(entries)
+    ]
+    payload = {
+        "run": directory.name,
+        "env": task.name,
+        "gym_id": task.gym_id,
+        "dataset": {"name": dataset_name, "content_hash": dataset.content_hash(), "size": len(dataset)},
+        "pool_size": len(entries),
+        "episodes": episodes,
+        "selection_episodes": selection_episodes,
+        "seed": seed,
+        "episode_seeds": real.seeds.tolist(),
+        "device": str(device),
+        "torch_threads": torch.get_num_threads(),
+        "policies": policies,
+        "pool": {
+            "score_mean": float(summary["score_mean"].mean()),
+            "score_best": float(summary["score_mean"].max()),
+            "score_worst": float(summary["score_mean"].min()),
+        },
+        "real_environment": {
+            "real_steps": real.real_steps,
+            "wall_seconds": real.wall_seconds,
+            "workers": real.workers,
+            "deterministic_actions": True,
+        },
+        "selections": selections,
+        "fqe": {
+            "config": config.as_dict(),
+            "values": [_finite(float(value)) for value in estimate.values],
+            "initial_states": estimate.initial_states,
+            "loss_history": estimate.loss_history,
+            "wall_seconds": estimate.wall_seconds,
+        },
+        "metrics": metrics,
+        "hypervolume": _hypervolumes(entries),
+        "wall_seconds": {
+            "real_environment": real.wall_seconds,
+            "fqe": estimate.wall_seconds,
+            "total": time.perf_counter() - started,
+        },
+    }
+    write_json(directory / EVALUATION_FILE, payload)
+    return payload

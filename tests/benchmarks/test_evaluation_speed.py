@@ -1,0 +1,181 @@
+"""Speed of the evaluator (pytest-benchmark; not run by default).
+
+Run: ``python -m pytest tests/benchmarks/test_evaluation_speed.py -q --benchmark-only -s``. Threads:
+``P3BENCH_BENCH_THREADS`` (default 2); device of (a): ``P3BENCH_BENCH_DEVICE`` (default cpu; ``cuda`` for the
+``paper`` FQE preset's intended home). Every figure is printed and stored in the benchmark's ``extra_info``.
+
+(a) one FQE step (Algorithm 3 lines 5-7) of 250 critics, MLP(256, 256) and MLP(64, 64), Hopper dimensions,
+    batch 256 per critic, P3's MLP(32, 32) policies for ``pi(s')``, as the ratio of its analytically counted
+    FLOP/s to a plain float32 GEMM (1024^3) measured in the same run, interleaved with it.
+(b) real-environment evaluation: 20 policies x 2 episodes on Walker2d-v5, in this process and with 2 worker
+    processes, and Gymnasium's ``AsyncVectorEnv`` (one process per environment) for comparison; env steps/s,
+    extrapolated to a 250-policy x 10-episode evaluation with every episode at the 1000-step limit
+    (2.5M real steps; target under 15 minutes on 2 cores).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from p3bench.data.dataset import OfflineDataset
+from p3bench.evaluation.fqe import FittedQEvaluation, fqe_config
+from p3bench.evaluation.real_env import PoolActor, evaluate_in_real_env
+from p3bench.p3.policy import BatchedPolicy, PolicyShape
+from tests.benchmarks.timing import best_time
+
+OBSERVATION_DIM, ACTION_DIM = 11, 3  # Hopper
+CRITICS = 250
+GEMM_SIZE = 1024
+FULL_EVALUATION_STEPS = 250 * 10 * 1000
+
+
+DEVICE = torch.device(os.environ.get("P3BENCH_BENCH_DEVICE", "cpu"))
+
+
+def synchronized(function: Callable[[], object]) -> Callable[[], None]:
+    """``function`` followed by a device synchronization, so that a GPU's queued work is timed too."""
+
+    def call() -> None:
+        function()
+        if DEVICE.type == "cuda":
+            torch.cuda.synchronize()
+
+    return call
+
+
+def pool_actor(
+    observation_dim: int, action_dim: int, count: int, scale: float = 1.0, device: torch.device = DEVICE
+) -> PoolActor:
+    shape = PolicyShape(observation_dim, action_dim, (32, 32))  # Table 4's policy
+    generator = torch.Generator().manual_seed(0)
+    parameters = torch.stack([shape.initial_parameters(generator) * scale for _ in range(count)])
+    return PoolActor(
+        BatchedPolicy(shape, torch.zeros(observation_dim), torch.ones(observation_dim)), parameters, device
+    )
+
+
+def synthetic_dataset(size: int = 100_000) -> OfflineDataset:
+    rng = np.random.default_rng(0)
+    observations = rng.standard_normal((size, OBSERVATION_DIM)).astype(np.float32)
+    return OfflineDataset(
+        observations=observations,
+        actions=rng.uniform(-1, 1, (size, ACTION_DIM)).astype(np.float32),
+        rewards=rng.standard_normal(size).astype(np.float32),
+        next_observations=np.roll(observations, -1, axis=0),
+        terminals=rng.random(size) < 0.01,
+        timeouts=np.zeros(size, bool),
+    )
+
+
+def fqe_step_flops(hidden: tuple[int, ...], critics: int, batch: int, policy: PolicyShape) -> int:
+    """Multiply-adds of one step's products: critic forward, its backward (weight and input gradients, none for
+    the first layer's input), the target critic's forward and the policy's forward on ``s'``."""
+    sizes = [OBSERVATION_DIM + ACTION_DIM, *hidden, 1]
+    layers = list(zip(sizes[:-1], sizes[1:], strict=True))
+    forward = sum(2 * fan_in * fan_out for fan_in, fan_out in layers)
+    backward = 2 * forward - 2 * layers[0][0] * layers[0][1]
+    policy_forward = sum(2 * fan_in * fan_out for fan_in, fan_out in policy.layer_sizes)
+    return critics * batch * (2 * forward + backward + policy_forward)
+
+
+@pytest.mark.parametrize("hidden", [(256, 256), (64, 64)], ids=["256x256", "64x64"])
+def test_fqe_step_against_gemm(benchmark, threads, hidden):
+    actor = pool_actor(OBSERVATION_DIM, ACTION_DIM, CRITICS)
+    config = fqe_config("paper", hidden_sizes=hidden)
+    evaluation = FittedQEvaluation(synthetic_dataset(), actor, config, device=DEVICE)
+    counter = iter(range(10**9))
+    left, right = (torch.randn(GEMM_SIZE, GEMM_SIZE, device=DEVICE) for _ in range(2))
+    product = torch.empty(GEMM_SIZE, GEMM_SIZE, device=DEVICE)
+    gemm = synchronized(lambda: torch.matmul(left, right, out=product))
+    step = synchronized(lambda: evaluation.step(next(counter)))
+    repeats = 2 if hidden[0] >= 256 else 10
+    gemm_times, step_times = [], []
+    for _ in range(3):  # interleaved: both see the same load from other processes
+        gemm_times.append(best_time(gemm, 10, rounds=2))
+        step_times.append(best_time(step, repeats, rounds=2))
+    gemm_rate = 2 * GEMM_SIZE**3 / min(gemm_times)
+    flops = fqe_step_flops(hidden, CRITICS, config.batch_size, actor.policy.shape)
+    step_rate = flops / min(step_times)
+    ratio = step_rate / gemm_rate
+    seconds = min(step_times)
+    benchmark.extra_info.update(
+        threads=threads,
+        device=str(DEVICE),
+        critics=CRITICS,
+        hidden=list(hidden),
+        step_seconds=seconds,
+        per_critic_ms=seconds / CRITICS * 1e3,
+        step_gflops=step_rate / 1e9,
+        gemm_gflops=gemm_rate / 1e9,
+        ratio_to_gemm=ratio,
+        paper_preset_seconds=seconds * config.steps,
+    )
+    print(
+        f"\n(a) FQE step on {DEVICE}, {CRITICS} critics {hidden}, batch {config.batch_size}, {threads} threads: "
+        f"{seconds * 1e3:.0f} ms ({seconds / CRITICS * 1e3:.2f} ms per critic), {step_rate / 1e9:.1f} GFLOP/s "
+        f"vs GEMM {gemm_rate / 1e9:.1f} GFLOP/s: ratio {ratio:.2f}; {config.steps} steps: "
+        f"{seconds * config.steps / 60:.0f} min"
+    )
+    benchmark.pedantic(step, rounds=2, iterations=1, warmup_rounds=0)
+
+
+@pytest.mark.parametrize("policies", [20, 100])
+@pytest.mark.parametrize("workers", [1, 2])
+def test_real_env_throughput(benchmark, workers, policies):
+    actor = pool_actor(
+        17, 6, policies, scale=0.3, device=torch.device("cpu")
+    )  # small weights: gentle actions, longer episodes
+    evaluation = evaluate_in_real_env("walker2d", actor, episodes=2, seed=0, workers=workers, progress=False)
+    seconds, steps = evaluation.wall_seconds, evaluation.real_steps
+    steady = steps / (seconds - evaluation.startup_seconds)
+    rate = steps / seconds
+    benchmark.extra_info.update(
+        workers=workers,
+        real_steps=steps,
+        wall_seconds=seconds,
+        startup_seconds=evaluation.startup_seconds,
+        steps_per_second=rate,
+        steady_steps_per_second=steady,
+        full_evaluation_minutes=FULL_EVALUATION_STEPS / steady / 60,
+        target_minutes=15,
+    )
+    print(
+        f"\n(b) Walker2d, {policies} policies x 2 episodes, {workers} process(es): {steps:,} real steps in "
+        f"{seconds:.1f} s (start-up {evaluation.startup_seconds:.1f} s) = {rate:,.0f} steps/s, {steady:,.0f} "
+        f"after start-up; 250 x 10 x 1000 steps: {FULL_EVALUATION_STEPS / steady / 60:.1f} min (target 15)"
+    )
+    benchmark.pedantic(lambda: None, rounds=1, iterations=1)
+
+
+def test_async_vector_env_throughput(benchmark):
+    """Gymnasium's AsyncVectorEnv, one process per environment, stepping all of them with one forward."""
+    environments, steps = 8, 300
+    actor = pool_actor(17, 6, environments, scale=0.3, device=torch.device("cpu"))
+    envs = gym.vector.AsyncVectorEnv([lambda: gym.make("Walker2d-v5") for _ in range(environments)])
+    started = time.perf_counter()
+    observations, _ = envs.reset(seed=list(range(environments)))
+    index = torch.arange(environments)
+    for _ in range(steps):
+        with torch.no_grad():
+            actions = actor.act(index, torch.as_tensor(observations, dtype=torch.float32)).numpy()
+        observations, *_ = envs.step(actions)
+    seconds = time.perf_counter() - started
+    envs.close()
+    rate = environments * steps / seconds
+    benchmark.extra_info.update(
+        environments=environments,
+        steps_per_second=rate,
+        full_evaluation_minutes=FULL_EVALUATION_STEPS / rate / 60,
+    )
+    print(
+        f"\n(b') AsyncVectorEnv, {environments} processes x {steps} steps: {rate:,.0f} steps/s; "
+        f"250 x 10 x 1000 steps: {FULL_EVALUATION_STEPS / rate / 60:.1f} min"
+    )
+    benchmark.pedantic(lambda: None, rounds=1, iterations=1)

@@ -1,0 +1,243 @@
+"""The evaluator (issue #6): real-environment scores, selections, FQE, rank metrics and hypervolume."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from p3bench.common.files import read_json
+from p3bench.data.build import build_dataset
+from p3bench.data.dataset import OfflineDataset
+from p3bench.data.registry import load_dataset
+from p3bench.errors import P3BenchError
+from p3bench.evaluation.fqe import fitted_q_evaluation, fqe_config
+from p3bench.evaluation.metrics import hypervolume_2d, rank_correlations, regret_at_k
+from p3bench.evaluation.real_env import PoolActor, RealEvaluation, evaluate_in_real_env
+from p3bench.evaluation.run import evaluate_run
+from p3bench.evaluation.selection import held_out_selection, offline_selection, online_selection
+from p3bench.p3.algorithm import PoolResult
+from p3bench.p3.policy import BatchedPolicy, PolicyShape
+from p3bench.p3.pool import save_pool
+from p3bench.runs import start_record
+from p3bench.tasks import get_task, normalized_score
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # the tests' tensors are tiny: a second thread only adds synchronization (and contention on 2 cores)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def random_actor(observation_dim: int, action_dim: int, count: int, seed: int = 0, scale: float = 1.0):
+    shape = PolicyShape(observation_dim, action_dim, (8,))
+    generator = torch.Generator().manual_seed(seed)
+    parameters = torch.stack([shape.initial_parameters(generator) * scale for _ in range(count)])
+    policy = BatchedPolicy(shape, torch.zeros(observation_dim), torch.ones(observation_dim))
+    return PoolActor(policy, parameters)
+
+
+def test_normalized_score_of_known_returns():
+    hopper = get_task("hopper")
+    assert normalized_score("hopper", hopper.ref_min_score) == pytest.approx(0.0)
+    assert normalized_score("hopper", hopper.ref_max_score) == pytest.approx(100.0)
+    # 100 * (1000 + 20.272305) / (3234.3 + 20.272305) = 31.34889
+    middle = (hopper.ref_min_score + hopper.ref_max_score) / 2
+    assert np.allclose(normalized_score("hopper", np.array([middle, 1000.0])), [50.0, 31.34889], atol=1e-4)
+
+
+def test_batched_real_evaluation_equals_each_policy_alone():
+    actor = random_actor(11, 3, count=3, seed=1)
+    pooled = evaluate_in_real_env("hopper", actor, episodes=2, seed=5, workers=2, progress=False)
+    assert pooled.returns.shape == (3, 2) and pooled.workers == 2
+    assert pooled.real_steps == pooled.lengths.sum() > 0
+    for index in range(3):
+        alone = evaluate_in_real_env(
+            "hopper", actor.subset([index]), episodes=2, seed=5, workers=1, slots_per_worker=1, progress=False
+        )
+        np.testing.assert_array_equal(alone.returns[0], pooled.returns[index])
+        np.testing.assert_array_equal(alone.lengths[0], pooled.lengths[index])
+    # the episodes of one policy differ (different start states), and the same seed gives the same seeds
+    assert pooled.returns[0, 0] != pooled.returns[0, 1]
+    np.testing.assert_array_equal(pooled.seeds, alone.seeds)
+    np.testing.assert_allclose(pooled.scores, normalized_score("hopper", pooled.returns))
+
+
+def fake_evaluation() -> RealEvaluation:
+    # policy 1 is best on the first 2 episodes, policy 2 over all 5
+    returns = np.array(
+        [
+            [10.0, 10.0, 10.0, 10.0, 10.0],
+            [50.0, 50.0, 0.0, 0.0, 0.0],
+            [40.0, 40.0, 40.0, 40.0, 40.0],
+        ]
+    )
+    lengths = np.arange(15, dtype=np.int64).reshape(3, 5) + 1
+    return RealEvaluation("hopper", returns, lengths, np.ones((3, 5), bool), np.arange(5), 0.0, 0.0, 1)
+
+
+def test_online_and_held_out_selection_with_their_costs():
+    evaluation = fake_evaluation()
+    online = online_selection(evaluation)
+    assert online.policy == 2 and online.selection_real_steps == evaluation.lengths.sum() == 120
+    assert online.return_mean == 40.0
+    held_out = held_out_selection(evaluation, selection_episodes=2)
+    assert held_out.policy == 1
+    # it reports the selected policy's fresh episodes only, and pays for the selection episodes only
+    assert held_out.selection_episodes == [0, 1] and held_out.report_episodes == [2, 3, 4]
+    assert set(held_out.selection_episodes).isdisjoint(held_out.report_episodes)
+    assert held_out.return_mean == 0.0
+    assert held_out.score_mean == pytest.approx(normalized_score("hopper", 0.0))
+    assert held_out.selection_real_steps == int(evaluation.lengths[:, :2].sum())
+    assert held_out.report_real_steps == int(evaluation.lengths[1, 2:].sum())
+    offline = offline_selection(evaluation, np.array([3.0, 1.0, 2.0]))
+    assert offline.policy == 0 and offline.selection_real_steps == 0 and offline.return_mean == 10.0
+    with pytest.raises(P3BenchError):
+        held_out_selection(evaluation, selection_episodes=5)
+
+
+def synthetic_dataset(terminal: bool, size: int = 1000, reward: float = 2.0) -> OfflineDataset:
+    """Random states and actions, a constant reward; time-outs every 10 steps unless every step is terminal."""
+    rng = np.random.default_rng(0)
+    observations = rng.standard_normal((size, 4)).astype(np.float32)
+    timeouts = np.zeros(size, bool)
+    timeouts[9::10] = not terminal
+    return OfflineDataset(
+        observations=observations,
+        actions=rng.uniform(-1, 1, (size, 2)).astype(np.float32),
+        rewards=np.full(size, reward, np.float32),
+        next_observations=np.roll(observations, -1, axis=0),
+        terminals=np.full(size, terminal),
+        timeouts=timeouts,
+    )
+
+
+SMALL_FQE = {"hidden_sizes": (32, 32), "learning_rate": 1e-3, "batch_size": 64, "gamma": 0.9, "beta": 0.9}
+
+
+def test_fqe_recovers_the_analytic_value_and_bootstraps_through_time_outs():
+    actor = random_actor(4, 2, count=2)
+    # no terminals (time-outs bootstrap): V = r / (1 - gamma) = 20
+    config = fqe_config("quick", steps=1500, **SMALL_FQE)
+    result = fitted_q_evaluation(synthetic_dataset(terminal=False), actor, config, progress=False)
+    assert result.initial_states == 100
+    np.testing.assert_allclose(result.values, 20.0, rtol=0.02)
+    # every step terminal: V = r exactly
+    config = fqe_config("quick", steps=1000, **SMALL_FQE)
+    result = fitted_q_evaluation(synthetic_dataset(terminal=True), actor, config, progress=False)
+    np.testing.assert_allclose(result.values, 2.0, rtol=0.01)
+    assert len(result.loss_history) == 20 and np.all(result.final_loss < 0.05)
+
+
+def test_batched_critics_are_independent():
+    dataset = synthetic_dataset(terminal=False)
+    dataset.rewards = np.random.default_rng(1).standard_normal(len(dataset)).astype(np.float32)
+    actor = random_actor(4, 2, count=3, seed=2)
+    config = fqe_config("quick", steps=60, **SMALL_FQE)
+    batched = fitted_q_evaluation(dataset, actor, config, seed=3, progress=False)
+    alone = fitted_q_evaluation(
+        dataset, actor.subset([1]), config, seed=3, critic_ids=torch.tensor([1]), progress=False
+    )
+    np.testing.assert_allclose(alone.values[0], batched.values[1], rtol=1e-5)
+    for together, single in zip(batched.critic.parameters, alone.critic.parameters, strict=True):
+        torch.testing.assert_close(single[0], together[1], rtol=1e-5, atol=1e-6)
+    assert not np.isclose(batched.values[0], batched.values[1])  # the critics did differ
+
+
+def test_rank_metrics_against_scipy_and_regret_by_hand():
+    estimates = np.array([0.1, 0.4, 0.35, 0.8, 0.2, 0.2])
+    truths = np.array([1.0, 3.0, 4.0, 2.0, 0.5, 0.7])
+    correlations = rank_correlations(estimates, truths)
+    assert correlations["spearman_rho"] == pytest.approx(stats.spearmanr(estimates, truths).statistic)
+    assert correlations["kendall_tau"] == pytest.approx(stats.kendalltau(estimates, truths).statistic)
+    assert np.isnan(rank_correlations(np.ones(3), np.arange(3.0))["spearman_rho"])
+    # the top estimate (0.8) is policy 3, true value 2; the best true value is 4: regret (4 - 2) / 4
+    assert regret_at_k(estimates, truths) == pytest.approx(0.5)
+    assert regret_at_k(estimates, truths, normalization="range") == pytest.approx(2 / 3.5)
+    assert regret_at_k(estimates, truths, k=3) == 0.0  # the top 3 by estimate include policy 2
+    assert regret_at_k(truths, truths) == 0.0
+
+
+def test_hypervolume_2d_by_hand():
+    staircase = np.array([[1.0, 3.0], [2.0, 2.0], [3.0, 1.0]])
+    assert hypervolume_2d(staircase, np.zeros(2)) == pytest.approx(6.0)
+    # dominated points, duplicates and points outside the reference box add nothing
+    extra = np.vstack([staircase, [[1.0, 1.0], [2.0, 2.0], [-1.0, 5.0], [4.0, 0.0]]])
+    assert hypervolume_2d(extra, np.zeros(2)) == pytest.approx(6.0)
+    assert hypervolume_2d(staircase, np.array([1.0, 1.0])) == pytest.approx(1.0)
+    assert hypervolume_2d(np.array([[2.0, 3.0]]), np.array([0.5, 1.0])) == pytest.approx(3.0)
+    assert hypervolume_2d(np.zeros((0, 2)), np.zeros(2)) == 0.0
+
+
+def fake_run(home, size: int = 600):
+    """A run directory with a 3-policy hopper pool from random parameters and the run's dataset."""
+    build_dataset("hopper-random", size=size, workers=1)
+    dataset = load_dataset("hopper-random", size=size)
+    shape = PolicyShape(11, 3, (8, 8))
+    generator = torch.Generator().manual_seed(0)
+    entries = [
+        {
+            "policy": index,
+            "phase": "v+",
+            "update": 0,
+            "reference": [0.5, 0.5],
+            "objectives": [float(10 * index), float(5 - index)],
+            "normalized_objectives": [index / 2, 1 - index / 2],
+            "constraint": 0.0,
+        }
+        for index in range(3)
+    ]
+    result = PoolResult(
+        parameters=torch.stack([shape.initial_parameters(generator) for _ in range(3)]),
+        entries=entries,
+        shape=shape,
+        observation_mean=torch.as_tensor(dataset.observations.mean(0)),
+        observation_std=torch.as_tensor(dataset.observations.std(0) + 1e-6),
+        history=[],
+        model_steps=0,
+        wall_seconds=0.0,
+        behavior_cloning_loss=float("nan"),
+    )
+    directory = home / "runs" / "p3-hopper-random-fake"
+    start_record(
+        directory,
+        {"dataset": {"name": "hopper-random", "size": size, "content_hash": dataset.content_hash()}},
+    )
+    return directory, result
+
+
+def test_evaluate_run_refuses_without_a_pool_then_writes_a_complete_evaluation(p3bench_home):
+    directory, result = fake_run(p3bench_home)
+    with pytest.raises(P3BenchError, match="no pool"):
+        evaluate_run(directory)
+    save_pool(directory, result)
+    config = fqe_config("quick", steps=50, hidden_sizes=(16,), batch_size=32)
+    written = evaluate_run(
+        directory, episodes=3, selection_episodes=1, fqe_config=config, workers=1, progress=False
+    )
+    payload = read_json(directory / "evaluation.json")
+    assert payload["pool_size"] == 3 and len(payload["policies"]) == 3 and payload["env"] == "hopper"
+    policy = payload["policies"][0]
+    assert len(policy["returns"]) == len(policy["scores"]) == len(policy["lengths"]) == 3
+    assert policy["score_mean"] == pytest.approx(np.mean(normalized_score("hopper", policy["returns"])))
+    selections = payload["selections"]
+    assert selections["online"]["selection_real_steps"] == payload["real_environment"]["real_steps"]
+    assert (
+        selections["held_out"]["report_episodes"] == [1, 2] and selections["fqe"]["selection_real_steps"] == 0
+    )
+    assert len(payload["fqe"]["values"]) == 3 and payload["fqe"]["config"]["steps"] == 50
+    for key in ("spearman_rho", "kendall_tau", "regret_at_1", "regret_at_1_range"):
+        assert key in payload["metrics"]
+    hypervolume = payload["hypervolume"]
+    # normalized points (0, 1), (0.5, 0.5), (1, 0) above (0, 0): only (0.5, 0.5) strictly dominates it
+    assert hypervolume["normalized_objectives"]["value"] == pytest.approx(0.25)
+    # raw points (0, 5), (10, 4), (20, 3) above the nadir (0, 3): (10 - 0) * (4 - 3) = 10
+    assert hypervolume["objectives"] == {"reference": [0.0, 3.0], "value": pytest.approx(10.0)}
+    assert payload["wall_seconds"]["total"] >= payload["wall_seconds"]["fqe"] > 0
+    assert written["metrics"] == payload["metrics"]
+    with pytest.raises(P3BenchError):
+        evaluate_run(directory, episodes=3, selection_episodes=3, fqe_config=config, workers=1)
