@@ -67,7 +67,16 @@ def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
     )
     torch.testing.assert_close(load_pool(again.directory)[0], parameters)
     # p3bench eval: real-environment scores, the three selections, FQE agreement, written beside the run
-    arguments = ["eval", outcome.directory.name, "--episodes", "2", "--selection-episodes", "1", "--fqe-preset", "quick"]
+    arguments = [
+        "eval",
+        outcome.directory.name,
+        "--episodes",
+        "2",
+        "--selection-episodes",
+        "1",
+        "--fqe-preset",
+        "quick",
+    ]
     assert main([*arguments, "--workers", "1"]) == 0
     printed = capsys.readouterr().out
     for expected in ("online", "held_out", "fqe", "Spearman rho", "hypervolume", "evaluation.json"):
