@@ -216,6 +216,8 @@ def command_run(arguments: argparse.Namespace) -> None:
         arguments.seed,
         arguments.device,
         arguments.resume,
+        model_overrides=_model_caps(arguments),
+        dataset_size=arguments.size,
     )
     evaluation = None
     if arguments.eval:

@@ -91,3 +91,32 @@ def test_unknown_algorithm_is_a_clear_error(capsys):
     assert "not built yet" in capsys.readouterr().err
     assert main(["run", "--algo", "p4", "--dataset", "hopper-random"]) == 1
     assert "Unknown algorithm 'p4'. Did you mean 'p3'?" in capsys.readouterr().err
+
+
+def test_cli_passes_every_run_option_through(monkeypatch):
+    import p3bench.experiment
+
+    seen = {}
+
+    def fake_run_learner(*args, **kwargs):
+        seen["args"], seen["kwargs"] = args, kwargs
+        raise KeyboardInterrupt  # stop before any work; the CLI reports it and exits 130
+
+    monkeypatch.setattr(p3bench.experiment, "run_learner", fake_run_learner)
+    command = [
+        "run",
+        "--algo",
+        "scalarized",
+        "--dataset",
+        "walker2d-random",
+        "--preset",
+        "quick",
+        "--seed",
+        "4",
+    ]
+    assert (
+        main([*command, "--size", "900", "--model-max-epochs", "3", "--model-max-minutes", "1.5", "--resume"])
+        == 130
+    )
+    assert seen["args"] == ("scalarized", "walker2d-random", "quick", 4, "cpu", True)
+    assert seen["kwargs"] == {"model_overrides": {"max_minutes": 1.5, "max_epochs": 3}, "dataset_size": 900}
