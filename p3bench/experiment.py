@@ -58,7 +58,7 @@ def run_learner(
         raise unknown_name_error("algorithm", algorithm, list(ALGORITHMS))
     if preset not in PRESET_DATASET_SIZE:
         raise unknown_name_error("preset", preset, list(PRESET_DATASET_SIZE))
-    identifier = run_id(algorithm, dataset_name, preset, seed)
+    identifier = run_id(algorithm, dataset_name, preset, seed, dataset_size)
     directory = run_directory(identifier)
     checkpoint = directory / "checkpoint.pt"
     if checkpoint.exists() and not resume:

@@ -20,9 +20,13 @@ from p3bench.errors import P3BenchError
 RUN_RECORD = "run.json"
 
 
-def run_id(algorithm: str, dataset: str, preset: str, seed: int) -> str:
-    """The deterministic id of a run, so that ``--resume`` finds it: ``p3-hopper-random-quick-s0``."""
-    return f"{algorithm}-{dataset.replace('@', '_at_')}-{preset}-s{seed}"
+def run_id(algorithm: str, dataset: str, preset: str, seed: int, dataset_size: int | None = None) -> str:
+    """The deterministic id of a run, so that ``--resume`` finds it: ``p3-hopper-random-quick-s0``.
+
+    A dataset size chosen by hand (not the preset's) is part of the id: ``p3-hopper-random-paper-s0-n200000``.
+    """
+    size = f"-n{dataset_size}" if dataset_size is not None else ""
+    return f"{algorithm}-{dataset.replace('@', '_at_')}-{preset}-s{seed}{size}"
 
 
 def run_directory(identifier: str) -> Path:
