@@ -201,6 +201,7 @@ class ModelEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, model: Any, env: str, start_observations: np.ndarray, **options: Any) -> None:
+        self.env_name = env
         self.vector = ModelVectorEnv(model, env, start_observations, num_envs=1, **options)
         self.observation_space = self.vector.single_observation_space
         self.action_space = self.vector.single_action_space

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from envs.model_env import HaltingRule, ModelEnv, ModelVectorEnv
+from envs.model_env import ModelEnv, ModelVectorEnv
 
 
 def _model_and_starts(
@@ -41,31 +41,29 @@ def make_model_env(
     seed: int = 0,
     dataset_size: int | None = None,
     start: str = "initial",
-    horizon: int = 1000,
-    kappa: float = 1.5,
-    halting: HaltingRule | None = None,
     device: str = "cpu",
+    **options: Any,
 ) -> ModelEnv:
-    """A single model environment of ``dataset`` (e.g. ``hopper-random``)."""
+    """A single model environment of ``dataset`` (e.g. ``hopper-random``).
+
+    :param options: :class:`ModelVectorEnv` options: ``horizon``, ``kappa``, ``halting``.
+    """
     model, env, starts = _model_and_starts(dataset, preset, seed, dataset_size, 0, start, device)
-    return ModelEnv(model, env, starts, horizon=horizon, kappa=kappa, halting=halting, device=device)
+    return ModelEnv(model, env, starts, device=device, **options)
 
 
-def make_model_vector_env(
-    dataset: str,
-    num_envs: int = 1,
-    preset: str = "quick",
-    seed: int = 0,
-    dataset_size: int | None = None,
-    start: str = "initial",
-    horizon: int = 1000,
-    kappa: float = 1.5,
-    halting: HaltingRule | None = None,
-    device: str = "cpu",
-    **_: Any,
-) -> ModelVectorEnv:
-    """``num_envs`` model trajectories of ``dataset`` as one batched :class:`ModelVectorEnv`."""
-    model, env, starts = _model_and_starts(dataset, preset, seed, dataset_size, 0, start, device)
+def make_model_vector_env(dataset: str, num_envs: int = 1, **options: Any) -> ModelVectorEnv:
+    """``num_envs`` model trajectories of ``dataset`` as one batched :class:`ModelVectorEnv` (options as
+    :func:`make_model_env`)."""
+    single = make_model_env(dataset, **options)
+    vector = single.vector
     return ModelVectorEnv(
-        model, env, starts, num_envs, horizon=horizon, kappa=kappa, halting=halting, device=device
+        vector.model,
+        single.env_name,
+        vector.start_observations,
+        num_envs,
+        horizon=vector.horizon,
+        kappa=vector.kappa,
+        halting=vector.halting,
+        device=vector.device,
     )
