@@ -14,12 +14,13 @@ from p3bench.data.registry import load_dataset
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.fqe import fitted_q_evaluation, fqe_config
 from p3bench.evaluation.metrics import hypervolume_2d, rank_correlations, regret_at_k
-from p3bench.evaluation.real_env import PoolActor, RealEvaluation, evaluate_in_real_env
+from p3bench.evaluation.real_env import RealEvaluation, evaluate_in_real_env
 from p3bench.evaluation.run import evaluate_run
 from p3bench.evaluation.selection import held_out_selection, offline_selection, online_selection
 from p3bench.p3.algorithm import PoolResult
 from p3bench.p3.policy import BatchedPolicy, PolicyShape
 from p3bench.p3.pool import save_pool
+from p3bench.pools import PoolActor
 from p3bench.runs import start_record
 from p3bench.tasks import get_task, normalized_score
 

@@ -82,9 +82,17 @@ class BehaviorPolicy(nn.Module):
         pre_squash = (
             mean if noise is None else mean + log_std.exp() * torch.as_tensor(noise, dtype=torch.float32)
         )
+        return self.squash(pre_squash).numpy()
+
+    def squash(self, pre_squash: torch.Tensor) -> torch.Tensor:
+        """Map a pre-squash action into [-1, 1] (tanh for ``tanh_gaussian``, then clipping)."""
         if self.architecture["distribution"] == "tanh_gaussian":
             pre_squash = torch.tanh(pre_squash)
-        return pre_squash.clamp(-1.0, 1.0).numpy()
+        return pre_squash.clamp(-1.0, 1.0)
+
+    def deterministic_action(self, observations: torch.Tensor) -> torch.Tensor:
+        """The mean action in [-1, 1] for a tensor batch (differentiable; used by evaluation and BC)."""
+        return self.squash(self.distribution_parameters(observations)[0])
 
 
 def save_policy(

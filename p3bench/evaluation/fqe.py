@@ -13,7 +13,7 @@ Every critic of the pool is one batched network: layer ``l``'s weights are ``[M,
 ``torch.baddbmm``, and the loss is the *sum* over critics of each critic's own minibatch mean, so each critic
 gets exactly the gradient it would get alone (Adam and the target update are elementwise). Each critic draws
 its own minibatch of ``batch_size`` transitions, and the next actions ``pi_i(s')`` of all M minibatches come
-from one batched policy forward (:meth:`~p3bench.evaluation.real_env.BatchedActor.act_grouped`).
+from one batched policy forward (:meth:`~p3bench.pools.BatchedActor.act_grouped`).
 
 Randomness (initial weights and minibatch indices) is a counter-based hash of ``(seed, critic id, step, ...)``,
 computed as tensor operations on the device: critic ``i`` draws the same numbers whether it is trained alone
@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from p3bench.data.dataset import OfflineDataset
 from p3bench.errors import P3BenchError
-from p3bench.evaluation.real_env import BatchedActor
+from p3bench.pools import BatchedActor
 from p3bench.tasks import unknown_name_error
 
 

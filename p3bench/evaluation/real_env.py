@@ -23,8 +23,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,82 +31,12 @@ from tqdm import tqdm
 
 from p3bench.data.rollouts import default_workers
 from p3bench.evaluation.environment_worker import EnvironmentShard, serve
-from p3bench.p3.policy import BatchedPolicy
-from p3bench.p3.pool import load_pool
+from p3bench.pools import BatchedActor
 from p3bench.tasks import get_task, normalized_score
 
 #: Environment instances per worker: enough rows per batched forward that the forward and the pipe cost a
 #: few percent of the MuJoCo steps, few enough that memory stays small (about 1 MB per Walker2d instance).
 SLOTS_PER_WORKER = 256
-
-
-class BatchedActor(Protocol):
-    """Deterministic actions of many policies, each row with its own policy, in one call.
-
-    ``policy_count`` policies live on ``device``. :meth:`act` serves the real-environment loop (rows of
-    mixed policies); :meth:`act_grouped` serves FQE (every policy on its own batch of states).
-    """
-
-    @property
-    def policy_count(self) -> int: ...
-
-    @property
-    def device(self) -> torch.device: ...
-
-    def act(self, policy_index: torch.Tensor, observations: torch.Tensor) -> torch.Tensor:
-        """``actions[N, a]`` in [-1, 1] for ``observations[N, d]``, row ``b`` acting as ``policy_index[b]``."""
-        ...
-
-    def act_grouped(self, observations: torch.Tensor) -> torch.Tensor:
-        """``actions[M, B, a]`` for ``observations[M, B, d]``: policy ``m`` on its own ``B`` states."""
-        ...
-
-
-class PoolActor:
-    """A P3 pool (flat parameter rows) as a :class:`BatchedActor`, via :class:`~p3bench.p3.policy.BatchedPolicy`.
-
-    :param policy: the pool's policy shape and state normalizer.
-    :param parameters: ``[M, P]`` flat parameters, one row per policy.
-    """
-
-    def __init__(
-        self, policy: BatchedPolicy, parameters: torch.Tensor, device: str | torch.device = "cpu"
-    ) -> None:
-        self._device = torch.device(device)
-        self.policy = BatchedPolicy(
-            policy.shape, policy.observation_mean.to(self._device), policy.observation_std.to(self._device)
-        )
-        self.parameters = parameters.to(self._device, torch.float32)
-        self.layers = self.policy.unpack(self.parameters)  # views: [M, in, out] weights, [M, 1, out] biases
-
-    @classmethod
-    def from_pool(cls, directory: Path, device: str | torch.device = "cpu") -> PoolActor:
-        """The pool saved in a run directory by :func:`p3bench.p3.pool.save_pool`."""
-        parameters, shape, mean, std, _ = load_pool(directory)
-        return cls(BatchedPolicy(shape, mean, std), parameters, device)
-
-    @property
-    def policy_count(self) -> int:
-        return int(self.parameters.shape[0])
-
-    @property
-    def device(self) -> torch.device:
-        return self._device
-
-    def subset(self, indices: list[int]) -> PoolActor:
-        """The actor of some of the pool's policies, in the order given."""
-        return PoolActor(self.policy, self.parameters[indices], self._device)
-
-    def act(self, policy_index: torch.Tensor, observations: torch.Tensor) -> torch.Tensor:
-        # gathering the rows' weights costs N x P floats, small beside the forward for P3's MLP(32, 32)
-        layers = [(weight[policy_index], bias[policy_index]) for weight, bias in self.layers]
-        return self.policy.act(layers, observations)
-
-    def act_grouped(self, observations: torch.Tensor) -> torch.Tensor:
-        hidden = (observations - self.policy.observation_mean) / self.policy.observation_std
-        for weight, bias in self.layers:
-            hidden = torch.tanh(torch.baddbmm(bias, hidden, weight))  # bias [M, 1, out] broadcasts over B
-        return hidden
 
 
 @dataclass(frozen=True)

@@ -29,10 +29,9 @@ from p3bench.errors import P3BenchError
 from p3bench.evaluation.fqe import FQEConfig, fitted_q_evaluation
 from p3bench.evaluation.fqe import fqe_config as preset_config
 from p3bench.evaluation.metrics import hypervolume_2d, rank_correlations, regret_at_k
-from p3bench.evaluation.real_env import PoolActor, evaluate_in_real_env
+from p3bench.evaluation.real_env import evaluate_in_real_env
 from p3bench.evaluation.selection import held_out_selection, offline_selection, online_selection
-from p3bench.p3.policy import BatchedPolicy
-from p3bench.p3.pool import load_pool
+from p3bench.pools import load_pool_actor
 from p3bench.runs import RUN_RECORD, read_record
 from p3bench.tasks import get_task
 
@@ -68,7 +67,7 @@ def _run_dataset(directory: Path, record: dict[str, Any]) -> OfflineDataset:
 
 
 def _check_pool(directory: Path) -> None:
-    missing = [name for name in ("pool.pt", "pool.json") if not (directory / name).exists()]
+    missing = [name for name in ("pool.json",) if not (directory / name).exists()]
     if missing:
         raise P3BenchError(
             f"Run {directory} has no pool ({' and '.join(missing)} missing): the run has not finished.",
@@ -135,17 +134,22 @@ def evaluate_run(
     if env is None:
         raise P3BenchError(f"Cannot tell the environment of run {directory}.", "pass a dataset with an env.")
     task = get_task(env)
-    parameters, shape, mean, std, entries = load_pool(directory)
-    if parameters.shape[0] == 0:
-        raise P3BenchError(f"Run {directory} has an empty pool.", "rerun it: P3 stored no policies.")
-    if (shape.observation_dim, shape.action_dim) != (task.observation_dim, task.action_dim):
+    actor, entries = load_pool_actor(directory, device)
+    if actor.policy_count == 0:
+        raise P3BenchError(f"Run {directory} has an empty pool.", "rerun it: the learner stored no policies.")
+    try:
+        probe = actor.act(
+            torch.zeros(1, dtype=torch.long), torch.zeros(1, task.observation_dim, device=actor.device)
+        )
+    except RuntimeError:  # a matrix-shape mismatch: the policies take another observation size
+        probe = None
+    if probe is None or probe.shape[-1] != task.action_dim:
         raise P3BenchError(
-            f"The pool's policies take {shape.observation_dim} observations and give {shape.action_dim} "
-            f"actions, but {task.gym_id} has {task.observation_dim} and {task.action_dim}.",
+            f"The pool's policies do not map {task.gym_id}'s {task.observation_dim} observations to its "
+            f"{task.action_dim} actions.",
             "evaluate the pool on the environment it was trained for.",
         )
     started = time.perf_counter()
-    actor = PoolActor(BatchedPolicy(shape, mean, std), parameters, device)
 
     real = evaluate_in_real_env(env, actor, episodes, seed=seed, workers=workers, progress=progress)
     estimate = fitted_q_evaluation(dataset, actor, config, device=device, seed=seed, progress=progress)

@@ -27,7 +27,12 @@ def save_pool(directory: Path, result: PoolResult) -> None:
         )
     write_json(
         directory / "pool.json",
-        {"entries": result.entries, "history": result.history, "model_steps": result.model_steps},
+        {
+            "kind": "flat_mlp",
+            "entries": result.entries,
+            "history": result.history,
+            "model_steps": result.model_steps,
+        },
     )
 
 

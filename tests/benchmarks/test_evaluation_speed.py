@@ -26,8 +26,9 @@ import torch
 
 from p3bench.data.dataset import OfflineDataset
 from p3bench.evaluation.fqe import FittedQEvaluation, fqe_config
-from p3bench.evaluation.real_env import PoolActor, evaluate_in_real_env
+from p3bench.evaluation.real_env import evaluate_in_real_env
 from p3bench.p3.policy import BatchedPolicy, PolicyShape
+from p3bench.pools import PoolActor
 from tests.benchmarks.timing import best_time
 
 OBSERVATION_DIM, ACTION_DIM = 11, 3  # Hopper
