@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -147,6 +149,9 @@ def test_batched_critics_are_independent():
     for together, single in zip(batched.critic.parameters, alone.critic.parameters, strict=True):
         torch.testing.assert_close(single[0], together[1], rtol=1e-5, atol=1e-6)
     assert not np.isclose(batched.values[0], batched.values[1])  # the critics did differ
+    # chunking the critics through a step is a speed choice only
+    chunked = fitted_q_evaluation(dataset, actor, replace(config, critic_chunk=2), seed=3, progress=False)
+    np.testing.assert_allclose(chunked.values, batched.values, rtol=1e-5)
 
 
 def test_rank_metrics_against_scipy_and_regret_by_hand():

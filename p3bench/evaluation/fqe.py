@@ -56,6 +56,8 @@ class FQEConfig:
     :param standardize_inputs: feed the critic ``(s, a)`` standardized by the dataset's mean and std (our
         choice; rewards and Q values stay in raw units, so ``V_hat`` is a discounted return).
     :param value_chunk: initial states per critic per forward when computing ``V_hat`` (memory only).
+    :param critic_chunk: critics per forward/backward in a training step (speed only: a chunk's activations
+        stay in cache; results do not depend on it).
     """
 
     hidden_sizes: tuple[int, ...] = (256, 256)
@@ -66,6 +68,7 @@ class FQEConfig:
     beta: float = 0.995
     standardize_inputs: bool = True
     value_chunk: int = 1024
+    critic_chunk: int = 16
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -263,6 +266,8 @@ class FittedQEvaluation:
             parameter.detach().clone() for parameter in self.critic.parameters
         ]  # line 3: phi' <- phi
         self.optimizer = _adam(self.critic.parameters, config.learning_rate)
+        for parameter in self.critic.parameters:  # filled chunk by chunk in :meth:`step`
+            parameter.grad = torch.zeros_like(parameter)
         self.ids_column = ids.to(self.device, torch.int64)[:, None]
         self.positions = torch.arange(config.batch_size, device=self.device)[None, :]
 
@@ -277,11 +282,26 @@ class FittedQEvaluation:
             next_inputs = torch.cat(
                 [self.standardized_next_observations[index], self.standardize.actions(next_actions)], dim=-1
             )
-            next_values = BatchedCritic.forward(self.target, next_inputs)
-            targets = self.rewards[index] + config.gamma * self.continues[index] * next_values
-        per_critic = ((self.critic(self.inputs[index]) - targets) ** 2).mean(1)  # line 6: one MSE per critic
-        self.optimizer.zero_grad(set_to_none=True)
-        per_critic.sum().backward()  # the sum keeps each critic's gradient its own
+        rewards, continues, inputs = self.rewards[index], self.continues[index], self.inputs[index]
+        # Critics go through in chunks so that a chunk's activations ([chunk, B, 256] floats) stay in cache:
+        # on a CPU the full [M, B, 256] tensors make ReLU and the products memory-bound (measured: the step
+        # ran about 1.3x slower unchunked). Each critic's arithmetic is the same either way.
+        per_critic = torch.empty(rewards.shape[0], device=self.device)
+        chunk = max(1, config.critic_chunk)
+        for start in range(0, rewards.shape[0], chunk):
+            rows = slice(start, start + chunk)
+            with torch.no_grad():
+                next_values = BatchedCritic.forward(
+                    [target[rows] for target in self.target], next_inputs[rows]
+                )
+                targets = rewards[rows] + config.gamma * continues[rows] * next_values
+            views = [parameter[rows] for parameter in self.critic.parameters]
+            losses = ((BatchedCritic.forward(views, inputs[rows]) - targets) ** 2).mean(1)  # line 6
+            # the sum keeps each critic's gradient its own; gradients of the views avoid full-size zeros
+            gradients = torch.autograd.grad(losses.sum(), views)
+            for gradient, parameter in zip(gradients, self.critic.parameters, strict=True):
+                parameter.grad[rows].copy_(gradient)
+            per_critic[rows] = losses.detach()
         self.optimizer.step()
         with torch.no_grad():  # line 7: phi' = beta phi' + (1 - beta) phi
             for target_parameter, parameter in zip(self.target, self.critic.parameters, strict=True):
