@@ -16,7 +16,7 @@ from p3bench.data.build import plan_build
 from p3bench.data.policies import export_sb3_policy, load_policy, save_policy
 from p3bench.data.registry import list_datasets, load_dataset
 from p3bench.errors import P3BenchError
-from p3bench.tasks import get_task
+from p3bench.tasks import get_task, normalized_score
 
 
 def test_exported_sac_actor_acts_like_sb3(tmp_path: Path):
@@ -54,14 +54,18 @@ def test_exported_ppo_actor_includes_the_observation_normalizer():
 
 def test_level_selection_rules():
     hopper = get_task("hopper")
-    third = hopper.ref_max_score / 3
+    # a third of the way from REF_MIN to the expert's return (2500): a third of the expert's normalized score
+    third = hopper.ref_min_score + (2500 - hopper.ref_min_score) / 3
     checkpoints = [
         {"step": s, "stochastic_return": r}
-        for s, r in [(0, 10), (10, third - 50), (20, third + 20), (30, 2500), (40, 2400)]
+        for s, r in [(0, 10), (10, third - 50), (20, third + 20), (30, 2500), (40, 2400), (50, third)]
     ]
     levels = select_levels("hopper", checkpoints)
+    # step 50 matches the target exactly but comes after the expert: medium is on the way to the expert
     assert levels["expert"]["step"] == 30 and levels["medium"]["step"] == 20
-    assert "REF_MAX / 3" in levels["medium"]["rule"]
+    assert "(expert - REF_MIN) / 3" in levels["medium"]["rule"]
+    normalized = [normalized_score("hopper", r) for r in (third, 2500)]
+    assert normalized[0] == pytest.approx(normalized[1] / 3)
     manifest = {"checkpoints": checkpoints, "levels": levels}
     # medium-replay: checkpoints before medium, each covering the steps until the next one
     assert [(entry["step"], covered) for entry, covered in replay_checkpoints(manifest)] == [
@@ -102,9 +106,7 @@ def test_training_checkpoints_resumes_and_feeds_every_dataset_type(
         states["hopper-medium"] == "can be built" and states["walker2d-medium"] == "needs a behaviour policy"
     )
     medium_step = manifest["levels"]["medium"]["step"]
-    if (
-        medium_step == 0
-    ):  # a 4k-step run may stay below REF_MAX / 3 everywhere; force a later medium for the test
+    if medium_step == 0:  # a 4k-step run may pick its first checkpoint; force a later medium for the test
         manifest["levels"]["medium"] = {"step": 2048, "rule": "test"}
         from p3bench.common.files import write_json
 

@@ -7,8 +7,9 @@ A training run of one environment lives in a directory with:
   (the untrained policy, whose data opens medium-replay) on;
 - ``manifest.json``: every checkpoint with its evaluated returns and normalized scores, and the choice of
   ``expert`` (the best checkpoint by the return of its stochastic policy) and ``medium`` (the checkpoint
-  whose stochastic return is nearest to one third of D4RL's REF_MAX, so that 'medium' means one level
-  whatever our expert reaches);
+  up to the expert whose stochastic return is nearest to one third of the expert's, D4RL's recipe: its
+  medium policies were trained to about a third of the expert's performance), and ``training_complete``
+  (whether the run reached its total steps; a partial run can still build datasets, and says so);
 - ``resume/``: the full SB3 state (model, replay buffer or normalizer) to continue an interrupted run.
 
 The stochastic policy is scored because it is the one that collects the data (as D4RL did).
@@ -224,20 +225,24 @@ def evaluate_policy(env: str, policy: BehaviorPolicy, episodes: int, seed: int) 
 
 
 def select_levels(env: str, checkpoints: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Choose ``expert`` (best stochastic return) and ``medium`` (stochastic return nearest REF_MAX / 3).
+    """Choose ``expert`` (best stochastic return) and ``medium`` (the checkpoint up to the expert whose
+    stochastic return is nearest to a third of the expert's; checkpoints are in training order).
 
+    The third is of the expert's return above the random policy's (D4RL's REF_MIN), so that on tasks whose
+    random return is far from zero (negative on HalfCheetah) medium still sits a third of the way up.
     Ties go to the earlier checkpoint. Each choice records its rule.
     """
     task = get_task(env)
     returns = np.array([entry["stochastic_return"] for entry in checkpoints])
     expert = int(np.argmax(returns))
-    target = task.ref_max_score / 3.0
-    medium = int(np.argmin(np.abs(returns - target)))
+    target = task.ref_min_score + (returns[expert] - task.ref_min_score) / 3.0
+    medium = int(np.argmin(np.abs(returns[: expert + 1] - target)))
     return {
         "expert": {"step": checkpoints[expert]["step"], "rule": "best checkpoint by stochastic return"},
         "medium": {
             "step": checkpoints[medium]["step"],
-            "rule": f"stochastic return nearest to REF_MAX / 3 = {target:.1f}",
+            "rule": f"stochastic return nearest to REF_MIN + (expert - REF_MIN) / 3 = {target:.1f}, "
+            "among checkpoints up to the expert",
         },
     }
 
@@ -294,6 +299,7 @@ def train_behavior(
             }
         )
         manifest["levels"] = select_levels(env, manifest["checkpoints"])
+        manifest["training_complete"] = False
         _save_resume_state(model, normalizer, resume)
         write_json(manifest_path, manifest)
 
@@ -313,6 +319,8 @@ def train_behavior(
                 score=f"{last['stochastic_score']:.1f}", best=manifest["levels"]["expert"]["step"]
             )
             bar.update(int(model.num_timesteps) - bar.n)
+    manifest["training_complete"] = True
+    write_json(manifest_path, manifest)
     return manifest
 
 
@@ -322,6 +330,19 @@ def behavior_source(env: str) -> Path | None:
         if (directory / MANIFEST).is_file():
             return directory
     return None
+
+
+def behavior_status(env: str) -> str | None:
+    """Where the behaviour policies of ``env`` come from and whether their training finished, e.g.
+    ``local training, partial (130000 steps)``; ``None`` when there are none."""
+    directory = behavior_source(env)
+    if directory is None:
+        return None
+    manifest = read_json(directory / MANIFEST)
+    origin = "shipped" if directory == SHIPPED_DIRECTORY / env else "local training"
+    steps = max((entry["step"] for entry in manifest["checkpoints"]), default=0)
+    state = "complete" if manifest.get("training_complete") else "partial"
+    return f"{origin}, {state} ({steps} steps)"
 
 
 def load_manifest(env: str) -> tuple[Path, dict[str, Any]]:
@@ -371,6 +392,8 @@ def ship_behavior(env: str, source: Path | None = None) -> Path:
     """Copy the checkpoints that a fresh-clone build needs (the replay series, medium, expert) into the package."""
     source = source or paths.behavior_dir() / env
     manifest = read_json(source / MANIFEST)
+    manifest["levels"] = select_levels(env, manifest["checkpoints"])  # the current rule, recorded
+    manifest.setdefault("training_complete", False)
     needed = {step for step in (manifest["levels"]["medium"]["step"], manifest["levels"]["expert"]["step"])}
     needed |= {entry["step"] for entry, _ in replay_checkpoints(manifest)}
     destination = SHIPPED_DIRECTORY / env

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from p3bench import paths
+from p3bench.data.behavior import behavior_status
 from p3bench.data.build import build_dataset, plan_build
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.hdf5 import read_hdf5
@@ -104,10 +105,12 @@ def list_datasets() -> list[DatasetState]:
             )
             continue
         default_paths.add(path)
+        policies = "" if base.endswith("-random") else behavior_status(base.split("-")[0])
+        source = f" [behaviour: {policies}]" if policies else ""
         if path.exists():
-            rows.append(DatasetState(base, "built", path, _summary(path)))
+            rows.append(DatasetState(base, "built", path, _summary(path) + source))
         else:
-            rows.append(DatasetState(base, "can be built", None, f"p3bench data build {base}"))
+            rows.append(DatasetState(base, "can be built", None, f"p3bench data build {base}{source}"))
     root = paths.datasets_dir()
     for path in sorted(root.glob("*/*.hdf5")) if root.exists() else []:
         if path in default_paths:
