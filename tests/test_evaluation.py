@@ -15,6 +15,7 @@ from p3bench.data.dataset import OfflineDataset
 from p3bench.data.registry import load_dataset
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.fqe import fitted_q_evaluation, fqe_config
+from p3bench.evaluation.fqe_tradeoff import measure_fqe_tradeoff, parse_milestones, parse_sizes
 from p3bench.evaluation.metrics import hypervolume_2d, rank_correlations, regret_at_k
 from p3bench.evaluation.real_env import RealEvaluation, evaluate_in_real_env
 from p3bench.evaluation.run import evaluate_run
@@ -247,3 +248,36 @@ def test_evaluate_run_refuses_without_a_pool_then_writes_a_complete_evaluation(p
     assert written["metrics"] == payload["metrics"]
     with pytest.raises(P3BenchError):
         evaluate_run(directory, episodes=3, selection_episodes=3, fqe_config=config, workers=1)
+
+
+def test_fqe_tradeoff_milestones_equal_shorter_runs(p3bench_home):
+    directory, result = fake_run(p3bench_home)
+    save_pool(directory, result)
+    with pytest.raises(P3BenchError, match="no evaluation.json"):
+        measure_fqe_tradeoff(directory, load_dataset("hopper-random", size=600), progress=False)
+    small = {"batch_size": 32}
+    config = fqe_config("quick", steps=5, hidden_sizes=(8,), **small)
+    evaluate_run(directory, episodes=2, selection_episodes=1, fqe_config=config, workers=1, progress=False)
+    dataset = load_dataset("hopper-random", size=600)
+    payload = measure_fqe_tradeoff(
+        directory, dataset, sizes=((8,), (16,)), milestones=(5, 10), progress=False, **small
+    )
+    rows = payload["rows"]
+    assert [(row["hidden_sizes"], row["steps"]) for row in rows] == [
+        ([8], 5),
+        ([8], 10),
+        ([16], 5),
+        ([16], 10),
+    ]
+    assert (
+        rows[1]["wall_seconds"] >= rows[0]["wall_seconds"]
+        and rows[1]["critic_tflop"] == 2 * rows[0]["critic_tflop"]
+    )
+    # the 5-step milestone of a 10-step run is exactly a 5-step FQE: its rank metrics match evaluate_run's
+    evaluation = read_json(directory / "evaluation.json")
+    np.testing.assert_allclose(rows[0]["values"], evaluation["fqe"]["values"], rtol=1e-6)
+    assert rows[0]["spearman_rho"] == evaluation["metrics"]["spearman_rho"]
+    assert read_json(directory / "fqe_tradeoff.json")["rows"] == rows
+    with pytest.raises(P3BenchError, match="Cannot read critic sizes"):
+        parse_sizes("64by64")
+    assert parse_milestones("500,250,500") == (250, 500)

@@ -88,6 +88,15 @@ def fqe_config(preset: str = "paper", **overrides: Any) -> FQEConfig:
     return replace(FQE_PRESETS[preset], **overrides)
 
 
+def critic_step_flops(input_dim: int, hidden_sizes: tuple[int, ...], critics: int, batch: int) -> int:
+    """Multiply-add FLOPs of one FQE step's critic products: the target forward, the forward, and the
+    backward (two products per layer, one for the first layer, whose input needs no gradient)."""
+    sizes = [input_dim, *hidden_sizes, 1]
+    layer_macs = [fan_in * fan_out for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True)]
+    products = 2 * sum(layer_macs) + 2 * sum(layer_macs) - layer_macs[0]
+    return 2 * critics * batch * products
+
+
 # -- counter-based random numbers ------------------------------------------------------------------------------
 _MASK = 0xFFFFFFFF
 _SALT_WEIGHTS, _SALT_MINIBATCH = 0x5EED0001, 0x5EED0002

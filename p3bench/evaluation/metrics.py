@@ -71,3 +71,8 @@ def hypervolume_2d(points: np.ndarray, reference: np.ndarray) -> float:
     best_y = np.maximum.accumulate(y)
     previous = np.concatenate([[reference[1]], best_y[:-1]])
     return float(np.sum((x - reference[0]) * (best_y - previous)))
+
+
+def finite_or_none(value: float | None) -> float | None:
+    """A metric for JSON, which has no NaN: undefined (non-finite) values become ``None``."""
+    return None if value is None or not math.isfinite(value) else float(value)

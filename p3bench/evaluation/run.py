@@ -13,7 +13,6 @@ orders only, so the two scales need not agree.
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,7 @@ from p3bench.data.registry import dataset_path, load_dataset
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.fqe import FQEConfig, fitted_q_evaluation
 from p3bench.evaluation.fqe import fqe_config as preset_config
-from p3bench.evaluation.metrics import hypervolume_2d, rank_correlations, regret_at_k
+from p3bench.evaluation.metrics import finite_or_none, hypervolume_2d, rank_correlations, regret_at_k
 from p3bench.evaluation.real_env import evaluate_in_real_env
 from p3bench.evaluation.selection import held_out_selection, offline_selection, online_selection
 from p3bench.pools import load_pool_actor
@@ -38,12 +37,7 @@ from p3bench.tasks import get_task
 EVALUATION_FILE = "evaluation.json"
 
 
-def _finite(value: float) -> float | None:
-    """JSON has no NaN: undefined metrics are written as null."""
-    return None if value is None or not math.isfinite(value) else float(value)
-
-
-def _run_dataset(directory: Path, record: dict[str, Any]) -> OfflineDataset:
+def run_dataset(directory: Path, record: dict[str, Any]) -> OfflineDataset:
     """The dataset the run learned from, found by name and size, and checked by its content hash."""
     info = record.get("dataset") or {}
     name, expected = info.get("name"), info.get("content_hash")
@@ -128,7 +122,7 @@ def evaluate_run(
         )
     record = read_record(directory) if (directory / RUN_RECORD).exists() else {}
     if dataset is None:
-        dataset = _run_dataset(directory, record)
+        dataset = run_dataset(directory, record)
     dataset_name = (record.get("dataset") or {}).get("name")
     env = dataset.metadata.get("env") or (parse_dataset_name(dataset_name).env if dataset_name else None)
     if env is None:
@@ -164,10 +158,10 @@ def evaluate_run(
     correlations = rank_correlations(estimate.values, truths)
     metrics = {
         "true_value": "mean undiscounted real return over all episodes",
-        "spearman_rho": _finite(correlations["spearman_rho"]),
-        "kendall_tau": _finite(correlations["kendall_tau"]),
-        "regret_at_1": _finite(regret_at_k(estimate.values, truths, 1, "best")),
-        "regret_at_1_range": _finite(regret_at_k(estimate.values, truths, 1, "range")),
+        "spearman_rho": finite_or_none(correlations["spearman_rho"]),
+        "kendall_tau": finite_or_none(correlations["kendall_tau"]),
+        "regret_at_1": finite_or_none(regret_at_k(estimate.values, truths, 1, "best")),
+        "regret_at_1_range": finite_or_none(regret_at_k(estimate.values, truths, 1, "range")),
     }
     policies = [
         {
@@ -179,8 +173,8 @@ def evaluate_run(
             "return_mean": float(summary["return_mean"][index]),
             "score_mean": float(summary["score_mean"][index]),
             "score_std": float(summary["score_std"][index]),
-            "fqe_value": _finite(float(estimate.values[index])),
-            "fqe_final_loss": _finite(float(estimate.final_loss[index])),
+            "fqe_value": finite_or_none(float(estimate.values[index])),
+            "fqe_final_loss": finite_or_none(float(estimate.final_loss[index])),
         }
         for index, entry in enumerate(entries)
     ]
@@ -211,7 +205,7 @@ def evaluate_run(
         "selections": selections,
         "fqe": {
             "config": config.as_dict(),
-            "values": [_finite(float(value)) for value in estimate.values],
+            "values": [finite_or_none(float(value)) for value in estimate.values],
             "initial_states": estimate.initial_states,
             "loss_history": estimate.loss_history,
             "wall_seconds": estimate.wall_seconds,

@@ -25,7 +25,7 @@ import pytest
 import torch
 
 from p3bench.data.dataset import OfflineDataset
-from p3bench.evaluation.fqe import FittedQEvaluation, fqe_config
+from p3bench.evaluation.fqe import FittedQEvaluation, critic_step_flops, fqe_config
 from p3bench.evaluation.real_env import evaluate_in_real_env
 from p3bench.p3.policy import BatchedPolicy, PolicyShape
 from p3bench.pools import PoolActor
@@ -76,14 +76,12 @@ def synthetic_dataset(size: int = 100_000) -> OfflineDataset:
 
 
 def fqe_step_flops(hidden: tuple[int, ...], critics: int, batch: int, policy: PolicyShape) -> int:
-    """Multiply-adds of one step's products: critic forward, its backward (weight and input gradients, none for
-    the first layer's input), the target critic's forward and the policy's forward on ``s'``."""
-    sizes = [OBSERVATION_DIM + ACTION_DIM, *hidden, 1]
-    layers = list(zip(sizes[:-1], sizes[1:], strict=True))
-    forward = sum(2 * fan_in * fan_out for fan_in, fan_out in layers)
-    backward = 2 * forward - 2 * layers[0][0] * layers[0][1]
+    """FLOPs of one step's products: the critics' (:func:`critic_step_flops`) and the policy's forward on ``s'``."""
     policy_forward = sum(2 * fan_in * fan_out for fan_in, fan_out in policy.layer_sizes)
-    return critics * batch * (2 * forward + backward + policy_forward)
+    return (
+        critic_step_flops(OBSERVATION_DIM + ACTION_DIM, hidden, critics, batch)
+        + critics * batch * policy_forward
+    )
 
 
 @pytest.mark.parametrize("hidden", [(256, 256), (64, 64)], ids=["256x256", "64x64"])
