@@ -8,7 +8,7 @@ import pytest
 
 from p3bench.cli import main
 from p3bench.data.build import build_dataset, plan_build
-from p3bench.data.registry import load_dataset
+from p3bench.data.registry import list_datasets, load_dataset
 from p3bench.errors import P3BenchError
 
 
@@ -100,3 +100,18 @@ def test_bad_build_arguments():
         plan_build("hopper-random@d4rl")
     with pytest.raises(P3BenchError, match="p3bench behavior train hopper"):
         plan_build("hopper-medium")
+
+
+def test_data_list_shows_size_score_and_hash_of_built_files(p3bench_home: Path, capsys):
+    build_dataset("hopper-random", size=500, workers=1)
+    dataset = load_dataset("hopper-random", size=500)
+    rows = {row.name: row for row in list_datasets()}
+    assert rows["hopper-random"].state == "can be built" and rows["hopper-random"].transitions is None
+    (built,) = [row for row in rows.values() if row.state.startswith("built (non-default")]
+    assert built.transitions == 500 and built.content_hash == dataset.content_hash()
+    assert built.episodes == dataset.num_episodes and built.generator_version == 1
+    assert built.behavior_score == pytest.approx(dataset.metadata["behavior_normalized_score"])
+    assert main(["data", "list", "--markdown"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].startswith("| name | state | transitions") and len(table) == 2 + 15 + 1
+    assert any(dataset.content_hash()[:12] in line and "| 500 |" in line for line in table)

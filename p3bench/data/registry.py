@@ -68,25 +68,43 @@ def load_dataset(
 
 @dataclass(frozen=True)
 class DatasetState:
-    """One row of ``p3bench data list``."""
+    """One row of ``p3bench data list``: the file's facts where it exists (``None`` otherwise)."""
 
     name: str
     state: str
     path: Path | None
     detail: str
+    transitions: int | None = None
+    episodes: int | None = None
+    behavior_score: float | None = None
+    content_hash: str | None = None
+    generator_version: int | None = None
 
 
-def _summary(path: Path) -> str:
+def _built(name: str, state: str, path: Path, detail: str = "") -> DatasetState:
+    """A row for a file in the cache, read from its attributes (not its arrays)."""
     import h5py
 
     try:
         with h5py.File(path, "r") as handle:
             attributes: dict[str, Any] = dict(handle.attrs)
-            length = handle["rewards"].shape[0]
+            length = int(handle["rewards"].shape[0])
     except (OSError, KeyError):
-        return "unreadable: delete and rebuild"
-    score = attributes.get("behavior_normalized_score", float("nan"))
-    return f"{length} steps, {attributes.get('num_episodes', '?')} episodes, behaviour score {score:.1f}, hash {str(attributes.get('content_hash', '?'))[:12]}"
+        return DatasetState(name, state, path, f"unreadable: delete {path} and rebuild")
+    score = attributes.get("behavior_normalized_score")
+    episodes = attributes.get("num_episodes")
+    version = attributes.get("generator_version")
+    return DatasetState(
+        name,
+        state,
+        path,
+        detail,
+        transitions=length,
+        episodes=int(episodes) if episodes is not None else None,
+        behavior_score=float(score) if score is not None else None,
+        content_hash=str(attributes.get("content_hash", "")) or None,
+        generator_version=int(version) if version is not None else None,
+    )
 
 
 def list_datasets() -> list[DatasetState]:
@@ -108,7 +126,7 @@ def list_datasets() -> list[DatasetState]:
         policies = "" if base.endswith("-random") else behavior_status(base.split("-")[0])
         source = f" [behaviour: {policies}]" if policies else ""
         if path.exists():
-            rows.append(DatasetState(base, "built", path, _summary(path) + source))
+            rows.append(_built(base, "built", path, source.strip()))
         else:
             rows.append(DatasetState(base, "can be built", None, f"p3bench data build {base}{source}"))
     root = paths.datasets_dir()
@@ -116,5 +134,5 @@ def list_datasets() -> list[DatasetState]:
         if path in default_paths:
             continue
         state = "imported" if "@" in path.stem else "built (non-default size/seed/version)"
-        rows.append(DatasetState(path.stem, state, path, _summary(path)))
+        rows.append(_built(path.stem, state, path))
     return rows
