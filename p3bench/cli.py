@@ -15,10 +15,8 @@ import numpy as np
 from p3bench import __version__, paths
 from p3bench.errors import P3BenchError
 
-NOT_BUILT = {
-    "report": "regenerate the comparison tables and plots (issue #6)",
-    "viz": "write rerun recordings of rollouts (issue #6)",
-}
+#: Subcommands announced but not built yet (name: what it will do); each answers with a clear error.
+NOT_BUILT: dict[str, str] = {}
 
 
 def _print_table(rows: list[list[str]], header: list[str]) -> None:
@@ -30,10 +28,27 @@ def _print_table(rows: list[list[str]], header: list[str]) -> None:
 def command_data_list(arguments: argparse.Namespace) -> None:
     from p3bench.data.registry import list_datasets
 
+    header = ["name", "state", "transitions", "episodes", "behaviour score", "hash", "detail / how"]
+    rows = [
+        [
+            row.name,
+            row.state,
+            f"{row.transitions:,}" if row.transitions is not None else "",
+            f"{row.episodes:,}" if row.episodes is not None else "",
+            f"{row.behavior_score:.1f}" if row.behavior_score is not None else "",
+            row.content_hash[:12] if row.content_hash else "",
+            row.detail,
+        ]
+        for row in list_datasets()
+    ]
+    if arguments.markdown:  # the README's table
+        print("| " + " | ".join(header) + " |")
+        print("|" + "---|" * len(header))
+        for row in rows:
+            print("| " + " | ".join(cell.replace("|", "/") for cell in row) + " |")
+        return
     print(f"datasets under {paths.datasets_dir()}")
-    _print_table(
-        [[row.name, row.state, row.detail] for row in list_datasets()], ["name", "state", "detail / how"]
-    )
+    _print_table(rows, header)
 
 
 def command_data_info(arguments: argparse.Namespace) -> None:
@@ -201,14 +216,88 @@ def command_model_info(arguments: argparse.Namespace) -> None:
     )
 
 
+def _baseline_overrides(arguments: argparse.Namespace) -> dict:
+    """The baseline config fields set by ``--lambda``, ``--pessimism``, ``--sweep``, ``--updates`` and
+    ``--budget-minutes``; each flag is refused where the algorithm has no such setting."""
+    from baselines import BASELINES
+    from baselines.config import MOPO_SWEEP, MOREL_SWEEP
+
+    algorithm = arguments.algo
+    flags = {
+        "--lambda": (arguments.uncertainty_penalty, ("mopo",), "uncertainty_penalty"),
+        "--pessimism": (arguments.pessimism, ("morel",), "pessimism"),
+        "--updates": (arguments.updates, BASELINES, "updates"),
+        "--budget-minutes": (arguments.budget_minutes, BASELINES, "budget_minutes"),
+    }
+    overrides = {}
+    for flag, (value, algorithms, field) in flags.items():
+        if value is None:
+            continue
+        if algorithm not in algorithms:
+            raise P3BenchError(
+                f"{flag} does not apply to --algo {algorithm}.",
+                f"use it with --algo {' / '.join(algorithms)}"
+                + (" (P3's budget is its preset's ES schedule)" if algorithm in ("p3", "scalarized") else "")
+                + ".",
+            )
+        overrides[field] = value
+    if arguments.sweep:
+        sweeps = {"mopo": ("--lambda", MOPO_SWEEP), "morel": ("--pessimism", MOREL_SWEEP)}
+        if algorithm not in sweeps:
+            raise P3BenchError(
+                f"--sweep does not apply to --algo {algorithm}.", "use it with --algo mopo or morel."
+            )
+        flag, values = sweeps[algorithm]
+        if flag in [name for name, (value, _, _) in flags.items() if value is not None]:
+            raise P3BenchError(
+                f"--sweep runs {flag} over {', '.join(f'{v:g}' for v in values)}; it cannot also take {flag}.",
+                f"drop {flag} or --sweep.",
+            )
+        overrides["sweep"] = values
+    return overrides
+
+
+def _print_baseline_run(outcome: object, evaluation: dict | None) -> None:
+    entries, record = outcome.result.entries, outcome.record
+    scored = evaluation["policies"] if evaluation else [{}] * len(entries)
+    sweep_key = next((key for key in ("lambda", "pessimism", "alpha") if key in entries[0]), None)
+    rows = [
+        [
+            str(index),
+            f"{entry[sweep_key]:g}" if sweep_key else "",
+            str(entry["updates"]),
+            entry["stopped_by"],
+            f"{entry['objectives'][0]:.1f}" if "objectives" in entry else "",
+            f"{entry['objectives'][1]:.1f}" if "objectives" in entry else "",
+            f"{score['score_mean']:.1f}" if score else "",
+            f"{score['fqe_value']:.1f}" if score and score.get("fqe_value") is not None else "",
+        ]
+        for index, (entry, score) in enumerate(zip(entries, scored, strict=True))
+    ]
+    _print_table(rows, ["#", sweep_key or "", "updates", "stopped by", "J^r", "J^u", "score", "V_hat"])
+    budget = record["budget"]
+    print(f"pool of {record['pool_size']} {record['algorithm']} policies in {outcome.directory}")
+    print(
+        f"budget: {budget['total_updates']:,} {budget['unit']} (limit {budget['updates_per_policy']:,} per policy"
+        + (f", {budget['budget_minutes']:g} min" if budget["budget_minutes"] else "")
+        + f"; stopped by {budget['stopped_by']}); model steps {budget['model_steps']:,}; real steps 0; "
+        f"learner {budget['learner_wall_seconds']:.0f} s, model {budget['model_wall_seconds']:.0f} s"
+    )
+    if "objectives" not in entries[0]:
+        print(
+            "no model objectives: no cached dynamics model for this dataset (run a model-based learner first)"
+        )
+    if evaluation:
+        _print_evaluation(evaluation)
+    else:
+        print(f"not evaluated (--no-eval): run 'p3bench eval {outcome.directory.name}'")
+
+
 def command_run(arguments: argparse.Namespace) -> None:
+    from baselines import BASELINES
     from p3bench.experiment import run_learner
 
-    if arguments.algo in ("mopo", "morel", "td3bc", "bc"):
-        raise P3BenchError(
-            f"--algo {arguments.algo} is not built yet (baselines: issue #5).",
-            "use --algo p3 or --algo scalarized.",
-        )
+    overrides = _baseline_overrides(arguments)
     outcome = run_learner(
         arguments.algo,
         arguments.dataset,
@@ -218,6 +307,7 @@ def command_run(arguments: argparse.Namespace) -> None:
         arguments.resume,
         model_overrides=_model_caps(arguments),
         dataset_size=arguments.size,
+        **({"overrides": overrides} if overrides else {}),
     )
     evaluation = None
     if arguments.eval:
@@ -232,6 +322,11 @@ def command_run(arguments: argparse.Namespace) -> None:
             arguments.seed,
             arguments.workers,
         )
+    if arguments.record:
+        _record(str(outcome.directory), arguments.record, None, 1000, None, arguments.device)
+    if arguments.algo in BASELINES:
+        _print_baseline_run(outcome, evaluation)
+        return
     scored = evaluation["policies"] if evaluation else [{}] * len(outcome.result.entries)
     rows = [
         [
@@ -304,7 +399,9 @@ def _print_evaluation(payload: dict) -> None:
     print(
         "hypervolume: "
         + ", ".join(
-            f"{label} {entry['value']:.4g} above {entry['reference']}" for label, entry in volume.items()
+            f"{label} {entry['value']:.4g} above {entry['reference']}"
+            for label, entry in volume.items()
+            if entry
         )
     )
     print(
@@ -330,6 +427,102 @@ def command_eval(arguments: argparse.Namespace) -> None:
     )
     _print_evaluation(payload)
     print(f"written to {directory / 'evaluation.json'}")
+
+
+def command_fqe_tradeoff(arguments: argparse.Namespace) -> None:
+    from p3bench.evaluation.fqe_tradeoff import (
+        TRADEOFF_FILE,
+        measure_fqe_tradeoff,
+        parse_milestones,
+        parse_sizes,
+    )
+    from p3bench.evaluation.run import run_dataset
+    from p3bench.runs import read_record, resolve_run
+
+    directory = resolve_run(arguments.run)
+    sizes, milestones = parse_sizes(arguments.sizes), parse_milestones(arguments.steps)
+    dataset = run_dataset(directory, read_record(directory))
+    payload = measure_fqe_tradeoff(directory, dataset, sizes, milestones, arguments.device, arguments.seed)
+    _print_table(
+        [
+            [
+                "x".join(map(str, row["hidden_sizes"])),
+                str(row["steps"]),
+                f"{row['wall_seconds']:.0f}",
+                f"{row['critic_tflop']:.2f}",
+                *(
+                    "" if row[key] is None else f"{row[key]:.3f}"
+                    for key in ("spearman_rho", "kendall_tau", "regret_at_1")
+                ),
+            ]
+            for row in payload["rows"]
+        ],
+        ["critic", "steps", "seconds", "TFLOP", "rho", "tau", "regret@1"],
+    )
+    print(f"{payload['policies']} policies; written to {directory / TRADEOFF_FILE}")
+
+
+def command_report(arguments: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from p3bench.report.build import write_report
+    from p3bench.report.results import collect_results, default_runs_dir
+
+    runs_dir = Path(arguments.runs_dir) if arguments.runs_dir else default_runs_dir()
+    results, notes = collect_results(arguments.runs, runs_dir)
+    outcome = write_report(results, arguments.output)
+    print(f"{len(results)} runs: {', '.join(result.run_id for result in results)}")
+    _print_table(
+        [
+            [
+                row.setting.name,
+                row.setting.preset,
+                row.method,
+                row.selection,
+                f"{row.spread.mean:.1f}",
+                row.spread.over,
+            ]
+            for row in outcome.table_1
+        ],
+        ["dataset", "preset", "method", "selection", "score", "spread over"],
+    )
+    for note in [*notes, *outcome.notes]:
+        print(f"note: {note}")
+    for path in outcome.written:
+        print(f"wrote {path}")
+
+
+def _record(
+    run: str, output: str | None, policy: int | None, steps: int, seed: int | None, device: str
+) -> None:
+    """Write a rerun recording of a run's policy (``p3bench viz``, ``p3bench run --record``) and say what it holds."""
+    from p3bench.viz.recording import record_rollout
+
+    summary = record_rollout(run, output, policy, steps, seed, device)
+    evaluated = (
+        f" (evaluation.json: {summary.evaluated_return:.1f} for this episode)"
+        if summary.evaluated_return is not None
+        else ""
+    )
+    print(f"policy {summary.policy} ({summary.policy_reason}), episode seed {summary.episode_seed}")
+    print(
+        f"real rollout: {summary.real_steps} steps, return {summary.real_return:.1f}{evaluated}, "
+        f"score {summary.real_score:.1f}"
+    )
+    print(
+        f"model: {summary.model_note}"
+        + (f"; {summary.model_steps} model steps" if summary.model_steps else "")
+    )
+    _print_table(
+        [[entity, str(rows)] for entity, rows in summary.entity_rows.items()], ["entity", "steps logged"]
+    )
+    print(f"wrote {summary.path} (open it with 'rerun {summary.path}')")
+
+
+def command_viz(arguments: argparse.Namespace) -> None:
+    _record(
+        arguments.run, arguments.output, arguments.policy, arguments.steps, arguments.seed, arguments.device
+    )
 
 
 def _add_evaluation_options(parser: argparse.ArgumentParser) -> None:
@@ -367,9 +560,11 @@ def build_parser() -> argparse.ArgumentParser:
     data = commands.add_parser("data", help="build, import, list and inspect datasets").add_subparsers(
         dest="data_command", required=True
     )
-    data.add_parser("list", help="the 15 dataset names and their state").set_defaults(
-        function=command_data_list
+    listing = data.add_parser(
+        "list", help="the 15 dataset names and their state, size, behaviour score, hash"
     )
+    listing.add_argument("--markdown", action="store_true", help="print a Markdown table (the README's)")
+    listing.set_defaults(function=command_data_list)
     for verb, function, help_text in (
         ("info", command_data_info, "size, episodes, returns, behaviour score, hash and path"),
         ("build", command_data_build, "build a dataset locally (deterministic)"),
@@ -425,18 +620,51 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     run = commands.add_parser("run", help="run a learner on a dataset and save its pool")
-    run.add_argument("--algo", default="p3", help="p3 or scalarized (baselines: not built yet)")
+    run.add_argument("--algo", default="p3", help="p3, scalarized, mopo, morel, td3bc or bc")
     run.add_argument("--dataset", required=True)
     run.add_argument("--preset", default="paper", help="paper (Tables 3, 4) or quick (minutes, a smoke run)")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--size", type=int, default=None, help="dataset size (default: the preset's)")
     run.add_argument("--device", default="cpu")
     run.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
+    run.add_argument(
+        "--lambda",
+        dest="uncertainty_penalty",
+        type=float,
+        default=None,
+        help="mopo: the penalty lambda of r - lambda u",
+    )
+    run.add_argument(
+        "--pessimism", type=float, default=None, help="morel: threshold = max dataset disagreement / this"
+    )
+    run.add_argument(
+        "--sweep",
+        action="store_true",
+        help="mopo: lambda in {0.1, 0.3, 0.5}; morel: pessimism in {1, 3, 5}; one pool",
+    )
+    run.add_argument(
+        "--updates",
+        type=int,
+        default=None,
+        help="baselines: updates per policy (default: the preset's; paper: published)",
+    )
+    run.add_argument(
+        "--budget-minutes",
+        type=float,
+        default=None,
+        help="baselines: wall-clock limit of the whole run (all policies)",
+    )
     _add_model_caps(run)
     run.add_argument(
         "--eval", action=argparse.BooleanOptionalAction, default=True, help="score the pool at the end"
     )
     _add_evaluation_options(run)
+    run.add_argument(
+        "--record",
+        metavar="FILE.rrd",
+        default=None,
+        help="after the run, write a rerun recording of its policy",
+    )
     run.set_defaults(function=command_run)
 
     evaluate = commands.add_parser("eval", help="score a run's pool in the real environment; FQE selection")
@@ -445,6 +673,41 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--seed", type=int, default=0)
     _add_evaluation_options(evaluate)
     evaluate.set_defaults(function=command_eval)
+
+    tradeoff = commands.add_parser(
+        "fqe-tradeoff", help="FQE rank agreement against critic size and steps, on a scored run"
+    )
+    tradeoff.add_argument("run", help="a run id or directory that 'p3bench eval' has scored")
+    tradeoff.add_argument(
+        "--sizes", default="64x64,256x256", help="critic hidden sizes (default: 64x64,256x256)"
+    )
+    tradeoff.add_argument(
+        "--steps",
+        default="250,500,1000,2000",
+        help="FQE step counts to read V_hat at (default: 250,500,1000,2000)",
+    )
+    tradeoff.add_argument("--device", default="cpu")
+    tradeoff.add_argument("--seed", type=int, default=0)
+    tradeoff.set_defaults(function=command_fqe_tradeoff)
+
+    report = commands.add_parser("report", help="Tables 1 and 2 and Figs. 1/4, 5, 6 from stored results")
+    report.add_argument(
+        "runs", nargs="*", help="run ids or directories (default: every run under --runs-dir)"
+    )
+    report.add_argument("--runs-dir", default=None, help="stored runs (default: reports/runs)")
+    report.add_argument("-o", "--output", default="reports", help="where to write (default: reports/)")
+    report.set_defaults(function=command_report)
+
+    viz = commands.add_parser("viz", help="a rerun recording (.rrd) of a pool policy, real and in the model")
+    viz.add_argument("run", help="a run id or a run directory (with its weights)")
+    viz.add_argument("--policy", type=int, default=None, help="pool index (default: the held-out choice)")
+    viz.add_argument("-o", "--output", default=None, help="FILE.rrd (default: in the run directory)")
+    viz.add_argument("--steps", type=int, default=1000, help="at most this many steps (default: 1000)")
+    viz.add_argument(
+        "--seed", type=int, default=None, help="episode reset seed (default: the evaluation's first)"
+    )
+    viz.add_argument("--device", default="cpu")
+    viz.set_defaults(function=command_viz)
 
     for name, help_text in NOT_BUILT.items():
         sub = commands.add_parser(name, help=f"(not built yet) {help_text}")

@@ -123,8 +123,8 @@ def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path: Path, capsys):
     assert "Did you mean 'hopper-medium'" in capsys.readouterr().err
     assert main(["data", "info", "hopper-random"]) == 1
     assert "p3bench data build hopper-random" in capsys.readouterr().err
-    assert main(["report"]) == 1
-    assert "not built yet" in capsys.readouterr().err
+    assert main(["report", "no-such-run"]) == 1
+    assert "No run 'no-such-run'" in capsys.readouterr().err
     assert main(["eval", "no-such-run"]) == 1
     assert "No run 'no-such-run'" in capsys.readouterr().err
 

@@ -87,8 +87,8 @@ def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
 
 
 def test_unknown_algorithm_is_a_clear_error(capsys):
-    assert main(["run", "--algo", "mopo", "--dataset", "hopper-random"]) == 1
-    assert "not built yet" in capsys.readouterr().err
+    assert main(["run", "--algo", "mopo", "--dataset", "hopper-random", "--lambda", "-1"]) == 1
+    assert "lambda (--lambda) must be a finite number >= 0" in capsys.readouterr().err
     assert main(["run", "--algo", "p4", "--dataset", "hopper-random"]) == 1
     assert "Unknown algorithm 'p4'. Did you mean 'p3'?" in capsys.readouterr().err
 

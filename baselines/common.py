@@ -1,0 +1,431 @@
+"""What every baseline shares: the budget clock, checkpoints, the dataset as tensors, the pool's model
+objectives, and the driver that trains a sweep of Stable-Baselines3 agents with checkpoints and resume.
+
+Model objectives (Eq. 4 of the paper): ``J^r = E[sum_h r_hat]`` and ``J^u = E[sum_h exp(-u / kappa)]`` over
+``H`` model steps from the dataset's initial states, the mean over a batch of rollouts of each policy, so that
+baseline pools can be drawn on P3's axes. All policies and all their rollouts run as one batch of lanes of a
+:class:`~envs.model_env.ModelVectorEnv`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from envs.model_env import ModelVectorEnv
+from p3bench.common.files import atomic_path
+from p3bench.data.dataset import OfflineDataset
+from p3bench.data.policies import BehaviorPolicy
+from p3bench.errors import P3BenchError
+from p3bench.pools import ModulePoolActor
+
+#: Which limit ended a policy's training.
+STOPPED_BY_UPDATES, STOPPED_BY_WALL_CLOCK = "updates", "wall_clock"
+
+
+class BudgetClock:
+    """Wall-clock accounting that survives a resume: ``elapsed`` includes the seconds of earlier sessions.
+
+    :param budget_minutes: the limit of the whole run, or ``None`` for none.
+    :param spent_seconds: seconds already spent before this session (from a checkpoint).
+    """
+
+    def __init__(self, budget_minutes: float | None, spent_seconds: float = 0.0) -> None:
+        self.budget_seconds = None if budget_minutes is None else 60.0 * float(budget_minutes)
+        self._origin = time.perf_counter() - float(spent_seconds)
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self._origin
+
+    def exhausted(self) -> bool:
+        return self.budget_seconds is not None and self.elapsed >= self.budget_seconds
+
+    def share_for(self, remaining_members: int) -> float | None:
+        """The wall-clock deadline (in elapsed seconds) of the next member: an equal share of what is left."""
+        if self.budget_seconds is None:
+            return None
+        left = max(self.budget_seconds - self.elapsed, 0.0)
+        return self.elapsed + left / max(remaining_members, 1)
+
+
+@dataclass
+class BaselineResult:
+    """A finished baseline run: its pool and what was spent making it.
+
+    :param policies: the pool's networks, one per sweep value (one for an unswept run).
+    :param entries: one metadata dict per policy (sweep value, updates, ``objectives`` when a model exists).
+    :param members: per policy: updates, model steps, wall seconds and the limit that stopped it.
+    """
+
+    policies: list[BehaviorPolicy]
+    entries: list[dict[str, Any]]
+    members: list[dict[str, Any]] = field(default_factory=list)
+    wall_seconds: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def updates(self) -> int:
+        return int(sum(member["updates"] for member in self.members))
+
+    @property
+    def model_steps(self) -> int:
+        return int(sum(member.get("model_steps", 0) for member in self.members))
+
+
+# -- data and networks ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TransitionTensors:
+    """The dataset's transitions on ``device``: ``not_done`` is 0 where the environment terminated (a time-out
+    still bootstraps)."""
+
+    observations: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_observations: torch.Tensor
+    not_done: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.rewards.shape[0])
+
+    @classmethod
+    def from_dataset(cls, dataset: OfflineDataset, device: str | torch.device = "cpu") -> TransitionTensors:
+        def tensor(array: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(array, dtype=np.float32), device=device)
+
+        return cls(
+            tensor(dataset.observations),
+            tensor(dataset.actions),
+            tensor(dataset.rewards),
+            tensor(dataset.next_observations),
+            1.0 - tensor(dataset.terminals),
+        )
+
+    def minibatch(self, index: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return (
+            self.observations[index],
+            self.actions[index],
+            self.rewards[index],
+            self.next_observations[index],
+            self.not_done[index],
+        )
+
+
+def deterministic_policy(
+    observation_dim: int,
+    action_dim: int,
+    hidden_sizes: Sequence[int],
+    observation_mean: torch.Tensor | None = None,
+    observation_std: torch.Tensor | None = None,
+) -> BehaviorPolicy:
+    """A ``tanh_gaussian`` :class:`BehaviorPolicy` whose deterministic action ``tanh(mu(s))`` is trained directly
+    (TD3+BC, BC); the log-std head is unused. The normalizer is the dataset's state mean and std when given."""
+    policy = BehaviorPolicy(
+        {
+            "observation_dim": int(observation_dim),
+            "action_dim": int(action_dim),
+            "hidden_sizes": [int(width) for width in hidden_sizes],
+            "activation": "relu",
+            "distribution": "tanh_gaussian",
+            "observation_clip": None,
+        }
+    )
+    with torch.no_grad():
+        if observation_mean is not None:
+            policy.observation_mean.copy_(observation_mean)
+        if observation_std is not None:
+            policy.observation_std.copy_(observation_std)
+    return policy
+
+
+def state_statistics(observations: torch.Tensor, epsilon: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    """The dataset's state mean and std (+ ``epsilon``, TD3+BC's normalization)."""
+    return observations.mean(0), observations.std(0) + epsilon
+
+
+class TwinCritic(nn.Module):
+    """``count`` Q MLPs computed together: every layer is one ``baddbmm`` over weights ``[count, in, out]``.
+
+    Initialized like ``nn.Linear`` (uniform in +-1/sqrt(fan_in)). :meth:`forward` returns ``[count, B]``.
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        hidden_sizes: Sequence[int],
+        count: int = 2,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        widths = [observation_dim + action_dim, *hidden_sizes, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(widths[:-1], widths[1:], strict=True):
+            bound = 1.0 / math.sqrt(fan_in)
+            weight = (torch.rand(count, fan_in, fan_out, generator=generator) * 2 - 1) * bound
+            bias = (torch.rand(count, 1, fan_out, generator=generator) * 2 - 1) * bound
+            self.weights.append(nn.Parameter(weight))
+            self.biases.append(nn.Parameter(bias))
+        self.count = count
+
+    def forward(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        hidden = torch.cat([observations, actions], dim=-1).unsqueeze(0).expand(self.count, -1, -1)
+        last = len(self.weights) - 1
+        for layer, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+            hidden = torch.baddbmm(bias, hidden, weight)
+            if layer < last:
+                hidden = torch.relu(hidden)
+        return hidden.squeeze(-1)
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """Polyak averaging ``target <- (1 - tau) target + tau source``, one fused op per parameter list."""
+    target_parameters = list(target.parameters())
+    torch._foreach_lerp_(target_parameters, list(source.parameters()), tau)
+
+
+# -- checkpoints ----------------------------------------------------------------------------------------------
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """Write a learner checkpoint atomically (a crash never leaves a half-written one)."""
+    with atomic_path(path) as temporary:
+        torch.save(payload, temporary)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any] | None:
+    """The checkpoint at ``path``, or ``None`` when there is none."""
+    if not path.exists():
+        return None
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError) as error:
+        raise P3BenchError(
+            f"Cannot read the checkpoint {path} ({type(error).__name__}).",
+            "delete the run directory and start the run afresh.",
+        ) from error
+
+
+def policy_state(policy: BehaviorPolicy) -> dict[str, Any]:
+    return {
+        "architecture": policy.architecture,
+        "state_dict": {key: value.detach().cpu().clone() for key, value in policy.state_dict().items()},
+    }
+
+
+def policy_from_state(payload: dict[str, Any]) -> BehaviorPolicy:
+    policy = BehaviorPolicy(payload["architecture"])
+    policy.load_state_dict(payload["state_dict"])
+    return policy.eval()
+
+
+# -- model objectives (Eq. 4) ------------------------------------------------------------------------------------
+@torch.no_grad()
+def model_objectives(
+    model: Any,
+    env: str,
+    policies: Sequence[BehaviorPolicy],
+    start_observations: np.ndarray,
+    episodes: int,
+    horizon: int,
+    kappa: float = 1.5,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+) -> list[list[float]]:
+    """``[J^r, J^u]`` of every policy: the mean over ``episodes`` model rollouts of its deterministic action.
+
+    Every policy's rollouts are lanes of one :class:`ModelVectorEnv` (``len(policies) x episodes`` lanes, one
+    model step per time step for all of them); a lane's sums stop at the end of its first episode (horizon
+    ``H``, the task's termination, or an invalid prediction).
+
+    :param start_observations: rho_0 hat, the dataset's initial observations.
+    """
+    count = len(policies)
+    lanes = count * int(episodes)
+    vector = ModelVectorEnv(
+        model, env, start_observations, num_envs=lanes, horizon=horizon, kappa=kappa, device=device
+    )
+    actor = ModulePoolActor(list(policies), device)
+    policy_index = torch.arange(count, device=actor.device).repeat_interleave(int(episodes))
+    observations, _ = vector.reset(seed=seed)
+    totals = np.zeros((lanes, 2), dtype=np.float64)
+    running = np.ones(lanes, dtype=bool)
+    for _ in range(int(horizon)):
+        actions = actor.act(policy_index, torch.as_tensor(observations, device=actor.device))
+        observations, reward, terminated, truncated, _ = vector.step(actions)
+        totals[running] += reward[running]
+        running &= ~(terminated | truncated)
+        if not running.any():
+            break
+    return totals.reshape(count, int(episodes), 2).mean(1).tolist()
+
+
+# -- a sweep of Stable-Baselines3 agents ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SB3Member:
+    """How to make, restore and count one SB3 agent of a sweep.
+
+    :param build: a fresh agent for a sweep value (including any behaviour-cloning start).
+    :param restore: the agent of a sweep value from its saved files (``agent.zip`` and, where the learner has
+        one, ``replay.pkl``), bound to a fresh environment.
+    :param updates_done: the agent's count of updates (the budget's unit).
+    :param steps_for: environment steps that ``learn`` still needs, from the agent's current state, to reach a
+        given update count (an upper bound: the budget callback stops it exactly).
+    :param saves_replay: whether the checkpoint includes the replay buffer (off-policy learners).
+    """
+
+    build: Callable[[float], Any]
+    restore: Callable[[float, Path, Path | None], Any]
+    updates_done: Callable[[Any], int]
+    steps_for: Callable[[Any, int], int]
+    saves_replay: bool
+
+
+def _stop_callback(
+    member_updates: int,
+    deadline: float | None,
+    clock: BudgetClock,
+    checkpoint_every: int,
+    save: Callable[[Any], None],
+    updates_done: Callable[[Any], int],
+    bar: tqdm,
+) -> Any:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class BudgetCallback(BaseCallback):
+        """Stops ``learn`` at the update budget or the wall-clock deadline; checkpoints on the way."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.stopped_by: str | None = None
+            self.last_saved = -1
+
+        def _on_step(self) -> bool:
+            done = updates_done(self.model)
+            if done > bar.n:
+                bar.update(done - bar.n)
+            if done >= member_updates:
+                self.stopped_by = STOPPED_BY_UPDATES
+                return False
+            if deadline is not None and clock.elapsed >= deadline:
+                self.stopped_by = STOPPED_BY_WALL_CLOCK
+                return False
+            if done // checkpoint_every > self.last_saved // checkpoint_every and done > 0:
+                save(self.model)
+                self.last_saved = done
+            return True
+
+    return BudgetCallback()
+
+
+def train_sb3_sweep(
+    name: str,
+    sweep_key: str,
+    values: Sequence[float],
+    member: SB3Member,
+    member_updates: int,
+    checkpoint_every: int,
+    budget_minutes: float | None,
+    checkpoint_path: Path,
+    resume: bool,
+) -> tuple[list[BehaviorPolicy], list[dict[str, Any]], BudgetClock]:
+    """Train one SB3 agent per sweep value, one after another, with checkpoints and resume.
+
+    ``checkpoint_path`` (``checkpoint.pt``) records the finished members (their exported policies and budget
+    accounting) and the member in progress, whose agent (and replay buffer) files sit beside it, named by
+    their update count and written before the checkpoint that points to them. A wall-clock budget is shared
+    out as the run goes: each member gets an equal share of what is left.
+
+    :return: the exported policies, one dict per member (``sweep_key`` value, updates, model steps, wall
+        seconds, ``stopped_by``), and the clock.
+    """
+    from p3bench.data.policies import export_sb3_policy
+
+    state = load_checkpoint(checkpoint_path) if resume else None
+    state = state or {"finished": [], "current": None, "wall_seconds": 0.0}
+    clock = BudgetClock(budget_minutes, state["wall_seconds"])
+    directory = checkpoint_path.parent
+
+    def write_state() -> None:
+        state["wall_seconds"] = clock.elapsed
+        save_checkpoint(checkpoint_path, state)
+
+    for index, value in enumerate(values):
+        if index < len(state["finished"]):
+            continue
+        current = state["current"] if state["current"] and state["current"]["index"] == index else None
+        if current is not None:
+            agent = member.restore(
+                value,
+                directory / current["agent"],
+                directory / current["replay"] if current.get("replay") else None,
+            )
+            started = clock.elapsed - current["wall_seconds"]
+        else:
+            agent = member.build(value)
+            started = clock.elapsed
+        deadline = clock.share_for(len(values) - index)
+
+        def save(agent: Any, index: int = index, started: float = started) -> None:
+            done = member.updates_done(agent)
+            files = {"agent": f"member{index}-agent-{done}.zip"}
+            with atomic_path(directory / files["agent"]) as temporary, temporary.open("wb") as handle:
+                agent.save(handle)
+            if member.saves_replay:
+                files["replay"] = f"member{index}-replay-{done}.pkl"
+                with atomic_path(directory / files["replay"]) as temporary, temporary.open("wb") as handle:
+                    agent.save_replay_buffer(handle)
+            previous = state["current"]
+            state["current"] = {"index": index, "wall_seconds": clock.elapsed - started, **files}
+            write_state()
+            for key in ("agent", "replay"):  # the files of the previous checkpoint are no longer pointed to
+                if previous and previous.get(key) and previous[key] != files.get(key):
+                    (directory / previous[key]).unlink(missing_ok=True)
+
+        label = f"{name} {sweep_key}={value:g}"
+        with tqdm(total=member_updates, initial=member.updates_done(agent), desc=label, unit="update") as bar:
+            callback = _stop_callback(
+                member_updates, deadline, clock, checkpoint_every, save, member.updates_done, bar
+            )
+            callback.last_saved = member.updates_done(agent)
+            if member.updates_done(agent) < member_updates and not (
+                deadline is not None and clock.elapsed >= deadline
+            ):
+                steps = member.steps_for(agent, member_updates)
+                agent.learn(steps, callback=callback, reset_num_timesteps=current is None)
+            stopped_by = callback.stopped_by
+            if stopped_by is None:
+                stopped_by = (
+                    STOPPED_BY_UPDATES
+                    if member.updates_done(agent) >= member_updates
+                    else STOPPED_BY_WALL_CLOCK
+                )
+        policy = export_sb3_policy(agent)
+        state["finished"].append(
+            {
+                "policy": policy_state(policy),
+                sweep_key: float(value),
+                "updates": int(member.updates_done(agent)),
+                "model_steps": int(agent.num_timesteps),
+                "wall_seconds": clock.elapsed - started,
+                "stopped_by": stopped_by,
+            }
+        )
+        previous = state["current"]
+        state["current"] = None
+        write_state()
+        for key in ("agent", "replay"):
+            if previous and previous.get(key):
+                (directory / previous[key]).unlink(missing_ok=True)
+    policies = [policy_from_state(item["policy"]) for item in state["finished"]]
+    members = [{key: value for key, value in item.items() if key != "policy"} for item in state["finished"]]
+    return policies, members, clock

@@ -1,0 +1,446 @@
+"""Baselines: each learner improves on its start where the answer is known, MOPO's buffer mixes exactly, MOReL
+halts exactly, resume equals an uninterrupted run (TD3+BC, BC) or continues it (MOPO), and bad input is refused.
+
+The learned model is replaced by small analytic models with the ensemble's ``step`` interface (next state =
+state, reward / uncertainty / disagreement known functions of the action), so the optimum is known in closed
+form; the task is ``halfcheetah``, whose termination function only checks that observations are finite.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from baselines.bc import train_bc
+from baselines.common import TransitionTensors, deterministic_policy, model_objectives
+from baselines.config import BCConfig, MOPOConfig, MOReLConfig, TD3BCConfig, baseline_config
+from baselines.mopo import MixedReplayBuffer, train_mopo
+from baselines.morel import dataset_max_disagreement, halting_threshold, pessimistic_vec_env, train_morel
+from baselines.td3bc import train_td3bc
+from p3bench.cli import main
+from p3bench.data.dataset import OfflineDataset
+from p3bench.dynamics.ensemble import StepResult
+from p3bench.errors import P3BenchError
+from tests.conftest import write_d4rl_file
+
+ActionFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def _zero(observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    return torch.zeros(actions.shape[0])
+
+
+class AnalyticModel:
+    """The ensemble's ``step`` interface with known reward, uncertainty and disagreement; the state stays put.
+
+    :param interrupt_after: raise ``KeyboardInterrupt`` on this many-plus-one-th step (to test resume).
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        reward: ActionFunction,
+        uncertainty: ActionFunction = _zero,
+        disagreement: ActionFunction = _zero,
+        interrupt_after: int | None = None,
+    ) -> None:
+        self.observation_dim, self.action_dim, self.elites = observation_dim, action_dim, 2
+        self.reward, self.uncertainty, self.disagreement = reward, uncertainty, disagreement
+        self.interrupt_after, self.calls = interrupt_after, 0
+
+    def step(
+        self,
+        observations: torch.Tensor,
+        actions: torch.Tensor,
+        elite_choice: torch.Tensor,
+        noise: torch.Tensor,
+    ) -> StepResult:
+        self.calls += 1
+        if self.interrupt_after is not None and self.calls > self.interrupt_after:
+            raise KeyboardInterrupt
+        return StepResult(
+            next_observations=observations.clone(),
+            rewards=self.reward(observations, actions),
+            uncertainty=self.uncertainty(observations, actions),
+            disagreement=self.disagreement(observations, actions),
+            invalid=torch.zeros(actions.shape[0], dtype=torch.bool),
+        )
+
+
+def _dataset(
+    length: int = 400,
+    observation_dim: int = 2,
+    action_dim: int = 1,
+    seed: int = 0,
+    actions: np.ndarray | None = None,
+    rewards: np.ndarray | None = None,
+    terminal_every: int = 0,
+) -> OfflineDataset:
+    rng = np.random.default_rng(seed)
+    observations = rng.standard_normal((length, observation_dim)).astype(np.float32)
+    if actions is None:
+        actions = rng.uniform(-1, 1, (length, action_dim)).astype(np.float32)
+    terminals = np.zeros(length, bool)
+    if terminal_every:
+        terminals[terminal_every - 1 :: terminal_every] = True
+    timeouts = np.zeros(length, bool)
+    timeouts[9::10] = ~terminals[9::10]
+    return OfflineDataset(
+        observations=observations,
+        actions=actions.astype(np.float32),
+        rewards=(rewards if rewards is not None else np.zeros(length)).astype(np.float32),
+        next_observations=rng.standard_normal((length, observation_dim)).astype(np.float32),
+        terminals=terminals,
+        timeouts=timeouts,
+    )
+
+
+# -- MOPO --------------------------------------------------------------------------------------------------------
+def test_mopo_buffer_mixes_real_and_model_transitions_exactly_per_batch():
+    observation_space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+    buffer = MixedReplayBuffer(400, observation_space, action_space, "cpu", n_envs=4, real_ratio=0.05, seed=3)
+    for _ in range(50):  # model transitions are marked by observation -1, reward -7
+        buffer.add(
+            -np.ones((4, 2)), -np.ones((4, 2)), np.zeros((4, 1)), -7 * np.ones(4), np.zeros(4), [{}] * 4
+        )
+    real = _dataset(length=30, rewards=np.arange(30.0), terminal_every=3)
+    real.observations[:] = np.abs(real.observations) + 1.0  # real transitions: observations > 0
+    buffer.attach_real(TransitionTensors.from_dataset(real))
+    for batch_size in (256, 100, 20, 64, 1):
+        for _ in range(5):
+            batch = buffer.sample(batch_size)
+            is_real = batch.observations[:, 0] > 0
+            assert batch.observations.shape == (batch_size, 2)
+            assert int(is_real.sum()) == round(0.05 * batch_size) == buffer.real_count(batch_size)
+            assert torch.all(batch.rewards[~is_real] == -7)
+            # real rows keep the dataset's own (unpenalized) reward and terminal flag
+            rows = batch.rewards[is_real, 0].long()
+            assert torch.all(batch.dones[is_real, 0] == torch.as_tensor(real.terminals)[rows].float())
+    # pickled (SB3's save_replay_buffer) without the dataset, and the real rows' random stream survives
+    restored = pickle.loads(pickle.dumps(buffer))
+    assert restored.real is None
+    restored.attach_real(TransitionTensors.from_dataset(real))
+    torch.testing.assert_close(restored.sample(200).rewards[-10:], buffer.sample(200).rewards[-10:])
+
+
+def test_mopo_sac_improves_on_its_start_towards_the_known_penalized_optimum(tmp_path):
+    # r = -(a - 0.8)^2, u = a^2: MOPO's r - lambda u with lambda = 1 peaks at a* = 0.8 / (1 + lambda) = 0.4
+    model = AnalyticModel(2, 1, lambda s, a: -((a[:, 0] - 0.8) ** 2), lambda s, a: a[:, 0] ** 2)
+    data = _dataset(rewards=np.zeros(400))
+    data.rewards[:] = -((data.actions[:, 0] - 0.8) ** 2)
+    config = MOPOConfig(
+        rollout_length=5,
+        uncertainty_penalty=1.0,
+        updates=500,
+        rollout_envs=16,
+        gradient_steps=2,
+        model_buffer_size=4000,
+        batch_size=64,
+        hidden_sizes=(32, 32),
+        learning_rate=3e-3,
+        checkpoint_every=10_000,
+    )
+    policies, members, _ = train_mopo(
+        data, "halfcheetah", model, config, 0, "cpu", tmp_path / "checkpoint.pt"
+    )
+    assert members[0]["updates"] == 500 and members[0]["stopped_by"] == "updates"
+    assert members[0]["lambda"] == 1.0 and members[0]["model_steps"] > 0
+    states = torch.as_tensor(data.observations)
+    action = policies[0].deterministic_action(states)[:, 0].detach()
+
+    def penalized(a: torch.Tensor) -> float:
+        return float((-((a - 0.8) ** 2) - a**2).mean())
+
+    assert penalized(action) > penalized(torch.zeros_like(action)) + 0.1  # SAC starts near a = 0
+    assert abs(float(action.mean()) - 0.4) < 0.2
+
+
+def test_mopo_resume_continues_from_its_checkpoint(tmp_path):
+    def reward(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return -(a[:, 0] ** 2)
+
+    config = MOPOConfig(
+        updates=60,
+        rollout_envs=8,
+        gradient_steps=2,
+        model_buffer_size=1000,
+        batch_size=32,
+        hidden_sizes=(16, 16),
+        checkpoint_every=20,
+        sweep=(0.1, 0.3),
+    )
+    data = _dataset()
+    path = tmp_path / "checkpoint.pt"
+    interrupted = AnalyticModel(2, 1, reward, interrupt_after=50)  # member 0 is at 60+ updates by then
+    with pytest.raises(KeyboardInterrupt):
+        train_mopo(data, "halfcheetah", interrupted, config, 0, "cpu", path, resume=False)
+    state = torch.load(path, weights_only=False)
+    assert len(state["finished"]) == 1 and state["current"]["index"] == 1
+    assert (tmp_path / state["current"]["agent"]).exists() and (
+        tmp_path / state["current"]["replay"]
+    ).exists()
+    saved_updates = int(state["current"]["agent"].split("-")[-1].removesuffix(".zip"))
+    assert saved_updates >= 20
+    resumed_model = AnalyticModel(2, 1, reward)
+    policies, members, _ = train_mopo(data, "halfcheetah", resumed_model, config, 0, "cpu", path, resume=True)
+    assert [member["lambda"] for member in members] == [0.1, 0.3] and len(policies) == 2
+    assert [member["updates"] for member in members] == [60, 60]
+    # the resumed member continued from its checkpoint: it needed fewer model steps than a fresh start
+    fresh = AnalyticModel(2, 1, reward)
+    single = dataclasses.replace(config, sweep=(0.3,))
+    train_mopo(data, "halfcheetah", fresh, single, 0, "cpu", tmp_path / "fresh.pt")
+    assert resumed_model.calls < fresh.calls
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix in (".zip", ".pkl")) == []
+
+
+# -- MOReL -------------------------------------------------------------------------------------------------------
+def test_morel_threshold_is_the_dataset_maximum_and_halting_is_exact_with_the_penalty():
+    model = AnalyticModel(2, 1, lambda s, a: 1.0 + a[:, 0], disagreement=lambda s, a: a[:, 0].abs())
+    data = _dataset(length=103)
+    tensors = TransitionTensors.from_dataset(data)
+    largest = dataset_max_disagreement(model, tensors.observations, tensors.actions, batch_size=10)
+    assert largest == pytest.approx(float(np.abs(data.actions).max()), abs=0)
+    assert model.calls == 11  # ceil(103 / 10) batches, no loop per transition
+    threshold = halting_threshold(largest, 2.0)
+    assert threshold == pytest.approx(largest / 2.0)
+    config = MOReLConfig(envs=5, horizon=50, halt_penalty=25.0)
+    env = pessimistic_vec_env(model, "halfcheetah", data.initial_observations, config, threshold, "cpu")
+    env.seed(0)
+    env.reset()
+    actions = np.array([[0.0], [threshold * 0.999], [threshold], [threshold * 1.001], [-1.0]], np.float32)
+    _, rewards, dones, infos = env.step(actions)
+    halted = np.abs(actions[:, 0]) > threshold  # strictly above the threshold
+    np.testing.assert_array_equal(dones, halted)
+    np.testing.assert_allclose(rewards[halted], -25.0)
+    np.testing.assert_allclose(rewards[~halted], 1.0 + actions[~halted, 0], rtol=1e-6)
+    assert all(not infos[lane]["TimeLimit.truncated"] for lane in np.flatnonzero(halted))  # terminated
+    with pytest.raises(P3BenchError, match="pessimism"):
+        halting_threshold(largest, 0.0)
+
+
+def test_morel_ppo_improves_on_its_behaviour_cloned_start(tmp_path):
+    # reward a, disagreement |a|: the data's actions lie in [-0.5, 0.5], so the threshold (pessimism 1) is
+    # max |a| ~ 0.5; BC starts at the data's mean action 0 (reward 0); the best policy sits just below 0.5
+    model = AnalyticModel(2, 1, lambda s, a: a[:, 0], disagreement=lambda s, a: a[:, 0].abs())
+    rng = np.random.default_rng(1)
+    data = _dataset(length=500, actions=rng.uniform(-0.5, 0.5, (500, 1)))
+    config = MOReLConfig(
+        pessimism=1.0,
+        halt_penalty=5.0,
+        horizon=10,
+        updates=20,
+        envs=32,
+        steps_per_env=32,
+        epochs=5,
+        batch_size=256,
+        hidden_sizes=(32, 32),
+        initial_log_std=-1.0,
+        learning_rate=3e-3,
+        behavior_cloning_steps=300,
+        checkpoint_every=100,
+    )
+    policies, members, _, extra = train_morel(
+        data, "halfcheetah", model, config, 0, "cpu", tmp_path / "checkpoint.pt"
+    )
+    threshold = members[0]["threshold"]
+    assert threshold == pytest.approx(extra["max_disagreement"]) and threshold == pytest.approx(0.5, abs=0.01)
+    assert members[0]["behavior_cloning_loss"] < 0.1  # the clone fits the data's mean action
+    action = policies[0].deterministic_action(torch.as_tensor(data.observations))[:, 0].detach()
+    per_step = torch.where(action.abs() > threshold, torch.full_like(action, -5.0), action)
+    assert float(per_step.mean()) > 0.1  # the cloned start (mean action ~0) earns about 0 per step
+
+
+# -- TD3+BC and BC ---------------------------------------------------------------------------------------------------
+def _bandit(
+    length: int = 2000, seed: int = 0
+) -> tuple[OfflineDataset, Callable[[torch.Tensor], torch.Tensor]]:
+    """One-step episodes; reward -(a - target(s))^2 with target(s) = 0.7 tanh(s_0); uniform random data."""
+
+    def target(observations: torch.Tensor) -> torch.Tensor:
+        return 0.7 * torch.tanh(observations[:, :1])
+
+    data = _dataset(length=length, seed=seed, terminal_every=1)
+    data.timeouts[:] = False
+    data.rewards[:] = -((data.actions - target(torch.as_tensor(data.observations)).numpy()) ** 2)[:, 0]
+    return data, target
+
+
+def test_td3bc_improves_on_its_starting_policy():
+    data, target = _bandit()
+    tensors = TransitionTensors.from_dataset(data)
+    config = TD3BCConfig(updates=1500, batch_size=128, hidden_sizes=(64, 64), learning_rate=1e-3)
+    states = torch.as_tensor(np.random.default_rng(5).standard_normal((500, 2)), dtype=torch.float32)
+
+    def true_reward(policy: torch.nn.Module) -> float:
+        return float(-((policy.deterministic_action(states).detach() - target(states)) ** 2).mean())
+
+    start, _ = train_td3bc(tensors, TD3BCConfig(updates=1, hidden_sizes=(64, 64)), 0)
+    trained, accounting = train_td3bc(tensors, config, 0)
+    assert accounting["updates"] == 1500 and accounting["stopped_by"] == "updates"
+    assert true_reward(trained) > true_reward(start) + 0.05
+    assert true_reward(trained) > -0.05  # the optimum is 0; uniform random actions score about -0.5
+
+
+def test_bc_recovers_a_known_behaviour_policy():
+    rng = np.random.default_rng(2)
+    weight = torch.tensor([[0.9, -0.4], [0.3, 0.8], [-0.5, 0.2]])
+
+    def behaviour(observations: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(observations @ weight.T)
+
+    observations = rng.standard_normal((3000, 2)).astype(np.float32)
+    data = _dataset(length=3000, action_dim=3, actions=behaviour(torch.as_tensor(observations)).numpy())
+    data.observations[:] = observations
+    config = BCConfig(updates=1500, hidden_sizes=(64, 64), learning_rate=1e-3)
+    policy, accounting = train_bc(TransitionTensors.from_dataset(data), config, 0)
+    fresh = torch.as_tensor(rng.standard_normal((1000, 2)), dtype=torch.float32)
+    error = float((policy.deterministic_action(fresh).detach() - behaviour(fresh)).pow(2).mean())
+    assert error < 5e-3 and accounting["loss"] < 5e-3
+
+
+@pytest.mark.parametrize("learner", ["td3bc", "bc"])
+def test_resume_equals_an_uninterrupted_run(tmp_path, learner):
+    data, _ = _bandit(length=300)
+    tensors = TransitionTensors.from_dataset(data)
+    if learner == "td3bc":
+        train, config = (
+            train_td3bc,
+            TD3BCConfig(updates=40, batch_size=32, hidden_sizes=(16, 16), checkpoint_every=10),
+        )
+    else:
+        train, config = (
+            train_bc,
+            BCConfig(updates=40, batch_size=32, hidden_sizes=(16, 16), checkpoint_every=10),
+        )
+    whole, _ = train(tensors, config, 3, checkpoint_path=tmp_path / "whole.pt")
+
+    def interrupt(update: int) -> None:
+        if update == 23:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(tensors, config, 3, checkpoint_path=tmp_path / "parts.pt", on_update=interrupt)
+    assert torch.load(tmp_path / "parts.pt", weights_only=False)["update"] == 20
+    resumed, accounting = train(tensors, config, 3, checkpoint_path=tmp_path / "parts.pt", resume=True)
+    assert accounting["updates"] == 40
+    for key, value in whole.state_dict().items():
+        torch.testing.assert_close(resumed.state_dict()[key], value, rtol=0, atol=0)
+
+
+def test_a_wall_clock_budget_stops_training_and_says_so():
+    data, _ = _bandit(length=300)
+    config = TD3BCConfig(updates=10**7, batch_size=32, hidden_sizes=(8, 8), budget_minutes=0.2 / 60)
+    _, accounting = train_td3bc(TransitionTensors.from_dataset(data), config, 0)
+    assert accounting["stopped_by"] == "wall_clock" and 0 < accounting["updates"] < 10**7
+    assert 0.2 <= accounting["wall_seconds"] < 2.0
+
+
+# -- the pool's model objectives -------------------------------------------------------------------------------------
+def test_model_objectives_are_eq4_sums_over_the_horizon():
+    kappa = 1.5
+    # reward = the action, u = kappa ln 2 so exp(-u / kappa) = 1/2; no termination: every rollout runs H = 7
+    model = AnalyticModel(
+        2, 1, lambda s, a: a[:, 0], lambda s, a: torch.full((a.shape[0],), kappa * np.log(2.0))
+    )
+    policies = []
+    for bias in (0.0, 0.5):
+        policy = deterministic_policy(2, 1, (4,))
+        with torch.no_grad():  # a constant action: tanh(bias)
+            for parameter in policy.parameters():
+                parameter.zero_()
+            policy.mean_head.bias.fill_(float(np.arctanh(bias)))
+        policies.append(policy)
+    objectives = model_objectives(model, "halfcheetah", policies, _dataset().observations, 5, 7, kappa)
+    np.testing.assert_allclose(objectives, [[0.0, 3.5], [3.5, 3.5]], atol=1e-5)
+
+
+# -- the run command --------------------------------------------------------------------------------------------------
+def test_bad_input_is_a_clear_error_before_any_work(capsys, p3bench_home):
+    cases = [
+        (["--algo", "mopoo"], "Unknown algorithm 'mopoo'. Did you mean 'mopo'?"),
+        (["--algo", "mopo", "--lambda", "-1"], "lambda (--lambda) must be a finite number >= 0, got -1.0"),
+        (["--algo", "mopo", "--lambda", "nan"], "lambda (--lambda) must be a finite number"),
+        (["--algo", "morel", "--pessimism", "0"], "pessimism (--pessimism) must be a finite number > 0"),
+        (["--algo", "morel", "--lambda", "0.3"], "--lambda does not apply to --algo morel"),
+        (["--algo", "mopo", "--sweep", "--lambda", "0.3"], "cannot also take --lambda"),
+        (["--algo", "td3bc", "--sweep"], "--sweep does not apply to --algo td3bc"),
+        (["--algo", "p3", "--updates", "10"], "--updates does not apply to --algo p3"),
+        (["--algo", "bc", "--updates", "0"], "updates must be >= 1"),
+        (["--algo", "bc", "--budget-minutes", "-2"], "--budget-minutes must be a finite number > 0"),
+    ]
+    for arguments, message in cases:
+        assert main(["run", "--dataset", "hopper-random", *arguments]) == 1
+        assert message in capsys.readouterr().err
+    assert not (p3bench_home / "datasets").exists()  # refused before anything was built
+    with pytest.raises(P3BenchError, match="mopo has no setting lamda"):
+        baseline_config("mopo", "hopper-random", "quick", lamda=0.3)
+
+
+def test_run_dispatches_baselines_with_record_pool_objectives_and_resume(tmp_path, p3bench_home):
+    from p3bench.common.files import read_json
+    from p3bench.data.importers import import_d4rl
+    from p3bench.experiment import run_learner
+    from p3bench.pools import load_pool_actor
+
+    write_d4rl_file(tmp_path / "hopper.hdf5", length=600)
+    import_d4rl(tmp_path / "hopper.hdf5", "hopper-medium")
+    name, caps = "hopper-medium@d4rl", {"max_epochs": 2}
+    tiny = {"hidden_sizes": (8, 8), "objective_episodes": 3, "objective_horizon": 5}
+    # model-free first: no model is cached yet, so the pool has no model objectives
+    bc = run_learner("bc", name, "quick", overrides={**tiny, "updates": 20}, model_overrides=caps)
+    assert (
+        "objectives" not in read_json(bc.directory / "pool.json")["entries"][0] and bc.record["model"] is None
+    )
+    morel = run_learner(
+        "morel",
+        name,
+        "quick",
+        overrides={
+            **tiny,
+            "sweep": (1.0, 5.0),
+            "updates": 1,
+            "envs": 4,
+            "steps_per_env": 16,
+            "batch_size": 32,
+            "behavior_cloning_steps": 5,
+        },
+        model_overrides=caps,
+    )
+    record = read_json(morel.directory / "run.json")
+    assert morel.directory.name == "morel-hopper-medium_at_d4rl-quick-s0-sweep"
+    assert record["status"] == "complete" and record["config"]["sweep"] == [1.0, 5.0]
+    assert record["dataset"]["content_hash"] and record["package_versions"]["stable-baselines3"]
+    assert record["budget"]["real_steps"] == 0 and record["budget"]["model_steps"] > 0
+    assert record["budget"]["updates_by_policy"] == [1, 1] and record["budget"]["stopped_by"] == "updates"
+    actor, entries = load_pool_actor(morel.directory)
+    assert actor.policy_count == 2 and [entry["pessimism"] for entry in entries] == [1.0, 5.0]
+    assert all(len(entry["objectives"]) == 2 for entry in entries)
+    # now the model is cached: TD3+BC's pool gets objectives; a second start needs --resume
+    td3bc = run_learner("td3bc", name, "quick", overrides={**tiny, "updates": 30}, model_overrides=caps)
+    assert len(read_json(td3bc.directory / "pool.json")["entries"][0]["objectives"]) == 2
+    with pytest.raises(P3BenchError, match="--resume"):
+        run_learner("td3bc", name, "quick", overrides={**tiny, "updates": 30}, model_overrides=caps)
+    longer = run_learner(
+        "td3bc", name, "quick", resume=True, overrides={**tiny, "updates": 50}, model_overrides=caps
+    )
+    assert longer.record["budget"]["total_updates"] == 50  # resumed at 30, not restarted
+    # scalarized goes through the same dispatch (P3's own code)
+    p3_tiny = {
+        "perturbations": 2,
+        "horizon": 5,
+        "reference_count": 2,
+        "guided_updates": 2,
+        "extension_updates": 1,
+        "behavior_cloning_steps": 5,
+        "hidden_sizes": (8, 8),
+    }
+    scalarized = run_learner("scalarized", name, "quick", overrides=p3_tiny, model_overrides=caps)
+    assert scalarized.record["config"]["scalarization"] is True and scalarized.record["pool_size"] == 4

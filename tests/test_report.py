@@ -1,0 +1,324 @@
+"""``p3bench report`` (issue #6): Tables 1 and 2, the FQE compute table and the figures, from stored results."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from p3bench.cli import main
+from p3bench.common.files import write_json
+from p3bench.errors import P3BenchError
+from p3bench.p3.config import p3_config
+from p3bench.report.build import write_report
+from p3bench.report.results import collect_results, p3_config_changes
+from p3bench.report.statistics import bootstrap_interval, summarize
+
+EPISODES, SELECTION_EPISODES = 4, 1
+
+
+def write_run(
+    root: Path,
+    run_id: str,
+    scores: list[list[float]],
+    *,
+    algorithm: str = "p3",
+    seed: int = 0,
+    config: dict | None = None,
+    held_out: int = 0,
+    online: int = 0,
+    fqe: int = 0,
+    extra_entry: dict | None = None,
+) -> Path:
+    """A run directory with run.json, pool.json and evaluation.json of known per-episode scores ``[M][E]``."""
+    directory = root / run_id
+    directory.mkdir(parents=True)
+    count = len(scores)
+    write_json(
+        directory / "run.json",
+        {
+            "algorithm": algorithm,
+            "preset": "quick",
+            "seed": seed,
+            "run_id": run_id,
+            "dataset": {
+                "name": "hopper-random",
+                "size": 50_000,
+                "source": "built",
+                "behavior_normalized_score": 1.25,
+                "generator_version": 1,
+                "content_hash": "abc",
+            },
+            "config": config if config is not None else p3_config("hopper", "quick").as_dict(),
+            "budget": {
+                "total_updates": 90,
+                "model_steps": 1_000_000 * (seed + 1),
+                "real_steps": 0,
+                "learner_wall_seconds": 60.0,
+                "model_wall_seconds": 30.0,
+            },
+        },
+    )
+    entries = [
+        {"policy": index, "objectives": [100.0 + 10 * index, 50.0 - index], **(extra_entry or {})}
+        for index in range(count)
+    ]
+    write_json(directory / "pool.json", {"kind": "flat_mlp", "entries": entries})
+    policies = [
+        {
+            "index": index,
+            "scores": row,
+            "returns": [10.0 * value for value in row],
+            "lengths": [1000] * EPISODES,
+            "score_mean": float(np.mean(row)),
+            "score_std": float(np.std(row)),
+            "fqe_value": float(count - index),
+        }
+        for index, row in enumerate(scores)
+    ]
+
+    def selection(policy: int, report: list[int], cost: int) -> dict:
+        chosen = np.array(scores[policy])[report]
+        return {
+            "policy": policy,
+            "report_episodes": report,
+            "selection_episodes": [],
+            "selection_real_steps": cost,
+            "score_mean": float(chosen.mean()),
+            "score_std": float(chosen.std()),
+        }
+
+    everything = list(range(EPISODES))
+    write_json(
+        directory / "evaluation.json",
+        {
+            "env": "hopper",
+            "seed": seed,
+            "episode_seeds": list(range(EPISODES)),
+            "policies": policies,
+            "selections": {
+                "held_out": selection(
+                    held_out, everything[SELECTION_EPISODES:], 1000 * SELECTION_EPISODES * count
+                ),
+                "online": selection(online, everything, 1000 * EPISODES * count),
+                "fqe": selection(fqe, everything, 0),
+            },
+            "fqe": {
+                "config": {"hidden_sizes": [64, 64], "steps": 1000},
+                "values": [p["fqe_value"] for p in policies],
+            },
+            "metrics": {"spearman_rho": -0.5 + 0.1 * seed, "kendall_tau": -0.4, "regret_at_1": 0.1},
+        },
+    )
+    return directory
+
+
+def _csv_rows(path: Path) -> list[dict[str, str]]:
+    return list(csv.DictReader(io.StringIO(path.read_text())))
+
+
+@pytest.fixture
+def runs(tmp_path: Path) -> Path:
+    """Three P3 seeds, a MOPO sweep, a TD3+BC policy, a no-StateNorm ablation and a scalarized run."""
+    root = tmp_path / "runs"
+    # held-out reports episodes 1..3 of policy 1: per-seed means 10, 20, 33
+    for seed, value in enumerate((10.0, 20.0, 33.0)):
+        write_run(
+            root,
+            f"p3-hopper-random-quick-s{seed}",
+            [[0.0, 0.0, 0.0, 0.0], [99.0, value, value, value]],
+            seed=seed,
+            held_out=1,
+            online=1,
+        )
+    write_run(
+        root,
+        "mopo-hopper-random-quick-s0",
+        [[5.0, 6.0, 7.0, 8.0], [1.0, 2.0, 3.0, 4.0]],
+        algorithm="mopo",
+        config={},
+        extra_entry={"lambda": 0.5},
+    )
+    write_run(root, "td3bc-hopper-random-quick-s0", [[4.0, 6.0, 8.0, 10.0]], algorithm="td3bc", config={})
+    ablation = {**p3_config("hopper", "quick").as_dict(), "state_normalization": False}
+    write_run(root, "p3-nostatenorm-s0", [[1.0, 1.0, 3.0, 5.0]], config=ablation)
+    scalarized = {**p3_config("hopper", "quick").as_dict(), "scalarization": True}
+    write_run(
+        root,
+        "scalarized-hopper-random-quick-s0",
+        [[2.0, 2.0, 2.0, 2.0]],
+        algorithm="scalarized",
+        config=scalarized,
+    )
+    (root / "not-evaluated").mkdir()
+    write_json(root / "not-evaluated" / "run.json", {"algorithm": "p3"})
+    return root
+
+
+def test_table_1_rows_numbers_and_provenance_by_hand(runs: Path, tmp_path: Path):
+    results, notes = collect_results([], runs)
+    assert len(results) == 7 and notes == [
+        f"skipped not-evaluated: no evaluation.json (run 'p3bench eval {runs / 'not-evaluated'}')"
+    ]
+    write_report(results, tmp_path / "out")
+    rows = {(row["method"], row["selection"]): row for row in _csv_rows(tmp_path / "out" / "table1.csv")}
+    assert list(rows) == [
+        ("P3", "held-out"),
+        ("P3", "oracle best-of-pool"),
+        ("P3+FQE", "FQE"),
+        ("MOPO", "held-out"),
+        ("TD3+BC", "single policy"),
+    ]  # ablations go to Table 2 only; P3's columns first, then the baselines in the paper's order
+    held_out = rows[("P3", "held-out")]
+    # per-seed scores 10, 20, 33: mean 21, population std sqrt(((-11)^2 + (-1)^2 + 12^2) / 3) = sqrt(266 / 3)
+    assert float(held_out["score_mean"]) == pytest.approx(21.0, abs=1e-4)
+    assert float(held_out["score_std"]) == pytest.approx(math.sqrt(266 / 3), abs=1e-4)
+    assert (held_out["n"], held_out["over"], held_out["seeds"]) == ("3", "seeds", "0,1,2")
+    assert 10.0 <= float(held_out["ci_low"]) <= 21.0 <= float(held_out["ci_high"]) <= 33.0
+    # provenance: data, behaviour score, generator, budget averaged over the seeds (model steps 1M, 2M, 3M)
+    assert (held_out["data"], held_out["generator_version"], held_out["behavior_score"]) == (
+        "local",
+        "1",
+        "1.2500",
+    )
+    assert (
+        held_out["model_steps"] == "2000000"
+        and held_out["updates"] == "90"
+        and held_out["wall_minutes"] == "1.5000"
+    )
+    assert (
+        held_out["selection_real_steps"] == "2000" and held_out["runs"].count("p3-hopper-random-quick-s") == 3
+    )
+    # the oracle reports policy 1 on all four episodes: means (99 + 3v) / 4 = 32.25, 39.75, 49.5
+    oracle = rows[("P3", "oracle best-of-pool")]
+    assert float(oracle["score_mean"]) == pytest.approx(np.mean([32.25, 39.75, 49.5]), abs=1e-4)
+    # one seed: mean and std over the selected policy's report episodes (MOPO: policy 0, episodes 1..3)
+    mopo = rows[("MOPO", "held-out")]
+    assert (float(mopo["score_mean"]), mopo["n"], mopo["over"]) == (7.0, "3", "episodes")
+    assert float(mopo["score_std"]) == pytest.approx(np.std([6.0, 7.0, 8.0]), abs=1e-4)
+    assert float(mopo["ci_low"]) <= 7.0 <= float(mopo["ci_high"])
+    single = rows[("TD3+BC", "single policy")]
+    assert (float(single["score_mean"]), single["n"], single["selection_real_steps"]) == (7.0, "4", "0")
+    markdown = (tmp_path / "out" / "table1.md").read_text()
+    assert (
+        "| Dataset | P3 (held-out) | P3 (oracle best-of-pool) | P3+FQE | MOPO (held-out) | TD3+BC (single policy) |"
+        in markdown
+    )
+    assert "| hopper-random (50k, quick) | 21.0 ± 9.4 |" in markdown and "percentile bootstrap" in markdown
+    latex = (tmp_path / "out" / "table1.tex").read_text()
+    assert r"\begin{tabular}" in latex and r"21.0 $\pm$ 9.4" in latex and "percentile bootstrap" in latex
+
+
+def test_table_2_holds_p3_and_its_ablations(runs: Path, tmp_path: Path):
+    results, _ = collect_results([], runs)
+    outcome = write_report(results, tmp_path / "out")
+    rows = [(row["method"], row["selection"]) for row in _csv_rows(tmp_path / "out" / "table2.csv")]
+    assert rows == [
+        ("P3: scalarization", "held-out"),
+        ("P3: scalarization", "oracle best-of-pool"),
+        ("P3: no StateNorm", "held-out"),
+        ("P3: no StateNorm", "oracle best-of-pool"),
+        ("P3: our version", "held-out"),
+        ("P3: our version", "oracle best-of-pool"),
+    ]
+    assert not any("Table 2 holds P3 itself only" in note for note in outcome.notes)
+    names = sorted(path.name for path in (tmp_path / "out" / "figures").iterdir())
+    assert names == [
+        "fig4_objective_space_hopper-random-n50000-quick.png",
+        "fig5_fqe_rank.png",
+        "fig6_rank_correlation.png",
+    ]
+
+
+def test_variant_labels_name_every_change_from_the_preset():
+    config = {
+        **p3_config("hopper", "quick").as_dict(),
+        "rank_shaping": False,
+        "kappa": 2.0,
+        "checkpoint_every": 9,
+    }
+    record = {"algorithm": "p3", "preset": "quick", "dataset": {"name": "hopper-random"}, "config": config}
+    assert p3_config_changes(record) == ["kappa=2", "no RankShaping"]
+
+
+def test_regeneration_is_byte_identical(runs: Path, tmp_path: Path):
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert main(["report", "--runs-dir", str(runs), "-o", str(first)]) == 0
+    assert main(["report", "--runs-dir", str(runs), "-o", str(second)]) == 0
+    files = sorted(path.relative_to(first) for path in first.rglob("*") if path.is_file())
+    assert len(files) == 9 and files == sorted(
+        path.relative_to(second) for path in second.rglob("*") if path.is_file()
+    )
+    for name in files:
+        assert (first / name).read_bytes() == (second / name).read_bytes(), name
+    before = {name: (first / name).read_bytes() for name in files}
+    assert main(["report", "--runs-dir", str(runs), "-o", str(first)]) == 0  # over the old files: unchanged
+    assert all((first / name).read_bytes() == data for name, data in before.items())
+    assert not list(first.rglob("*.partial"))
+
+
+def test_runs_by_id_or_path_and_clear_errors(runs: Path, tmp_path: Path, capsys):
+    results, _ = collect_results(
+        ["p3-hopper-random-quick-s1", str(runs / "mopo-hopper-random-quick-s0")], runs
+    )
+    assert [result.run_id for result in results] == [
+        "mopo-hopper-random-quick-s0",
+        "p3-hopper-random-quick-s1",
+    ]
+    with pytest.raises(P3BenchError, match="No run 'no-such-run'") as error:
+        collect_results(["no-such-run"], runs)
+    assert "--runs-dir" in error.value.fix and "e.g. mopo-hopper-random-quick-s0" in error.value.fix
+    with pytest.raises(P3BenchError, match="was not evaluated") as error:
+        collect_results(["not-evaluated"], runs)
+    assert "p3bench eval" in error.value.fix
+    with pytest.raises(P3BenchError, match="There is no runs directory"):
+        collect_results([], tmp_path / "nowhere")
+    assert main(["report", "no-such-run", "--runs-dir", str(runs), "-o", str(tmp_path / "out")]) == 1
+    assert "No run 'no-such-run'" in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
+def test_fqe_compute_table_only_with_several_fqe_configs(runs: Path, tmp_path: Path):
+    results, _ = collect_results(["p3-hopper-random-quick-s0"], runs)
+    outcome = write_report(results, tmp_path / "without")
+    assert not (tmp_path / "without" / "fqe_compute.csv").exists()
+    assert any("FQE compute table skipped" in note for note in outcome.notes)
+    rows = [
+        {
+            "hidden_sizes": [64, 64],
+            "steps": steps,
+            "wall_seconds": steps / 100,
+            "critic_tflop": 0.5,
+            "spearman_rho": rho,
+            "kendall_tau": rho / 2,
+            "regret_at_1": 0.0,
+        }
+        for steps, rho in ((500, 0.25), (250, 0.125))
+    ]
+    write_json(
+        runs / "p3-hopper-random-quick-s0" / "fqe_tradeoff.json",
+        {"config": {"batch_size": 256}, "rows": rows},
+    )
+    results, _ = collect_results(["p3-hopper-random-quick-s0"], runs)
+    write_report(results, tmp_path / "with")
+    table = _csv_rows(tmp_path / "with" / "fqe_compute.csv")
+    assert [(row["critic"], row["steps"], row["spearman_rho"], row["batch_size"]) for row in table] == [
+        ("64x64", "250", "0.125", "256"),
+        ("64x64", "500", "0.250", "256"),
+    ]
+
+
+def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
+    values = [3.0, 9.0, 4.0, 12.0, 7.0]
+    low, high = bootstrap_interval(values)
+    assert (low, high) == bootstrap_interval(values)
+    assert min(values) <= low <= np.mean(values) <= high <= max(values)
+    assert bootstrap_interval([2.5]) == (2.5, 2.5)
+    spread = summarize(values, "episodes")
+    assert (spread.mean, spread.std, spread.count) == (7.0, pytest.approx(np.std(values)), 5)
+    # a wider sample gives a wider interval around the same mean
+    wide_low, wide_high = bootstrap_interval([7.0 + 2 * (value - 7.0) for value in values])
+    assert wide_low < low and wide_high > high
