@@ -158,6 +158,7 @@ def run_learner(
             "updates_per_policy": config.updates_per_policy,
             "total_updates": config.total_updates,
             "model_steps": result.model_steps,
+            "model_tflop": model.step_flops(result.model_steps) / 1e12,
             "real_steps": 0,
             "learner_wall_seconds": result.wall_seconds,
             "model_wall_seconds": model_seconds,

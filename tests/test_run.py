@@ -34,6 +34,7 @@ def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
     assert record["config"]["reference_count"] == 2 and record["package_versions"]["torch"]
     assert record["model"]["stopped_by"] == "max_epochs"
     assert record["budget"]["model_steps"] > 0 and record["pool_size"] == 4
+    assert record["budget"]["model_tflop"] > 0
     assert abs(sum(record["stage_shares"].values()) - 1.0) < 1e-9
     parameters, shape, _, _, entries = load_pool(outcome.directory)
     assert parameters.shape == (4, shape.parameter_count) and len(entries) == 4

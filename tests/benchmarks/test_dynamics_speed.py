@@ -45,12 +45,6 @@ def step_arguments(model: ProbabilisticEnsemble, rows: int) -> tuple[torch.Tenso
     )
 
 
-def step_flops(model: ProbabilisticEnsemble, rows: int) -> int:
-    """Multiply-adds of the layer products, counted for the elites and live rows only."""
-    per_evaluation = sum(2 * weight.shape[1] * weight.shape[2] for weight in model.weights)
-    return model.elites * rows * per_evaluation
-
-
 def test_rollout_step_reaches_gemm_throughput(benchmark, threads):
     model = paper_model()
     arguments = step_arguments(model, ROWS)
@@ -61,7 +55,7 @@ def test_rollout_step_reaches_gemm_throughput(benchmark, threads):
         gemm_times.append(best_time(lambda: torch.matmul(left, right, out=product), 10, rounds=2))
         step_times.append(best_time(lambda: model.step(*arguments), 50, rounds=2))
     gemm_rate = 2 * GEMM_SIZE**3 / min(gemm_times)
-    step_rate = step_flops(model, ROWS) / min(step_times)
+    step_rate = model.step_flops(ROWS) / min(step_times)
     ratio = step_rate / gemm_rate
     benchmark.extra_info.update(
         threads=threads,
