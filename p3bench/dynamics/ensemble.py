@@ -272,13 +272,13 @@ class ProbabilisticEnsemble(nn.Module):
             for flat, width in zip(self._workspace, widths, strict=True)
         ]
 
-    @torch.no_grad()
     def step_flops(self, rows: int) -> int:
         """FLOPs of :meth:`step`'s layer products for ``rows`` trajectory-steps (every elite computes every
         row; element-wise work is not counted): the unit of the "TFLOP of ensemble work" figures."""
         per_evaluation = sum(2 * weight.shape[1] * weight.shape[2] for weight in self.weights)
         return self.elites * rows * per_evaluation
 
+    @torch.no_grad()
     def step(
         self,
         observations: torch.Tensor,
