@@ -27,6 +27,10 @@ def atomic_path(destination: str | os.PathLike[str]) -> Iterator[Path]:
     temporary = Path(temporary_name)
     try:
         yield temporary
+        # mkstemp makes the file private (0600); give it the mode an ordinary write would have
+        umask = os.umask(0)
+        os.umask(umask)
+        temporary.chmod(0o666 & ~umask)
         os.replace(temporary, destination)
     except BaseException:
         temporary.unlink(missing_ok=True)
