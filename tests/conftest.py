@@ -16,6 +16,17 @@ def p3bench_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     return home
 
 
+@pytest.fixture
+def no_shipped_policies(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """Hide the behaviour policies shipped in the package (the state before any were shipped)."""
+    from p3bench.data import behavior
+
+    empty = tmp_path / "no_shipped_policies"
+    empty.mkdir()
+    monkeypatch.setattr(behavior, "SHIPPED_DIRECTORY", empty)
+    return empty
+
+
 def write_d4rl_file(
     path: Path, observation_dim: int = 11, action_dim: int = 3, length: int = 300, seed: int = 0
 ) -> dict:

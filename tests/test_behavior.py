@@ -75,7 +75,7 @@ def test_level_selection_rules():
 
 
 def test_training_checkpoints_resumes_and_feeds_every_dataset_type(
-    monkeypatch: pytest.MonkeyPatch, p3bench_home: Path
+    monkeypatch: pytest.MonkeyPatch, p3bench_home: Path, no_shipped_policies: Path
 ):
     config = BEHAVIOR_PRESETS["quick"]
     original = behavior.export_sb3_policy

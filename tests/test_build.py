@@ -93,7 +93,7 @@ def test_interrupted_build_leaves_no_file_and_rerun_succeeds(
     assert len(load_dataset("hopper-random", size=200)) == 200
 
 
-def test_bad_build_arguments():
+def test_bad_build_arguments(no_shipped_policies: Path):
     with pytest.raises(P3BenchError, match="too small"):
         plan_build("hopper-random", size=3)
     with pytest.raises(P3BenchError, match="imported dataset and cannot be built"):
@@ -115,3 +115,19 @@ def test_data_list_shows_size_score_and_hash_of_built_files(p3bench_home: Path, 
     table = capsys.readouterr().out.splitlines()
     assert table[0].startswith("| name | state | transitions") and len(table) == 2 + 15 + 1
     assert any(dataset.content_hash()[:12] in line and "| 500 |" in line for line in table)
+
+
+def test_shipped_behaviour_policies_are_intact_and_used_by_a_fresh_home(p3bench_home: Path):
+    from p3bench.data.behavior import SHIPPED_DIRECTORY, behavior_source, load_manifest, replay_checkpoints
+    from p3bench.data.policies import file_sha256
+
+    for env in ("halfcheetah", "hopper", "walker2d"):
+        assert behavior_source(env) == SHIPPED_DIRECTORY / env
+        directory, manifest = load_manifest(env)
+        shipped = [entry for entry in manifest["checkpoints"] if entry.get("shipped")]
+        needed = {manifest["levels"]["medium"]["step"], manifest["levels"]["expert"]["step"]}
+        needed |= {entry["step"] for entry, _ in replay_checkpoints(manifest)}
+        assert {entry["step"] for entry in shipped} == needed
+        for entry in shipped:
+            assert file_sha256(directory / entry["file"]) == entry["sha256"]
+        assert plan_build(f"{env}-medium-expert").path.name.startswith(f"{env}-medium-expert-n2000000")
