@@ -147,8 +147,13 @@ def deterministic_policy(
     return policy
 
 
-def state_statistics(observations: torch.Tensor, epsilon: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
-    """The dataset's state mean and std (+ ``epsilon``, TD3+BC's normalization)."""
+def state_statistics(
+    observations: torch.Tensor, enabled: bool = True, epsilon: float = 1e-3
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The dataset's state mean and std (+ ``epsilon``, TD3+BC's normalization); zeros and ones when the
+    normalization is switched off."""
+    if not enabled:
+        return torch.zeros_like(observations[0]), torch.ones_like(observations[0])
     return observations.mean(0), observations.std(0) + epsilon
 
 

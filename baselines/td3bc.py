@@ -59,10 +59,7 @@ def train_td3bc(
     """
     device = torch.device(device)
     observation_dim, action_dim = data.observations.shape[1], data.actions.shape[1]
-    if config.state_normalization:
-        mean, std = state_statistics(data.observations)
-    else:
-        mean, std = torch.zeros(observation_dim, device=device), torch.ones(observation_dim, device=device)
+    mean, std = state_statistics(data.observations, config.state_normalization)
     init_generator = torch.Generator().manual_seed(seed)
     with torch.random.fork_rng(
         devices=[]
