@@ -122,5 +122,13 @@ def test_training_checkpoints_resumes_and_feeds_every_dataset_type(
     assert [entry["step"] for entry, _ in replay.parts] == [s for s in steps if s < medium_step]
     mixed = plan_build("hopper-medium-expert", size=320)
     assert [count for _, count in mixed.parts] == [160, 160]
+    # D4RL's recipe: medium-expert is the medium and the expert datasets (half size each), concatenated
+    halves = [load_dataset(f"hopper-{level}", size=160) for level in ("medium", "expert")]
+    medium_expert = load_dataset("hopper-medium-expert", size=320)
+    for field in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        np.testing.assert_array_equal(
+            getattr(medium_expert, field), np.concatenate([getattr(half, field) for half in halves])
+        )
+    assert medium_expert.num_episodes == sum(half.num_episodes for half in halves)
     # a different policy series is a different cache entry
     assert plan_build("hopper-medium", size=320).policy_key in plan_build("hopper-medium", size=320).path.name

@@ -6,7 +6,8 @@ Recipes (D4RL's, on Gymnasium v5):
 - ``medium`` / ``expert``: the medium / expert behaviour checkpoint, actions sampled from its stochastic policy.
 - ``medium-replay``: every training checkpoint before medium, each collecting in proportion to the training
   steps it covered (see :func:`p3bench.data.behavior.replay_checkpoints`); default size: those steps.
-- ``medium-expert``: ``medium`` and ``expert`` of half the size each, concatenated.
+- ``medium-expert``: the ``medium`` and ``expert`` datasets of half the size each, concatenated (D4RL's recipe):
+  the halves are those builds themselves, so building all 15 collects no transition twice.
 
 The cache key (the file name) carries the name, size, seed, :data:`GENERATOR_VERSION` and the identity of the
 policies used, so a non-default build never passes for the default one.
@@ -25,7 +26,7 @@ from p3bench import __version__, paths
 from p3bench.common.provenance import package_versions
 from p3bench.data.behavior import checkpoint_entry, load_manifest, replay_checkpoints
 from p3bench.data.dataset import OfflineDataset
-from p3bench.data.hdf5 import write_hdf5
+from p3bench.data.hdf5 import read_hdf5, write_hdf5
 from p3bench.data.names import DatasetName, parse_dataset_name
 from p3bench.data.rollouts import LANES_PER_JOB, MAX_EPISODE_STEPS, CollectionJob, collect_transitions
 from p3bench.errors import P3BenchError
@@ -100,7 +101,10 @@ def plan_build(reference: str | DatasetName, size: int | None = None, seed: int 
         entries = [entry for entry, _ in series]
         total = size or sum(covered for _, covered in series)
         counts = _split_by_weight(total, [covered for _, covered in series])
-    identity = hashlib.sha256("".join(entry["sha256"] for entry in entries).encode()).hexdigest()[:10]
+    # medium-expert's recipe is in its key, so a file of the earlier recipe (separately seeded halves) is never reused
+    recipe = "concatenated-builds:" if name.dataset_type == "medium-expert" else ""
+    fingerprint = recipe + "".join(entry["sha256"] for entry in entries)
+    identity = hashlib.sha256(fingerprint.encode()).hexdigest()[:10]
     parts = tuple((entry, count) for entry, count in zip(entries, counts, strict=True) if count > 0)
     return BuildPlan(name, total, seed, parts, directory, identity)
 
@@ -111,6 +115,20 @@ def describe_behavior(plan: BuildPlan) -> str:
         return "uniform random actions in [-1, 1]"
     steps = ", ".join(str(entry["step"]) for entry, _ in plan.parts)
     return f"{plan.behavior_directory} checkpoint step(s) {steps} ({plan.policy_key})"
+
+
+def _collection_jobs(plan: BuildPlan) -> list[CollectionJob]:
+    """One collection job per policy of the plan (part ``index`` keeps the jobs' seeds apart)."""
+    return [
+        CollectionJob(
+            env=plan.name.env,
+            policy_path=None if entry is None else str(plan.behavior_directory / entry["file"]),
+            steps=count,
+            seed=plan.seed,
+            part=index,
+        )
+        for index, (entry, count) in enumerate(plan.parts)
+    ]
 
 
 def build_dataset(
@@ -128,17 +146,13 @@ def build_dataset(
     plan = plan_build(reference, size, seed)
     if plan.path.exists() and not force:
         return plan.path
-    jobs = [
-        CollectionJob(
-            env=plan.name.env,
-            policy_path=None if entry is None else str(plan.behavior_directory / entry["file"]),
-            steps=count,
-            seed=seed,
-            part=index,
-        )
-        for index, (entry, count) in enumerate(plan.parts)
-    ]
-    parts = collect_transitions(jobs, workers=workers, description=f"build {plan.name}")
+    if plan.name.dataset_type == "medium-expert":
+        parts = [
+            read_hdf5(build_dataset(f"{plan.name.env}-{level}", count, seed, workers, force))
+            for level, (_, count) in zip(("medium", "expert"), plan.parts, strict=True)
+        ]
+    else:
+        parts = collect_transitions(_collection_jobs(plan), workers=workers, description=f"build {plan.name}")
     dataset = OfflineDataset.concatenate(parts)
     task = plan.name.task
     dataset.metadata = {"max_episode_steps": MAX_EPISODE_STEPS}
