@@ -86,16 +86,26 @@ def command_data_build(arguments: argparse.Namespace) -> None:
     import time
 
     from p3bench.data.build import build_dataset, plan_build
+    from p3bench.data.names import ALL_NAMES
 
-    plan = plan_build(arguments.name, arguments.size, arguments.seed)
-    if plan.path.exists() and not arguments.force:
-        print(f"{arguments.name} is already built: {plan.path}")
-        return
-    start = time.perf_counter()
-    path = build_dataset(
-        arguments.name, arguments.size, arguments.seed, workers=arguments.workers, force=arguments.force
-    )
-    print(f"built {arguments.name} ({plan.size} transitions) in {time.perf_counter() - start:.1f} s: {path}")
+    names = list(ALL_NAMES) if arguments.name == ["all"] else arguments.name
+    plans = [
+        plan_build(name, arguments.size, arguments.seed) for name in names
+    ]  # every error before any work
+    start_all = time.perf_counter()
+    for name, plan in zip(names, plans, strict=True):
+        if plan.path.exists() and not arguments.force:
+            print(f"{name} is already built: {plan.path}")
+            continue
+        start = time.perf_counter()
+        path = build_dataset(
+            name, arguments.size, arguments.seed, workers=arguments.workers, force=arguments.force
+        )
+        print(f"built {name} ({plan.size} transitions) in {time.perf_counter() - start:.1f} s: {path}")
+    if len(names) > 1:
+        print(
+            f"{len(names)} datasets ready in {time.perf_counter() - start_all:.1f} s; see 'p3bench data list'"
+        )
 
 
 def command_data_import(arguments: argparse.Namespace) -> None:
@@ -570,7 +580,12 @@ def build_parser() -> argparse.ArgumentParser:
         ("build", command_data_build, "build a dataset locally (deterministic)"),
     ):
         sub = data.add_parser(verb, help=help_text)
-        sub.add_argument("name", help="<env>-<type>, e.g. hopper-random; imported: hopper-medium@d4rl")
+        if verb == "build":
+            sub.add_argument(
+                "name", nargs="+", help="<env>-<type> (one or more), e.g. hopper-random; 'all': the 15"
+            )
+        else:
+            sub.add_argument("name", help="<env>-<type>, e.g. hopper-random; imported: hopper-medium@d4rl")
         sub.add_argument("--size", type=int, default=None, help="transitions (default: D4RL's size)")
         sub.add_argument("--seed", type=int, default=0)
         if verb == "build":

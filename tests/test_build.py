@@ -131,3 +131,24 @@ def test_shipped_behaviour_policies_are_intact_and_used_by_a_fresh_home(p3bench_
         for entry in shipped:
             assert file_sha256(directory / entry["file"]) == entry["sha256"]
         assert plan_build(f"{env}-medium-expert").path.name.startswith(f"{env}-medium-expert-n2000000")
+
+
+def test_build_several_names_builds_each_once(p3bench_home: Path, capsys):
+    # three names keep the test short; 'all' runs the same loop over the 15
+    requested = ["hopper-random", "hopper-medium", "hopper-medium-expert"]
+    assert main(["data", "build", *requested, "--size", "64", "--workers", "1"]) == 0
+    assert "3 datasets ready" in capsys.readouterr().out
+    for name in requested:
+        assert len(load_dataset(name, size=64)) == 64
+    # medium-expert's halves are themselves builds (medium at 32 and expert at 32), nothing else was made
+    assert len(list(p3bench_home.rglob("*.hdf5"))) == 3 + 2
+    assert main(["data", "build", *requested, "--size", "64", "--workers", "1"]) == 0
+    assert capsys.readouterr().out.count("is already built") == 3
+
+
+def test_build_all_without_behaviour_policies_fails_before_building_anything(
+    no_shipped_policies: Path, p3bench_home: Path, capsys
+):
+    assert main(["data", "build", "all", "--size", "64", "--workers", "1"]) != 0
+    assert "p3bench behavior train" in capsys.readouterr().err
+    assert not list(p3bench_home.rglob("*.hdf5")), "the random datasets are not built before the error"
