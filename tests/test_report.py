@@ -33,6 +33,7 @@ def write_run(
     online: int = 0,
     fqe: int = 0,
     extra_entry: dict | None = None,
+    budget: dict | None = None,
 ) -> Path:
     """A run directory with run.json, pool.json and evaluation.json of known per-episode scores ``[M][E]``."""
     directory = root / run_id
@@ -60,6 +61,7 @@ def write_run(
                 "real_steps": 0,
                 "learner_wall_seconds": 60.0,
                 "model_wall_seconds": 30.0,
+                **(budget or {}),
             },
         },
     )
@@ -157,6 +159,39 @@ def runs(tmp_path: Path) -> Path:
     (root / "not-evaluated").mkdir()
     write_json(root / "not-evaluated" / "run.json", {"algorithm": "p3"})
     return root
+
+
+def test_every_row_says_whether_it_had_p3s_wall_clock_budget(runs: Path):
+    from p3bench.report.tables import table_1_rows, table_2_rows
+
+    # P3's learner took 60 s on every seed (write_run's default); MOPO and TD3+BC took 60 s on seed 0
+    write_run(
+        runs,
+        "morel-hopper-random-quick-s0",
+        [[1.0] * 4],
+        algorithm="morel",
+        config={},
+        budget={"learner_wall_seconds": 45.0, "stopped_by": "wall_clock"},
+    )
+    write_run(
+        runs,
+        "bc-hopper-random-quick-s0",
+        [[1.0] * 4],
+        algorithm="bc",
+        config={},
+        budget={"learner_wall_seconds": 12.0, "stopped_by": "updates"},
+    )
+    write_run(runs, "td3bc-hopper-random-quick-s7", [[1.0] * 4], algorithm="td3bc", seed=7, config={})
+    results, _ = collect_results([], runs)
+    verdicts = {(row.method, row.selection): row.wall_budget for row in table_1_rows(results)}
+    assert verdicts[("P3", "held-out")] == verdicts[("P3+FQE", "FQE")] == "reference"
+    assert verdicts[("MOPO", "held-out")] == "matched"
+    assert verdicts[("MOReL", "single policy")] == "unmatched (75% of P3)"
+    assert verdicts[("BC", "single policy")] == "finished its updates first"
+    # TD3+BC: seed 0 matched, seed 7 has no P3 run to compare with; the row says both
+    assert verdicts[("TD3+BC", "single policy")] == "matched/no P3 run"
+    ablations = {row.method: row.wall_budget for row in table_2_rows(results)}
+    assert ablations["P3: no StateNorm"] == "matched"
 
 
 def test_table_1_rows_numbers_and_provenance_by_hand(runs: Path, tmp_path: Path):

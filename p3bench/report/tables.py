@@ -64,7 +64,9 @@ SCORE_CAPTION = (
     "(biased upwards). FQE: the argmax of the FQE estimate, reported on all E episodes, 0 real steps to select. "
     "Real steps to select: real-environment steps the selection rule spends; learning real steps: those the "
     "learner spent (0 offline). Wall time: the run's own learner and model time, in minutes (a cached "
-    "model counts its loading only)."
+    "model counts its loading only). Wall vs P3: the learner's wall time against P3's learner on the same data "
+    "and seed: matched (at least P3's), finished its updates first (stopped by its own update budget in less "
+    "time) or unmatched (its share of P3's)."
 )
 TABLE_1_TITLE = "Table 1: results on the benchmark datasets (paper Table 1)"
 TABLE_2_TITLE = "Table 2: ablation study of P3 (paper Table 2)"
@@ -123,6 +125,8 @@ class TableRow:
     spread: Spread
     runs: tuple[RunResult, ...]
     scores: tuple[SelectedScore, ...]
+    #: the learner's wall time against P3's on the same setting and seed (see :func:`wall_budget_label`)
+    wall_budget: str = MISSING
 
     @property
     def column_label(self) -> str:
@@ -162,9 +166,17 @@ def _build_rows(
             score = selected_score(result, selection)
             if score is not None:
                 groups.setdefault((result.setting, method, selection), []).append((result, score))
+    reference_walls = {
+        (result.setting, result.seed): _budget_value(result.record, "learner_wall_seconds")
+        for result in results
+        if result.variant == P3_OWN_VERSION
+    }
     rows = []
     for (setting, method, selection), members in groups.items():
         members = sorted(members, key=lambda member: (member[0].seed, member[0].run_id))
+        wall_budget = _joined(
+            [wall_budget_label(run, reference_walls.get((setting, run.seed))) for run, _ in members]
+        )
         if len(members) > 1:
             spread = summarize([score.score for _, score in members], "seeds")
         else:
@@ -177,6 +189,7 @@ def _build_rows(
                 spread,
                 tuple(run for run, _ in members),
                 tuple(score for _, score in members),
+                wall_budget,
             )
         )
     return sorted(
@@ -233,6 +246,35 @@ def _wall_minutes(record: dict[str, Any]) -> float | None:
         float(value) for key, value in budget.items() if key.endswith("wall_seconds") and value is not None
     ]
     return sum(seconds) / 60.0 if seconds else None
+
+
+#: :func:`wall_budget_label`'s verdicts.
+WALL_REFERENCE, WALL_MATCHED, WALL_FINISHED_FIRST, WALL_NO_REFERENCE = (
+    "reference",
+    "matched",
+    "finished its updates first",
+    "no P3 run",
+)
+
+
+def wall_budget_label(result: RunResult, reference_seconds: float | None) -> str:
+    """Issue #7's fairness rule: does a run get at least P3's wall-clock budget on the same data and seed?
+
+    Learner time only: a shared, cached dynamics model is trained once for all of them. ``matched``: at least
+    P3's learner time; ``finished its updates first``: stopped by its own (published) update budget in less;
+    else ``unmatched (N% of P3)``. P3's own run is the ``reference``.
+    """
+    if result.variant == P3_OWN_VERSION:
+        return WALL_REFERENCE
+    own = _budget_value(result.record, "learner_wall_seconds")
+    if reference_seconds is None or own is None:
+        return WALL_NO_REFERENCE
+    if own >= reference_seconds:
+        return WALL_MATCHED
+    stopped_by = (result.record.get("budget") or {}).get("stopped_by")
+    if stopped_by == "updates":
+        return WALL_FINISHED_FIRST
+    return f"unmatched ({own / reference_seconds:.0%} of P3)"
 
 
 def _mean_or_none(values: list[float | None]) -> float | None:
@@ -305,6 +347,7 @@ DISPLAY_COLUMNS = (
     "Model steps",
     "Learning real steps",
     "Wall (min)",
+    "Wall vs P3",
 )
 
 
@@ -334,6 +377,7 @@ def display_record(row: TableRow) -> dict[str, str]:
                 _count(info["model_steps"]),
                 _count(info["learning_real_steps"]),
                 _fixed(info["wall_minutes"]),
+                row.wall_budget,
             ),
             strict=True,
         )
@@ -367,6 +411,7 @@ def csv_record(row: TableRow) -> dict[str, str]:
         "model_steps": _exact(info["model_steps"]),
         "learning_real_steps": _exact(info["learning_real_steps"]),
         "wall_minutes": _exact(info["wall_minutes"]),
+        "wall_vs_p3": row.wall_budget,
     }
 
 
@@ -522,6 +567,7 @@ def _csv_columns() -> list[str]:
         "model_steps",
         "learning_real_steps",
         "wall_minutes",
+        "wall_vs_p3",
     ]
 
 
