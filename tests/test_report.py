@@ -223,7 +223,7 @@ def test_table_1_rows_numbers_and_provenance_by_hand(runs: Path, tmp_path: Path)
     assert (
         held_out["model_steps"] == "2000000"
         and held_out["updates"] == "90"
-        and held_out["wall_minutes"] == "1.5000"
+        and (held_out["learner_minutes"], held_out["model_minutes"]) == ("1", "0.5000")
     )
     assert (
         held_out["selection_real_steps"] == "2000" and held_out["runs"].count("p3-hopper-random-quick-s") == 3

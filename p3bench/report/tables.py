@@ -63,8 +63,8 @@ SCORE_CAPTION = (
     "Oracle best-of-pool: online selection (the paper's protocol), reported on the episodes that chose it "
     "(biased upwards). FQE: the argmax of the FQE estimate, reported on all E episodes, 0 real steps to select. "
     "Real steps to select: real-environment steps the selection rule spends; learning real steps: those the "
-    "learner spent (0 offline). Wall time: the run's own learner and model time, in minutes (a cached "
-    "model counts its loading only). Wall vs P3: the learner's wall time against P3's learner on the same data "
+    "learner spent (0 offline). Learner / model: the run's wall time in minutes learning, and training (or, "
+    "cached, loading) its dynamics model. Wall vs P3: the learner's wall time against P3's learner on the same data "
     "and seed: matched (at least P3's), finished its updates first (stopped by its own update budget in less "
     "time) or unmatched (its share of P3's)."
 )
@@ -239,13 +239,9 @@ def _budget_value(record: dict[str, Any], *keys: str) -> float | None:
     return None
 
 
-def _wall_minutes(record: dict[str, Any]) -> float | None:
-    """The learner's recorded wall time: every ``*wall_seconds`` entry of its budget (learner and model)."""
-    budget = record.get("budget") or {}
-    seconds = [
-        float(value) for key, value in budget.items() if key.endswith("wall_seconds") and value is not None
-    ]
-    return sum(seconds) / 60.0 if seconds else None
+def _minutes(record: dict[str, Any], key: str) -> float | None:
+    seconds = _budget_value(record, key)
+    return None if seconds is None else seconds / 60.0
 
 
 #: :func:`wall_budget_label`'s verdicts.
@@ -308,7 +304,8 @@ def provenance(row: TableRow) -> dict[str, Any]:
         "updates": _mean_or_none([_budget_value(record, "total_updates", "updates") for record in records]),
         "model_steps": _mean_or_none([_budget_value(record, "model_steps") for record in records]),
         "learning_real_steps": _mean_or_none([_budget_value(record, "real_steps") for record in records]),
-        "wall_minutes": _mean_or_none([_wall_minutes(record) for record in records]),
+        "learner_minutes": _mean_or_none([_minutes(record, "learner_wall_seconds") for record in records]),
+        "model_minutes": _mean_or_none([_minutes(record, "model_wall_seconds") for record in records]),
     }
 
 
@@ -346,7 +343,8 @@ DISPLAY_COLUMNS = (
     "Updates",
     "Model steps",
     "Learning real steps",
-    "Wall (min)",
+    "Learner (min)",
+    "Model (min)",
     "Wall vs P3",
 )
 
@@ -376,7 +374,8 @@ def display_record(row: TableRow) -> dict[str, str]:
                 _count(info["updates"]),
                 _count(info["model_steps"]),
                 _count(info["learning_real_steps"]),
-                _fixed(info["wall_minutes"]),
+                _fixed(info["learner_minutes"]),
+                _fixed(info["model_minutes"]),
                 row.wall_budget,
             ),
             strict=True,
@@ -410,7 +409,8 @@ def csv_record(row: TableRow) -> dict[str, str]:
         "updates": _exact(info["updates"]),
         "model_steps": _exact(info["model_steps"]),
         "learning_real_steps": _exact(info["learning_real_steps"]),
-        "wall_minutes": _exact(info["wall_minutes"]),
+        "learner_minutes": _exact(info["learner_minutes"]),
+        "model_minutes": _exact(info["model_minutes"]),
         "wall_vs_p3": row.wall_budget,
     }
 
@@ -566,7 +566,8 @@ def _csv_columns() -> list[str]:
         "updates",
         "model_steps",
         "learning_real_steps",
-        "wall_minutes",
+        "learner_minutes",
+        "model_minutes",
         "wall_vs_p3",
     ]
 
