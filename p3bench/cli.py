@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -737,6 +738,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     np.set_printoptions(precision=3, suppress=True)
     try:
         arguments.function(arguments)
+        sys.stdout.flush()  # a closed pipe shows here, inside the handler, not at interpreter exit
+    except BrokenPipeError:
+        # the reader closed our output early (`p3bench behavior info hopper | head`): not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit-time flush is silent
+        return 141  # 128 + SIGPIPE, what a shell reports for a command whose reader went away
     except P3BenchError as error:
         print(f"p3bench: error: {error}", file=sys.stderr)
         return 1

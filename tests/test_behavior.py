@@ -9,11 +9,17 @@ import pytest
 import torch
 
 from p3bench.cli import main
-from p3bench.common.files import read_json
+from p3bench.common.files import read_json, write_json
 from p3bench.data import behavior
-from p3bench.data.behavior import BEHAVIOR_PRESETS, replay_checkpoints, select_levels, train_behavior
+from p3bench.data.behavior import (
+    BEHAVIOR_PRESETS,
+    replay_checkpoints,
+    select_levels,
+    ship_behavior,
+    train_behavior,
+)
 from p3bench.data.build import plan_build
-from p3bench.data.policies import export_sb3_policy, load_policy, save_policy
+from p3bench.data.policies import export_sb3_policy, file_sha256, load_policy, save_policy
 from p3bench.data.registry import list_datasets, load_dataset
 from p3bench.errors import P3BenchError
 from p3bench.tasks import get_task, normalized_score
@@ -132,3 +138,59 @@ def test_training_checkpoints_resumes_and_feeds_every_dataset_type(
     assert medium_expert.num_episodes == sum(half.num_episodes for half in halves)
     # a different policy series is a different cache entry
     assert plan_build("hopper-medium", size=320).policy_key in plan_build("hopper-medium", size=320).path.name
+
+
+def test_ship_copies_what_a_build_needs_and_removes_what_a_reship_no_longer_needs(
+    tmp_path: Path, no_shipped_policies: Path
+):
+    source = tmp_path / "training"
+    (source / "checkpoints").mkdir(parents=True)
+
+    def write_manifest(returns: dict[int, float]) -> None:
+        checkpoints = []
+        for step, stochastic_return in returns.items():
+            file = source / "checkpoints" / f"step_{step:09d}.pt"
+            file.write_bytes(f"policy at {step}".encode())
+            checkpoints.append(
+                {
+                    "step": step,
+                    "file": f"checkpoints/{file.name}",
+                    "sha256": file_sha256(file),
+                    "stochastic_return": stochastic_return,
+                }
+            )
+        write_json(source / "manifest.json", {"checkpoints": checkpoints})
+
+    # hopper: REF_MIN -20.3, so expert 3000 at step 20 puts medium (target ~987) at step 10
+    write_manifest({0: -20.0, 10: 1000.0, 20: 3000.0, 30: 100.0})
+    destination = ship_behavior("hopper", source)
+    assert sorted(path.name for path in (destination / "checkpoints").iterdir()) == [
+        "step_000000000.pt",
+        "step_000000010.pt",
+        "step_000000020.pt",
+    ]
+    # longer training: a better expert at step 40 (medium stays at 10), so step 20 is no longer needed
+    write_manifest({0: -20.0, 10: 1000.0, 20: 3000.0, 30: 100.0, 40: 3200.0})
+    ship_behavior("hopper", source)
+    shipped = read_json(destination / "manifest.json")
+    assert shipped["levels"]["expert"]["step"] == 40 and shipped["levels"]["medium"]["step"] == 10
+    assert sorted(path.name for path in (destination / "checkpoints").iterdir()) == [
+        "step_000000000.pt",
+        "step_000000010.pt",
+        "step_000000040.pt",
+    ]
+    assert [entry["shipped"] for entry in shipped["checkpoints"]] == [True, True, False, False, True]
+
+
+def test_info_into_a_pipe_closed_early_exits_quietly(p3bench_home: Path):
+    import subprocess
+    import sys
+
+    command = "import sys; from p3bench.cli import main; sys.exit(main(['behavior', 'info', 'hopper']))"
+    process = subprocess.Popen(
+        [sys.executable, "-c", command], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    process.stdout.close()  # the reader goes away before the first line, as `| head -0` would
+    _, stderr = process.communicate(timeout=120)
+    assert b"Traceback" not in stderr and b"BrokenPipeError" not in stderr, stderr.decode()
+    assert process.returncode == 141

@@ -389,7 +389,8 @@ def replay_checkpoints(manifest: dict[str, Any]) -> list[tuple[dict[str, Any], i
 
 
 def ship_behavior(env: str, source: Path | None = None) -> Path:
-    """Copy the checkpoints that a fresh-clone build needs (the replay series, medium, expert) into the package."""
+    """Copy the checkpoints that a fresh-clone build needs (the replay series, medium, expert) into the package,
+    and remove the shipped ones that it no longer needs."""
     source = source or paths.behavior_dir() / env
     manifest = read_json(source / MANIFEST)
     manifest["levels"] = select_levels(env, manifest["checkpoints"])  # the current rule, recorded
@@ -406,5 +407,10 @@ def ship_behavior(env: str, source: Path | None = None) -> Path:
                 raise P3BenchError(
                     f"Checkpoint {entry['file']} does not match its recorded hash.", "retrain it."
                 )
+    # a re-ship after longer training moves medium and expert: the old ones are no longer read (git keeps them)
+    kept = {entry["file"] for entry in manifest["checkpoints"] if entry["shipped"]}
+    for shipped in (destination / "checkpoints").glob("*.pt"):
+        if shipped.relative_to(destination).as_posix() not in kept:
+            shipped.unlink()
     write_json(destination / MANIFEST, manifest)
     return destination

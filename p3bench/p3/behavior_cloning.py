@@ -44,5 +44,6 @@ def behavior_clone(
             loss.backward()
             optimizer.step()
             loss_value = float(loss.detach())
-            bar.set_postfix(loss=f"{loss_value:.4f}")
+            # refresh=False: the bar redraws at its mininterval, not on every step (a log file grew by megabytes)
+            bar.set_postfix(loss=f"{loss_value:.4f}", refresh=False)
     return parameters.detach(), loss_value
