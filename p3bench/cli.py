@@ -607,7 +607,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--preset",
         default=None,
-        help="sac, sac-4env, ppo or quick (default: sac-4env for hopper/walker2d, ppo for halfcheetah)",
+        help="sac, sac-4env, ppo or quick (default: sac-4env)",
     )
     train.add_argument("--steps", type=int, default=None, help="override the preset's total steps")
     train.add_argument("--seed", type=int, default=0)

@@ -37,8 +37,9 @@ from p3bench.errors import P3BenchError
 from p3bench.tasks import Task, get_task, normalized_score
 
 SHIPPED_DIRECTORY = Path(__file__).resolve().parent.parent / "behavior_policies"
-#: The preset ``p3bench behavior train ENV`` uses by default: the best per wall-clock minute measured here.
-DEFAULT_PRESET = {"hopper": "sac-4env", "walker2d": "sac-4env", "halfcheetah": "ppo"}
+#: The preset ``p3bench behavior train ENV`` uses by default: the one whose training reached issue #7's
+#: target here (PPO is faster per minute on HalfCheetah but plateaued near 40 normalized; SAC reached 61 at 670k).
+DEFAULT_PRESET = {"hopper": "sac-4env", "walker2d": "sac-4env", "halfcheetah": "sac-4env"}
 MANIFEST = "manifest.json"
 
 
