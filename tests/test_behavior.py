@@ -2,6 +2,8 @@
 need a behaviour policy build from its series."""
 
 import dataclasses
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -183,9 +185,6 @@ def test_ship_copies_what_a_build_needs_and_removes_what_a_reship_no_longer_need
 
 
 def test_info_into_a_pipe_closed_early_exits_quietly(p3bench_home: Path):
-    import subprocess
-    import sys
-
     command = "import sys; from p3bench.cli import main; sys.exit(main(['behavior', 'info', 'hopper']))"
     process = subprocess.Popen(
         [sys.executable, "-c", command], stdout=subprocess.PIPE, stderr=subprocess.PIPE
