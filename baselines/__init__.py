@@ -15,8 +15,8 @@ from typing import Any
 
 import torch
 
-from baselines.common import BaselineResult, TransitionTensors, model_objectives
-from baselines.config import (
+from p3bench.baselines.common import BaselineResult, TransitionTensors, model_objectives
+from p3bench.baselines.config import (
     BaselineConfig,
     BCConfig,
     MOPOConfig,
@@ -54,14 +54,14 @@ def train_baseline(
         raise ValueError(f"{algorithm} needs a dynamics model")
     extra: dict[str, Any] = {}
     if algorithm == "mopo":
-        from baselines.mopo import train_mopo
+        from p3bench.baselines.mopo import train_mopo
 
         assert isinstance(config, MOPOConfig)
         policies, members, wall = train_mopo(
             dataset, env, model, config, seed, device, checkpoint_path, resume
         )
     elif algorithm == "morel":
-        from baselines.morel import train_morel
+        from p3bench.baselines.morel import train_morel
 
         assert isinstance(config, MOReLConfig)
         policies, members, wall, extra = train_morel(
@@ -70,13 +70,13 @@ def train_baseline(
     elif algorithm in ("td3bc", "bc"):
         data = TransitionTensors.from_dataset(dataset, device)
         if algorithm == "td3bc":
-            from baselines.td3bc import train_td3bc
+            from p3bench.baselines.td3bc import train_td3bc
 
             assert isinstance(config, TD3BCConfig)
             policy, accounting = train_td3bc(data, config, seed, device, checkpoint_path, resume)
             sweep_value: dict[str, Any] = {"alpha": config.alpha}
         else:
-            from baselines.bc import train_bc
+            from p3bench.baselines.bc import train_bc
 
             assert isinstance(config, BCConfig)
             policy, accounting = train_bc(data, config, seed, device, checkpoint_path, resume)

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from baselines.common import (
+from p3bench.baselines.common import (
     STOPPED_BY_UPDATES,
     STOPPED_BY_WALL_CLOCK,
     BudgetClock,
@@ -26,7 +26,7 @@ from baselines.common import (
     save_checkpoint,
     state_statistics,
 )
-from baselines.config import BCConfig
+from p3bench.baselines.config import BCConfig
 from p3bench.data.policies import BehaviorPolicy
 
 

@@ -21,10 +21,10 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from envs.model_env import ModelVectorEnv
 from p3bench.common.files import atomic_path
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.policies import BehaviorPolicy
+from p3bench.envs.model_env import ModelVectorEnv
 from p3bench.errors import P3BenchError
 from p3bench.pools import ModulePoolActor
 

@@ -25,13 +25,13 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-from baselines.common import SB3Member, TransitionTensors, train_sb3_sweep
-from baselines.config import MOPOConfig
-from envs.model_env import ModelVectorEnv
-from envs.sb3 import SB3VecEnvAdapter
-from envs.wrappers import WeightedSumReward
+from p3bench.baselines.common import SB3Member, TransitionTensors, train_sb3_sweep
+from p3bench.baselines.config import MOPOConfig
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.policies import BehaviorPolicy
+from p3bench.envs.model_env import ModelVectorEnv
+from p3bench.envs.sb3 import SB3VecEnvAdapter
+from p3bench.envs.wrappers import WeightedSumReward
 
 
 class MixedReplayBuffer(ReplayBuffer):

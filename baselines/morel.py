@@ -22,13 +22,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from baselines.common import SB3Member, TransitionTensors, train_sb3_sweep
-from baselines.config import MOReLConfig
-from envs.model_env import HaltingRule, ModelVectorEnv
-from envs.sb3 import SB3VecEnvAdapter
-from envs.wrappers import WeightedSumReward
+from p3bench.baselines.common import SB3Member, TransitionTensors, train_sb3_sweep
+from p3bench.baselines.config import MOReLConfig
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.policies import BehaviorPolicy
+from p3bench.envs.model_env import HaltingRule, ModelVectorEnv
+from p3bench.envs.sb3 import SB3VecEnvAdapter
+from p3bench.envs.wrappers import WeightedSumReward
 from p3bench.errors import P3BenchError
 
 

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from baselines.common import (
+from p3bench.baselines.common import (
     STOPPED_BY_UPDATES,
     STOPPED_BY_WALL_CLOCK,
     BudgetClock,
@@ -39,7 +39,7 @@ from baselines.common import (
     soft_update,
     state_statistics,
 )
-from baselines.config import TD3BCConfig
+from p3bench.baselines.config import TD3BCConfig
 from p3bench.data.policies import BehaviorPolicy
 
 

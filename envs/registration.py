@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from envs.model_env import ModelEnv, ModelVectorEnv
+from p3bench.envs.model_env import ModelEnv, ModelVectorEnv
 
 
 def _model_and_starts(

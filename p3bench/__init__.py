@@ -3,4 +3,4 @@
 __version__ = "0.1.0"
 
 # registers the learned-model environments (p3bench/Model-v0) with Gymnasium; light: no torch import
-import envs  # noqa: E402, F401
+from p3bench import envs  # noqa: E402, F401

@@ -230,8 +230,8 @@ def command_model_info(arguments: argparse.Namespace) -> None:
 def _baseline_overrides(arguments: argparse.Namespace) -> dict:
     """The baseline config fields set by ``--lambda``, ``--pessimism``, ``--sweep``, ``--updates`` and
     ``--budget-minutes``; each flag is refused where the algorithm has no such setting."""
-    from baselines import BASELINES
-    from baselines.config import MOPO_SWEEP, MOREL_SWEEP
+    from p3bench.baselines import BASELINES
+    from p3bench.baselines.config import MOPO_SWEEP, MOREL_SWEEP
 
     algorithm = arguments.algo
     flags = {
@@ -305,7 +305,7 @@ def _print_baseline_run(outcome: object, evaluation: dict | None) -> None:
 
 
 def command_run(arguments: argparse.Namespace) -> None:
-    from baselines import BASELINES
+    from p3bench.baselines import BASELINES
     from p3bench.experiment import run_learner
 
     overrides = _baseline_overrides(arguments)

@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 
-from baselines import BASELINES, MODEL_BASED, BaselineResult, baseline_config, train_baseline
+from p3bench.baselines import BASELINES, MODEL_BASED, BaselineResult, baseline_config, train_baseline
 from p3bench.data.registry import load_dataset
 from p3bench.dynamics.config import get_preset
 from p3bench.dynamics.training import METADATA_FILE, load_model, load_or_train, model_directory

@@ -17,12 +17,17 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from baselines.bc import train_bc
-from baselines.common import TransitionTensors, deterministic_policy, model_objectives
-from baselines.config import BCConfig, MOPOConfig, MOReLConfig, TD3BCConfig, baseline_config
-from baselines.mopo import MixedReplayBuffer, train_mopo
-from baselines.morel import dataset_max_disagreement, halting_threshold, pessimistic_vec_env, train_morel
-from baselines.td3bc import train_td3bc
+from p3bench.baselines.bc import train_bc
+from p3bench.baselines.common import TransitionTensors, deterministic_policy, model_objectives
+from p3bench.baselines.config import BCConfig, MOPOConfig, MOReLConfig, TD3BCConfig, baseline_config
+from p3bench.baselines.mopo import MixedReplayBuffer, train_mopo
+from p3bench.baselines.morel import (
+    dataset_max_disagreement,
+    halting_threshold,
+    pessimistic_vec_env,
+    train_morel,
+)
+from p3bench.baselines.td3bc import train_td3bc
 from p3bench.cli import main
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.ensemble import StepResult

@@ -6,11 +6,11 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from envs.model_env import HaltingRule, ModelEnv, ModelVectorEnv
-from envs.sb3 import SB3VecEnvAdapter
-from envs.wrappers import SingleWeightedSumReward, WeightedSumReward
 from p3bench.dynamics.config import EnsembleConfig
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
+from p3bench.envs.model_env import HaltingRule, ModelEnv, ModelVectorEnv
+from p3bench.envs.sb3 import SB3VecEnvAdapter
+from p3bench.envs.wrappers import SingleWeightedSumReward, WeightedSumReward
 
 
 def _model(seed: int = 0) -> ProbabilisticEnsemble:

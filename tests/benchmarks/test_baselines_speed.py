@@ -24,9 +24,9 @@ import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from baselines.common import TransitionTensors
-from baselines.config import MOPOConfig
-from baselines.mopo import model_vec_env, sac_settings
+from p3bench.baselines.common import TransitionTensors
+from p3bench.baselines.config import MOPOConfig
+from p3bench.baselines.mopo import model_vec_env, sac_settings
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.config import PRESETS
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
