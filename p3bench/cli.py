@@ -16,6 +16,40 @@ import numpy as np
 from p3bench import __version__, paths
 from p3bench.errors import P3BenchError
 
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors on one line like every other error of p3bench (exit status 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def _number_type(kind: type, minimum: float, inclusive: bool, wanted: str) -> Callable[[str], float]:
+    """An argparse ``type=``: parse ``kind`` and refuse values below ``minimum`` (one rule for every option)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {wanted}") from None
+        if value < minimum or (value == minimum and not inclusive) or value != value:
+            raise argparse.ArgumentTypeError(f"{text} is not {wanted}")
+        return value
+
+    return parse
+
+
+#: A seed: a whole number >= 0, for every --seed of every command.
+SEED = _number_type(int, 0, True, "a seed (a whole number >= 0)")
+#: A count of things (episodes, workers, transitions, updates): a whole number >= 1.
+COUNT = _number_type(int, 1, True, "a whole number >= 1")
+#: An amount above zero (minutes). The baselines' settings (--lambda, --pessimism, --updates, --budget-minutes)
+#: keep the checks of their config (:func:`p3bench.baselines.config.baseline_config`), also before any work.
+AMOUNT = _number_type(float, 0, False, "a number above 0")
+
+#: A pool index.
+INDEX = _number_type(int, 0, True, "a pool index (a whole number >= 0)")
+
 #: Subcommands announced but not built yet (name: what it will do); each answers with a clear error.
 NOT_BUILT: dict[str, str] = {}
 
@@ -86,7 +120,7 @@ def command_data_info(arguments: argparse.Namespace) -> None:
 def command_data_build(arguments: argparse.Namespace) -> None:
     import time
 
-    from p3bench.data.build import build_dataset, plan_build
+    from p3bench.data.build import build_dataset, is_built, plan_build
     from p3bench.data.names import ALL_NAMES
 
     names = list(ALL_NAMES) if arguments.name == ["all"] else arguments.name
@@ -95,7 +129,7 @@ def command_data_build(arguments: argparse.Namespace) -> None:
     ]  # every error before any work
     start_all = time.perf_counter()
     for name, plan in zip(names, plans, strict=True):
-        if plan.path.exists() and not arguments.force:
+        if not arguments.force and is_built(plan):  # verified, not only present
             print(f"{name} is already built: {plan.path}")
             continue
         start = time.perf_counter()
@@ -181,9 +215,8 @@ def command_model_train(arguments: argparse.Namespace) -> None:
     from p3bench.dynamics.training import load_or_train
 
     dataset = load_dataset(arguments.dataset, arguments.size, build_if_missing=True)
-    trained = load_or_train(
-        dataset, get_preset(arguments.preset), seed=arguments.seed, device=arguments.device
-    )
+    config = get_preset(arguments.preset, **_model_caps(arguments))  # the caps used to be dropped here
+    trained = load_or_train(dataset, config, seed=arguments.seed, device=arguments.device)
     meta = trained.metadata
     print(f"model of {arguments.dataset} ({len(dataset)} transitions): {trained.directory}")
     print(
@@ -537,12 +570,12 @@ def command_viz(arguments: argparse.Namespace) -> None:
 
 
 def _add_evaluation_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--episodes", type=int, default=10, help="real episodes per policy (the paper: 10)")
+    parser.add_argument("--episodes", type=COUNT, default=10, help="real episodes per policy (the paper: 10)")
     parser.add_argument(
-        "--selection-episodes", type=int, default=3, help="episodes held-out selection chooses on"
+        "--selection-episodes", type=COUNT, default=3, help="episodes held-out selection chooses on"
     )
     parser.add_argument("--fqe-preset", default=None, help="paper or quick (default: the run's preset)")
-    parser.add_argument("--workers", type=int, default=None, help="MuJoCo worker processes (default: 2)")
+    parser.add_argument("--workers", type=COUNT, default=None, help="MuJoCo worker processes (default: 2)")
 
 
 def _not_built(name: str) -> Callable[[argparse.Namespace], None]:
@@ -556,15 +589,13 @@ def _not_built(name: str) -> Callable[[argparse.Namespace], None]:
 
 def _add_model_caps(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--model-max-minutes", type=float, default=None, help="cap ensemble training (minutes)"
+        "--model-max-minutes", type=AMOUNT, default=None, help="cap ensemble training (minutes)"
     )
-    parser.add_argument("--model-max-epochs", type=int, default=None, help="cap ensemble training (epochs)")
+    parser.add_argument("--model-max-epochs", type=COUNT, default=None, help="cap ensemble training (epochs)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="p3bench", description="Model-based offline RL benchmark around P3."
-    )
+    parser = _Parser(prog="p3bench", description="Model-based offline RL benchmark around P3.")
     parser.add_argument("--version", action="version", version=f"p3bench {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
 
@@ -587,17 +618,17 @@ def build_parser() -> argparse.ArgumentParser:
             )
         else:
             sub.add_argument("name", help="<env>-<type>, e.g. hopper-random; imported: hopper-medium@d4rl")
-        sub.add_argument("--size", type=int, default=None, help="transitions (default: D4RL's size)")
-        sub.add_argument("--seed", type=int, default=0)
+        sub.add_argument("--size", type=COUNT, default=None, help="transitions (default: D4RL's size)")
+        sub.add_argument("--seed", type=SEED, default=0)
         if verb == "build":
-            sub.add_argument("--workers", type=int, default=None, help="processes (default: 2)")
+            sub.add_argument("--workers", type=COUNT, default=None, help="processes (default: 2)")
             sub.add_argument("--force", action="store_true", help="rebuild even if cached")
-        sub.set_defaults(function=function)
+        sub.set_defaults(function=function, writes_home=verb == "build")
     importer = data.add_parser("import", help="import a D4RL HDF5 file or a local Minari dataset")
     importer.add_argument("--d4rl", metavar="PATH", help="a D4RL HDF5 file")
     importer.add_argument("--minari", metavar="ID", help="a local Minari dataset id")
     importer.add_argument("--name", help="the p3bench name to import as, e.g. hopper-medium")
-    importer.set_defaults(function=command_data_import)
+    importer.set_defaults(function=command_data_import, writes_home=True)
 
     behavior = commands.add_parser("behavior", help="train and inspect behaviour policies").add_subparsers(
         dest="behavior_command", required=True
@@ -609,9 +640,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="sac, sac-4env, ppo or quick (default: sac-4env)",
     )
-    train.add_argument("--steps", type=int, default=None, help="override the preset's total steps")
-    train.add_argument("--seed", type=int, default=0)
-    train.set_defaults(function=command_behavior_train)
+    train.add_argument("--steps", type=COUNT, default=None, help="override the preset's total steps")
+    train.add_argument("--seed", type=SEED, default=0)
+    train.set_defaults(function=command_behavior_train, writes_home=True)
     for verb, function, help_text in (
         ("info", command_behavior_info, "checkpoints, scores and the medium / expert choice"),
         ("ship", command_behavior_ship, "copy the trained series into the package (developers)"),
@@ -625,12 +656,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     model_train = model.add_parser("train", help="train (or load) the ensemble of a dataset; resumable")
     model_train.add_argument("--dataset", required=True)
-    model_train.add_argument("--size", type=int, default=None, help="dataset size (default: the dataset's)")
-    model_train.add_argument("--seed", type=int, default=0)
+    model_train.add_argument("--size", type=COUNT, default=None, help="dataset size (default: the dataset's)")
+    model_train.add_argument("--seed", type=SEED, default=0)
     model_train.add_argument("--preset", default="paper", help="paper (Table 3), quick or lineage")
     model_train.add_argument("--device", default="cpu")
     _add_model_caps(model_train)
-    model_train.set_defaults(function=command_model_train)
+    model_train.set_defaults(function=command_model_train, writes_home=True)
     model.add_parser("info", help="cached models with holdout metrics").set_defaults(
         function=command_model_info
     )
@@ -639,8 +670,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--algo", default="p3", help="p3, scalarized, mopo, morel, td3bc or bc")
     run.add_argument("--dataset", required=True)
     run.add_argument("--preset", default="paper", help="paper (Tables 3, 4) or quick (minutes, a smoke run)")
-    run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--size", type=int, default=None, help="dataset size (default: the preset's)")
+    run.add_argument("--seed", type=SEED, default=0)
+    run.add_argument("--size", type=COUNT, default=None, help="dataset size (default: the preset's)")
     run.add_argument("--device", default="cpu")
     run.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
     run.add_argument(
@@ -681,14 +712,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="after the run, write a rerun recording of its policy",
     )
-    run.set_defaults(function=command_run)
+    run.set_defaults(function=command_run, writes_home=True)
 
     evaluate = commands.add_parser("eval", help="score a run's pool in the real environment; FQE selection")
     evaluate.add_argument("run", help="a run id (see 'p3bench run' output) or a run directory")
     evaluate.add_argument("--device", default="cpu")
-    evaluate.add_argument("--seed", type=int, default=0)
+    evaluate.add_argument("--seed", type=SEED, default=0)
     _add_evaluation_options(evaluate)
-    evaluate.set_defaults(function=command_eval)
+    evaluate.set_defaults(function=command_eval, writes_home=True)
 
     tradeoff = commands.add_parser(
         "fqe-tradeoff", help="FQE rank agreement against critic size and steps, on a scored run"
@@ -703,8 +734,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="FQE step counts to read V_hat at (default: 250,500,1000,2000)",
     )
     tradeoff.add_argument("--device", default="cpu")
-    tradeoff.add_argument("--seed", type=int, default=0)
-    tradeoff.set_defaults(function=command_fqe_tradeoff)
+    tradeoff.add_argument("--seed", type=SEED, default=0)
+    tradeoff.set_defaults(function=command_fqe_tradeoff, writes_home=True)
 
     report = commands.add_parser("report", help="Tables 1 and 2 and Figs. 1/4, 5, 6 from stored results")
     report.add_argument(
@@ -716,11 +747,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     viz = commands.add_parser("viz", help="a rerun recording (.rrd) of a pool policy, real and in the model")
     viz.add_argument("run", help="a run id or a run directory (with its weights)")
-    viz.add_argument("--policy", type=int, default=None, help="pool index (default: the held-out choice)")
+    viz.add_argument("--policy", type=INDEX, default=None, help="pool index (default: the held-out choice)")
     viz.add_argument("-o", "--output", default=None, help="FILE.rrd (default: in the run directory)")
-    viz.add_argument("--steps", type=int, default=1000, help="at most this many steps (default: 1000)")
+    viz.add_argument("--steps", type=COUNT, default=1000, help="at most this many steps (default: 1000)")
     viz.add_argument(
-        "--seed", type=int, default=None, help="episode reset seed (default: the evaluation's first)"
+        "--seed", type=SEED, default=None, help="episode reset seed (default: the evaluation's first)"
     )
     viz.add_argument("--device", default="cpu")
     viz.set_defaults(function=command_viz)
@@ -732,11 +763,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _check_before_work(arguments: argparse.Namespace) -> None:
+    """What argparse's types cannot see, checked before any command starts work: the device exists, the
+    evaluation's episode counts fit together (before a run trains, not after), and ``$P3BENCH_HOME`` is
+    writable for the commands that write there."""
+    from p3bench.common.checks import check_device, check_writable_home
+
+    if getattr(arguments, "device", None) is not None:
+        check_device(arguments.device)
+    if hasattr(arguments, "selection_episodes") and getattr(arguments, "eval", True):
+        from p3bench.evaluation.run import check_episodes
+
+        check_episodes(arguments.episodes, arguments.selection_episodes)
+    if getattr(arguments, "writes_home", False):
+        check_writable_home()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     arguments = build_parser().parse_args(argv)
     np.set_printoptions(precision=3, suppress=True)
     try:
+        _check_before_work(arguments)
         arguments.function(arguments)
         sys.stdout.flush()  # a closed pipe shows here, inside the handler, not at interpreter exit
     except BrokenPipeError:

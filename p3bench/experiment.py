@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 from p3bench.baselines import BASELINES, MODEL_BASED, BaselineResult, baseline_config, train_baseline
+from p3bench.common.checks import check_device, check_seed
 from p3bench.data.registry import load_dataset
 from p3bench.dynamics.config import get_preset
 from p3bench.dynamics.training import METADATA_FILE, load_model, load_or_train, model_directory
@@ -30,7 +31,15 @@ from p3bench.p3.config import p3_config
 from p3bench.p3.diagnostics import guided_outcome, stage_shares
 from p3bench.p3.pool import save_pool
 from p3bench.pools import save_module_pool
-from p3bench.runs import finish_record, run_directory, run_id, start_record
+from p3bench.runs import (
+    RUN_RECORD,
+    failures_recorded,
+    finish_record,
+    read_record,
+    run_directory,
+    run_id,
+    start_record,
+)
 from p3bench.tasks import unknown_name_error
 
 #: Transitions of the locally built dataset that each preset uses (None: the dataset's default size).
@@ -93,6 +102,8 @@ def run_learner(
         raise unknown_name_error("algorithm", algorithm, list(ALGORITHMS))
     if preset not in PRESET_DATASET_SIZE:
         raise unknown_name_error("preset", preset, list(PRESET_DATASET_SIZE))
+    check_seed(seed)
+    check_device(str(device))
     overrides = dict(overrides or {})
     baseline = algorithm in BASELINES
     # a baseline's settings are checked before any data is built or model trained
@@ -102,9 +113,18 @@ def run_learner(
         identifier += _variant_suffix(overrides)
     directory = run_directory(identifier)
     checkpoint = directory / "checkpoint.pt"
+    status = read_record(directory).get("status") if (directory / RUN_RECORD).exists() else None
+    if status == "complete" and not resume:
+        raise P3BenchError(
+            f"Run {identifier} is already complete in {directory}.",
+            f"score it with 'p3bench eval {identifier}', continue it with --resume (e.g. with more --updates), "
+            "or delete that directory to start afresh.",
+        )
     if checkpoint.exists() and not resume:
         raise P3BenchError(
-            f"Run {identifier} already has a checkpoint in {directory}.",
+            f"Run {identifier} already has a checkpoint in {directory}"
+            + (f" (status: {status})" if status else "")
+            + ".",
             "pass --resume to continue it, or delete that directory to start afresh.",
         )
     if dataset_size is None and "@" not in dataset_name:
@@ -149,8 +169,9 @@ def run_learner(
         ),
     )
     learner = ParetoPolicyPool(dataset, env, model, config, seed, device=device, checkpoint_path=checkpoint)
-    result = learner.run(resume=resume)
-    save_pool(directory, result)
+    with failures_recorded(directory, record):
+        result = learner.run(resume=resume)
+        save_pool(directory, result)
     record = finish_record(
         directory,
         record,
@@ -220,17 +241,18 @@ def _run_baseline(
             identifier, algorithm, preset, seed, device, dataset_name, dataset, model_record, config
         ),
     )
-    result = train_baseline(
-        algorithm, dataset, env, model, config, seed, device, directory / "checkpoint.pt", resume
-    )
-    save_module_pool(
-        directory,
-        result.policies,
-        result.entries,
-        algorithm=algorithm,
-        model_steps=result.model_steps,
-        **result.extra,
-    )
+    with failures_recorded(directory, record):
+        result = train_baseline(
+            algorithm, dataset, env, model, config, seed, device, directory / "checkpoint.pt", resume
+        )
+        save_module_pool(
+            directory,
+            result.policies,
+            result.entries,
+            algorithm=algorithm,
+            model_steps=result.model_steps,
+            **result.extra,
+        )
     stopped_by = sorted({member["stopped_by"] for member in result.members})
     record = finish_record(
         directory,

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import platform
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +70,26 @@ def finish_record(directory: Path, record: dict[str, Any], **results: Any) -> di
     record = {**record, **results, "status": "complete", "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     write_json(directory / RUN_RECORD, record)
     return record
+
+
+@contextmanager
+def failures_recorded(directory: Path, record: dict[str, Any]) -> Iterator[None]:
+    """Around a learner: if it raises (or is interrupted), the record says ``failed`` / ``interrupted`` with the
+    error, instead of staying ``running`` forever."""
+    try:
+        yield
+    except BaseException as error:
+        status = "interrupted" if isinstance(error, KeyboardInterrupt) else "failed"
+        write_json(
+            directory / RUN_RECORD,
+            {
+                **record,
+                "status": status,
+                "error": f"{type(error).__name__}: {error}",
+                "stopped": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            },
+        )
+        raise
 
 
 def read_record(directory: Path) -> dict[str, Any]:

@@ -55,7 +55,7 @@ def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
         )
         == 1
     )
-    assert "--resume" in capsys.readouterr().err
+    assert "p3bench eval" in capsys.readouterr().err
     again = run_learner(
         "p3",
         "hopper-random",

@@ -16,6 +16,7 @@ policies used, so a non-default build never passes for the default one.
 from __future__ import annotations
 
 import hashlib
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,7 @@ from p3bench.data.dataset import OfflineDataset
 from p3bench.data.hdf5 import read_hdf5, write_hdf5
 from p3bench.data.names import DatasetName, parse_dataset_name
 from p3bench.data.rollouts import LANES_PER_JOB, MAX_EPISODE_STEPS, CollectionJob, collect_transitions
-from p3bench.errors import P3BenchError
+from p3bench.errors import DatasetError, P3BenchError
 from p3bench.tasks import normalized_score
 
 #: Bump when a change to the recipes or the rollout machinery changes what a build produces.
@@ -131,6 +132,28 @@ def _collection_jobs(plan: BuildPlan) -> list[CollectionJob]:
     ]
 
 
+def is_built(plan: BuildPlan) -> bool:
+    """Whether the plan's file is in the cache and intact (readable, valid, matching its content hash).
+
+    A file that is not intact (truncated by a full disk, modified) is removed with a one-line notice, so the
+    build that asked replaces it instead of answering "already built" over a broken file.
+    """
+    from p3bench.data.registry import read_dataset  # the registry builds through this module
+
+    if not plan.path.exists():
+        return False
+    try:
+        read_dataset(plan.path, plan.name)
+    except DatasetError as error:
+        print(
+            f"p3bench: {plan.path.name} in the cache is not intact ({error.problem}); rebuilding it.",
+            file=sys.stderr,
+        )
+        plan.path.unlink()
+        return False
+    return True
+
+
 def build_dataset(
     reference: str | DatasetName,
     size: int | None = None,
@@ -144,7 +167,7 @@ def build_dataset(
     cache and the rerun starts cleanly.
     """
     plan = plan_build(reference, size, seed)
-    if plan.path.exists() and not force:
+    if not force and is_built(plan):
         return plan.path
     if plan.name.dataset_type == "medium-expert":
         parts = [

@@ -48,6 +48,16 @@ def _attribute(value: Any) -> Any:
     return value
 
 
+#: numpy dtype kinds a D4RL array may have: bool, signed / unsigned integers, floats.
+NUMERIC_KINDS = "biuf"
+_KIND_NAMES = {
+    "S": "byte strings",
+    "U": "strings",
+    "O": "Python objects (e.g. strings)",
+    "c": "complex numbers",
+}
+
+
 def read_hdf5(path: str | os.PathLike[str]) -> OfflineDataset:
     """Read a D4RL-layout HDF5 file (ours or D4RL's) into memory.
 
@@ -71,6 +81,16 @@ def read_hdf5(path: str | os.PathLike[str]) -> OfflineDataset:
                 )
             arrays = {}
             for key in ARRAY_KEYS:
+                kind = handle[key].dtype.kind
+                if (
+                    kind not in NUMERIC_KINDS
+                ):  # numeric strings would convert silently, others fail as "corrupt"
+                    raise DatasetError(
+                        f"{path}: '{key}' holds {_KIND_NAMES.get(kind, 'non-numeric values')} "
+                        f"(dtype {handle[key].dtype}), not numbers.",
+                        f"store '{key}' as {'bool' if key in BOOL_KEYS else 'float32'} numbers (D4RL's layout) "
+                        "and import the file again.",
+                    )
                 array = handle[key][()]
                 if key in ("rewards", *BOOL_KEYS) and array.ndim == 2 and array.shape[1] == 1:
                     array = array[:, 0]

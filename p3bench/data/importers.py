@@ -7,6 +7,7 @@ datasets (D4RL layout, our attributes, atomic). They are referenced as ``NAME@d4
 from __future__ import annotations
 
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -25,8 +26,29 @@ from p3bench.errors import DatasetError, P3BenchError
 from p3bench.tasks import TASKS, normalized_score
 
 
+def clip_actions(dataset: OfflineDataset, origin: str) -> dict[str, Any]:
+    """Clip actions outside the action space [-1, 1] into it, with a warning; return what was done (for the
+    metadata). Clipped, not refused: MuJoCo clamps every control into its ``ctrlrange`` ([-1, 1] for all three
+    tasks) before it acts, so the clipped value is the action the environment executed; the count is recorded
+    so that a reader can judge the source."""
+    outside = np.abs(dataset.actions) > 1.0
+    count = int(outside.sum())
+    if count:
+        excess = float(np.abs(dataset.actions).max() - 1.0)
+        rows = int(outside.any(axis=1).sum())
+        print(
+            f"p3bench: warning: {origin}: {count:,} action value(s) in {rows:,} transition(s) lie outside the "
+            f"action space [-1, 1] (by up to {excess:.3g}); clipped into it (recorded as 'actions_clipped').",
+            file=sys.stderr,
+        )
+        dataset.actions = np.clip(dataset.actions, -1.0, 1.0)
+        return {"actions_clipped": count, "actions_clipped_rows": rows, "actions_max_excess": excess}
+    return {"actions_clipped": 0}
+
+
 def _finish(dataset: OfflineDataset, name: DatasetName, provenance: dict[str, Any]) -> Path:
     validate_dataset(dataset, name.task, provenance["imported_from"])
+    provenance = {**provenance, **clip_actions(dataset, provenance["imported_from"])}
     dataset.metadata = {"max_episode_steps": MAX_EPISODE_STEPS}
     complete = dataset.complete_episode_mask()
     returns = dataset.episode_returns()[complete]

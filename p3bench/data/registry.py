@@ -63,7 +63,18 @@ def load_dataset(
                 + (f" --seed {seed}" if seed else "")
             )
             raise P3BenchError(f"Dataset '{name}' is not in the cache ({path}).", f"run '{how}'.")
-    return read_dataset(path, name)
+    try:
+        return read_dataset(path, name)
+    except DatasetError as error:
+        if name.source is not None:
+            raise
+        rebuild = (
+            f"p3bench data build {name}"
+            + (f" --size {size}" if size else "")
+            + (f" --seed {seed}" if seed else "")
+        )
+        # a build replaces a cached file that is not intact, so this command works as it stands
+        raise DatasetError(error.problem, f"run '{rebuild}' (it replaces the broken file).") from error
 
 
 @dataclass(frozen=True)

@@ -13,12 +13,14 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from tqdm import tqdm
 
+from p3bench.common.workers import run_tasks, worker_count
 from p3bench.data.dataset import OfflineDataset
 from p3bench.tasks import get_task
 
@@ -54,15 +56,29 @@ def lane_budgets(steps: int) -> np.ndarray:
     return budgets
 
 
-_progress_counter = None
+#: Where :func:`_collect_group` reports the transitions it has collected (``None``: nowhere): the progress
+#: bar itself in this process, a shared counter in a worker.
+_progress: Callable[[int], None] | None = None
+#: Transitions a group collects between two progress reports.
+PROGRESS_EVERY = 1000
 
 
-def _initialize_worker(counter: object) -> None:
-    global _progress_counter
-    _progress_counter = counter
+def _report_to(sink: Callable[[int], None] | None) -> None:
+    global _progress
+    _progress = sink
+
+
+def _initialize_worker(counter: Any) -> None:
+    """A collection worker: one torch thread, progress into the parent's shared ``counter``."""
     import torch
 
     torch.set_num_threads(1)
+
+    def add(steps: int) -> None:
+        with counter.get_lock():
+            counter.value += steps
+
+    _report_to(add)
 
 
 def _collect_group(job: CollectionJob, group: int) -> dict[str, np.ndarray]:
@@ -121,14 +137,12 @@ def _collect_group(job: CollectionJob, group: int) -> dict[str, np.ndarray]:
         active[finished] = False
         observation = next_observation
         unreported += rows.size
-        if _progress_counter is not None and unreported >= 2000:
-            with _progress_counter.get_lock():
-                _progress_counter.value += unreported
+        if _progress is not None and unreported >= PROGRESS_EVERY:
+            _progress(unreported)
             unreported = 0
     envs.close()
-    if _progress_counter is not None:
-        with _progress_counter.get_lock():
-            _progress_counter.value += unreported
+    if _progress is not None and unreported:
+        _progress(unreported)
     return {
         name: np.concatenate([array[lane, : budgets[lane]] for lane in range(count)])
         for name, array in (
@@ -152,28 +166,33 @@ def collect_transitions(
 ) -> list[OfflineDataset]:
     """Collect every job; return one dataset per job (no metadata), episodes intact.
 
-    :param workers: processes to use (default: :func:`default_workers`); 1 runs in this process.
+    The bar advances by transitions as they are collected, in this process or in the workers.
+
+    :param workers: processes to use (default: :func:`default_workers`, capped at the number of groups and
+        CPUs); 1 runs in this process. A worker that dies ends the call within a second with a one-line
+        :class:`~p3bench.errors.P3BenchError` (:func:`p3bench.common.workers.run_tasks`).
     """
-    workers = workers or default_workers()
     tasks = [(job, group) for job in jobs for group in range(GROUPS_PER_JOB)]
+    workers = worker_count(workers, len(tasks), default_workers())
     total = sum(job.steps for job in jobs)
-    context = multiprocessing.get_context("spawn")
-    counter = context.Value("q", 0)
     with tqdm(total=total, desc=description, unit="step", unit_scale=True, mininterval=1.0) as bar:
         if workers == 1:
-            _initialize_worker(counter)
-            results = []
-            for task in tasks:
-                results.append(_collect_group(*task))
-                bar.update(counter.value - bar.n)
-            _initialize_worker(None)
+            _report_to(bar.update)
+            try:
+                results = [_collect_group(*task) for task in tasks]
+            finally:
+                _report_to(None)
         else:
-            with context.Pool(workers, initializer=_initialize_worker, initargs=(counter,)) as pool:
-                pending = pool.starmap_async(_collect_group, tasks, chunksize=1)
-                while not pending.ready():
-                    pending.wait(1.0)
-                    bar.update(counter.value - bar.n)
-                results = pending.get()
+            counter = multiprocessing.get_context("spawn").Value("q", 0)
+            results = run_tasks(
+                _collect_group,
+                tasks,
+                workers,
+                description,
+                initializer=_initialize_worker,
+                initargs=(counter,),
+                on_wait=lambda: bar.update(counter.value - bar.n),
+            )
         bar.update(total - bar.n)
     datasets = []
     for index in range(len(jobs)):

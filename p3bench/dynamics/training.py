@@ -39,6 +39,7 @@ from scipy.stats import spearmanr
 from tqdm import tqdm
 
 from p3bench import paths
+from p3bench.common.checks import check_seed
 from p3bench.common.files import atomic_path, read_json, write_json
 from p3bench.common.provenance import package_versions
 from p3bench.data.dataset import OfflineDataset
@@ -423,6 +424,7 @@ def load_or_train(
     """The cached model of ``(dataset, config, seed)``: loaded when present, else trained (resuming an
     interrupted training) and stored under :func:`p3bench.paths.models_dir`."""
     config = config or EnsembleConfig()
+    check_seed(seed)
     directory = model_directory(dataset, config, seed)
     if (directory / METADATA_FILE).exists():
         return load_model(directory, device, dataset)

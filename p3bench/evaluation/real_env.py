@@ -29,7 +29,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from p3bench.common.workers import check_spawn_allowed, describe_exit, worker_count
 from p3bench.data.rollouts import default_workers
+from p3bench.errors import P3BenchError
 from p3bench.evaluation.environment_worker import EnvironmentShard, serve
 from p3bench.pools import BatchedActor
 from p3bench.tasks import get_task, normalized_score
@@ -127,9 +129,10 @@ class _WorkerShard:
             status, payload = self.connection.recv()
         except (EOFError, ConnectionResetError):
             self.process.join(timeout=5)
-            raise RuntimeError(
-                f"a real-environment worker exited (exit code {self.process.exitcode}) before answering; "
-                "a script that starts an evaluation must guard it with `if __name__ == '__main__':`"
+            raise P3BenchError(
+                f"real-environment evaluation: worker process (pid {self.process.pid}) "
+                f"{describe_exit(self.process.exitcode)} before answering; nothing was written.",
+                "rerun the command (with fewer --workers if memory ran out).",
             ) from None
         if status == "error":
             raise RuntimeError(f"a real-environment worker failed:\n{payload}")
@@ -180,7 +183,9 @@ def evaluate_in_real_env(
     count = actor.policy_count
     total = count * episodes
     seeds = episode_seeds(seed, episodes)
-    workers = max(1, min(workers or default_workers(), total))
+    workers = worker_count(workers, total, default_workers())
+    if workers > 1:
+        check_spawn_allowed("evaluate_in_real_env")
     row_seeds = np.tile(seeds, count)  # row m * E + e has episode e's seed
     started = time.perf_counter()
     returns = np.zeros(total)

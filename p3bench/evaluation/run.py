@@ -88,6 +88,17 @@ def _hypervolumes(entries: list[dict[str, Any]]) -> dict[str, Any]:
     return result
 
 
+def check_episodes(episodes: int, selection_episodes: int) -> None:
+    """Held-out selection chooses on K episodes and reports E - K fresh ones: ``E >= 2`` and ``1 <= K < E``
+    (checked by ``p3bench run`` before training, so a bad value never costs a run)."""
+    if episodes < 2 or not 1 <= selection_episodes < episodes:
+        raise P3BenchError(
+            f"Evaluation needs E >= 2 episodes and 1 <= K < E selection episodes; got --episodes {episodes}, "
+            f"--selection-episodes {selection_episodes}.",
+            "pass e.g. --episodes 10 --selection-episodes 3.",
+        )
+
+
 def evaluate_run(
     directory: str | Path,
     episodes: int = 10,
@@ -114,12 +125,7 @@ def evaluate_run(
     directory = Path(directory)
     _check_pool(directory)
     config = preset_config(fqe_config) if isinstance(fqe_config, str) else fqe_config
-    if episodes < 2 or not 1 <= selection_episodes < episodes:
-        raise P3BenchError(
-            f"Evaluation needs E >= 2 episodes and 1 <= K < E selection episodes; got E = {episodes}, "
-            f"K = {selection_episodes}.",
-            "pass e.g. --episodes 10 --selection-episodes 3.",
-        )
+    check_episodes(episodes, selection_episodes)
     record = read_record(directory) if (directory / RUN_RECORD).exists() else {}
     if dataset is None:
         dataset = run_dataset(directory, record)

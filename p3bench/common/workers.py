@@ -1,0 +1,213 @@
+"""Worker processes that fail loudly: a dead worker is an error within seconds, never a hang.
+
+``multiprocessing.Pool`` replaces a worker that dies (``kill -9``, the out-of-memory killer) and waits forever
+for the task it lost; :func:`run_tasks` watches every worker's exit code while it waits, so a death ends the
+call within :data:`POLL_SECONDS` with a one-line :class:`~p3bench.errors.P3BenchError` naming the worker and
+its signal, after terminating the others. Workers ignore Ctrl-C (the parent alone handles it, so one line is
+printed, not a traceback per worker). Workers are spawned, never forked (torch and MuJoCo state do not fork
+safely), so a script that reaches a spawning call must guard it with ``if __name__ == "__main__":``;
+:func:`check_spawn_allowed` says so before any process starts.
+"""
+
+from __future__ import annotations
+
+import ast
+import multiprocessing
+import os
+import queue
+import signal
+import sys
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from p3bench.errors import P3BenchError
+
+#: How often the parent checks its workers' exit codes while it waits for results.
+POLL_SECONDS = 0.5
+
+
+def worker_count(requested: int | None, tasks: int, default: int = 2, option: str = "--workers") -> int:
+    """The number of worker processes to start: ``requested`` (or ``default``), capped at the number of tasks
+    and of CPUs (more would only cost memory: each worker holds its own environments).
+
+    :raises P3BenchError: for a non-positive request.
+    """
+    if requested is not None and requested < 1:
+        raise P3BenchError(
+            f"{option} {requested} is not a positive number of processes.", f"use {option} 1 or more."
+        )
+    wanted = default if requested is None else requested
+    return max(1, min(wanted, tasks, os.cpu_count() or 1))
+
+
+def _unguarded_main_line() -> tuple[str, int] | None:
+    """``(script, line)`` where the ``__main__`` script reaches this call from its top level outside an
+    ``if __name__ == "__main__":`` block, or ``None``."""
+    main = sys.modules.get("__main__")
+    script = getattr(main, "__file__", None)
+    if script is None or not Path(script).is_file():
+        return None  # an interactive session, ``python -c`` or ``python -m``: spawn does not re-run it
+    frame = sys._getframe(1)
+    while frame is not None:
+        if frame.f_code.co_name == "<module>" and frame.f_globals.get("__name__") == "__main__":
+            break
+        frame = frame.f_back
+    if frame is None:
+        return None
+    line = frame.f_lineno
+    try:
+        tree = ast.parse(Path(script).read_text())
+    except (OSError, SyntaxError, ValueError):
+        return None
+    for statement in tree.body:
+        if statement.lineno <= line <= (statement.end_lineno or statement.lineno):
+            guarded = isinstance(statement, ast.If) and "__main__" in ast.unparse(statement.test)
+            return None if guarded else (script, line)
+    return None
+
+
+def check_spawn_allowed(what: str) -> None:
+    """Refuse to spawn workers from a script's unguarded top level (each spawned worker would re-run the
+    script, and with it this call, before it could start).
+
+    :param what: the call that spawns, for the message (``load_dataset(..., build_if_missing=True)``).
+    :raises P3BenchError: naming the script's line and the two fixes.
+    """
+    if multiprocessing.parent_process() is not None and getattr(
+        multiprocessing.current_process(), "_inheriting", False
+    ):
+        raise P3BenchError(
+            f"{what} was reached while a worker process was starting (the script re-ran on import).",
+            'guard the call with `if __name__ == "__main__":`, or pass workers=1.',
+        )
+    place = _unguarded_main_line()
+    if place is not None:
+        raise P3BenchError(
+            f"{what} starts worker processes, and {place[0]} calls it at line {place[1]} outside "
+            '`if __name__ == "__main__":` (each worker would re-run the script).',
+            'put the call under `if __name__ == "__main__":`, or pass workers=1 to stay in one process.',
+        )
+
+
+def describe_exit(code: int | None) -> str:
+    """``was killed by SIGKILL (...)`` or ``exited with code 1``: how a worker process ended."""
+    if code is not None and code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        hint = " (SIGKILL: killed, e.g. by the out-of-memory killer)" if -code == signal.SIGKILL else ""
+        return f"was killed by {name}{hint}"
+    return f"exited with code {code}"
+
+
+def _serve(
+    function: Callable[..., Any],
+    initializer: Callable[..., None] | None,
+    initargs: tuple[Any, ...],
+    tasks: queue.Queue,
+    results: queue.Queue,
+) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends us
+    if initializer is not None:
+        initializer(*initargs)
+    while True:
+        item = tasks.get()
+        if item is None:
+            return
+        index, arguments = item
+        try:
+            results.put((index, "ok", function(*arguments)))
+        except P3BenchError as error:  # the user's problem: the parent raises it as it is
+            results.put((index, "user-error", (error.problem, error.fix)))
+            return
+        except Exception:  # a bug: the parent raises it with this traceback
+            results.put((index, "error", traceback.format_exc()))
+            return
+
+
+def run_tasks(
+    function: Callable[..., Any],
+    tasks: Sequence[tuple[Any, ...]],
+    workers: int,
+    description: str,
+    initializer: Callable[..., None] | None = None,
+    initargs: tuple[Any, ...] = (),
+    on_wait: Callable[[], None] | None = None,
+) -> list[Any]:
+    """``[function(*task) for task in tasks]``, computed by ``workers`` spawned processes (in this process
+    when ``workers`` is 1), in task order.
+
+    :param function: a module-level function (it is pickled by name).
+    :param description: what the workers do, for error messages (``data build``).
+    :param initializer: run once in every worker before its first task (and here, for ``workers == 1``).
+    :param on_wait: called about every :data:`POLL_SECONDS` while the parent waits (a progress bar).
+    :raises P3BenchError: when a task raises one (as it is) or a worker dies (its signal or exit code); a task's
+        other exception is a :class:`RuntimeError` with the worker's traceback. Every worker is ended first.
+    """
+    if workers <= 1:
+        if initializer is not None:
+            initializer(*initargs)
+        return [function(*task) for task in tasks]
+    check_spawn_allowed(description)
+    context = multiprocessing.get_context("spawn")
+    task_queue, result_queue = context.Queue(), context.Queue()
+    for index, task in enumerate(tasks):
+        task_queue.put((index, tuple(task)))
+    for _ in range(workers):
+        task_queue.put(None)
+    processes = [
+        context.Process(
+            target=_serve,
+            args=(function, initializer, initargs, task_queue, result_queue),
+            name=f"p3bench-{description.replace(' ', '-')}-{number}",
+            daemon=True,
+        )
+        for number in range(workers)
+    ]
+    results: dict[int, Any] = {}
+    try:
+        for process in processes:
+            process.start()
+        while len(results) < len(tasks):
+            try:
+                index, status, payload = result_queue.get(timeout=POLL_SECONDS)
+            except queue.Empty:
+                for number, process in enumerate(processes):
+                    if process.exitcode not in (None, 0):
+                        raise P3BenchError(
+                            f"{description}: worker process {number + 1} of {workers} (pid {process.pid}) "
+                            f"{describe_exit(process.exitcode)}; nothing was written.",
+                            "rerun the command (with fewer --workers if memory ran out).",
+                        ) from None
+                if all(process.exitcode == 0 for process in processes) and result_queue.empty():
+                    raise P3BenchError(
+                        f"{description}: the workers exited with {len(tasks) - len(results)} task(s) unanswered.",
+                        "rerun the command.",
+                    ) from None
+                if on_wait is not None:
+                    on_wait()
+                continue
+            if status == "user-error":
+                raise P3BenchError(*payload)
+            if status == "error":
+                raise RuntimeError(f"{description}: a worker failed:\n{payload}")
+            results[index] = payload
+            if on_wait is not None:
+                on_wait()
+    finally:
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+        for process in processes:
+            process.join(timeout=5)
+            if process.is_alive():
+                process.kill()
+                process.join(timeout=5)
+        task_queue.close()
+        result_queue.close()
+        task_queue.cancel_join_thread()
+        result_queue.cancel_join_thread()
+    return [results[index] for index in range(len(tasks))]

@@ -1,0 +1,374 @@
+"""What a new user meets first (issue 13): worker processes that fail loudly, one rule for every option checked
+before any work, a build that verifies its cache, imports that say what is wrong, bars that move."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from p3bench.cli import main
+from p3bench.common.files import read_json
+from p3bench.common.workers import run_tasks, worker_count
+from p3bench.data import rollouts
+from p3bench.data.build import plan_build
+from p3bench.data.importers import import_d4rl
+from p3bench.data.registry import load_dataset
+from p3bench.errors import DatasetError, P3BenchError
+from p3bench.experiment import run_learner
+from tests.conftest import write_d4rl_file
+from tests.test_evaluation import random_actor
+from tests.test_run import TINY
+
+CLI = [sys.executable, "-m", "p3bench.cli"]
+
+
+def _one_line_error(captured: str) -> str:
+    lines = [line for line in captured.strip().splitlines() if line.strip()]
+    assert len(lines) == 1, captured
+    return lines[0]
+
+
+def _spawned_children(pid: int) -> list[int]:
+    """The spawned worker processes (not the resource tracker) of ``pid``, from /proc."""
+    children = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        for child in (task / "children").read_text().split():
+            try:
+                command = Path(f"/proc/{child}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"spawn_main" in command:
+                children.append(int(child))
+    return children
+
+
+def _wait_for_children(pid: int, count: int, timeout: float = 60.0) -> list[int]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        children = _spawned_children(pid)
+        if len(children) >= count:
+            return children
+        time.sleep(0.1)
+    raise AssertionError(f"no {count} worker processes of {pid} within {timeout} s")
+
+
+# --- item 3: --workers ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "two"])
+def test_workers_must_be_a_positive_count(value, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["data", "build", "hopper-random", "--workers", value])
+    assert stop.value.code == 2
+    assert "--workers" in _one_line_error(capsys.readouterr().err)
+
+
+def test_worker_count_is_capped_at_tasks_and_cpus():
+    assert worker_count(64, tasks=4) == min(4, os.cpu_count() or 1)
+    assert worker_count(None, tasks=1) == 1 and worker_count(None, tasks=8, default=2) == min(
+        2, os.cpu_count() or 1
+    )
+    with pytest.raises(P3BenchError, match="--workers 0"):
+        worker_count(0, tasks=4)
+
+
+# --- item 4: a dead worker is an error within seconds ---------------------------------------------------------
+
+
+def _die_on_two(value: int) -> int:
+    if value == 2:
+        os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(0.2)
+    return value * 10
+
+
+def _fail_on_one(value: int) -> int:
+    if value == 1:
+        raise P3BenchError("task one is bad.", "fix task one.")
+    return value
+
+
+def test_run_tasks_returns_results_in_order():
+    assert run_tasks(_fail_on_one, [(0,), (2,), (3,)], workers=2, description="test") == [0, 2, 3]
+
+
+def test_a_worker_killed_by_sigkill_is_a_one_line_error_within_seconds():
+    started = time.monotonic()
+    with pytest.raises(P3BenchError, match="killed by SIGKILL") as error:
+        run_tasks(_die_on_two, [(0,), (1,), (2,), (3,)], workers=2, description="test build")
+    assert time.monotonic() - started < 30
+    assert "\n" not in str(error.value) and "test build" in str(error.value)
+
+
+def test_a_workers_own_error_is_raised_as_it_is():
+    with pytest.raises(P3BenchError, match="task one is bad"):
+        run_tasks(_fail_on_one, [(0,), (1,)], workers=2, description="test")
+
+
+def test_killing_a_data_build_worker_ends_the_build_cleanly(tmp_path):
+    home = tmp_path / "home"
+    process = subprocess.Popen(
+        [*CLI, "data", "build", "hopper-random", "--size", "2000000", "--workers", "2"],
+        env={**os.environ, "P3BENCH_HOME": str(home), "OMP_NUM_THREADS": "1"},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        victim = _wait_for_children(process.pid, 2)[0]
+        time.sleep(1.0)  # let it start collecting
+        os.kill(victim, signal.SIGKILL)
+        started = time.monotonic()
+        _, err = process.communicate(timeout=30)
+    finally:
+        process.kill()
+    assert time.monotonic() - started < 15
+    assert process.returncode == 1
+    last = err.strip().splitlines()[-1]
+    assert "killed by SIGKILL" in last and "Traceback" not in err
+    assert not list(home.rglob("*.hdf5")), "a half-written dataset was left"
+    assert not _spawned_children(process.pid)
+
+
+def test_killing_a_real_environment_worker_ends_the_evaluation():
+    torch.set_num_threads(1)
+    actor = random_actor(11, 3, count=4, seed=0, scale=0.0)  # zero actions: every hopper episode runs long
+    outcome: dict = {}
+
+    def evaluate() -> None:
+        from p3bench.evaluation.real_env import evaluate_in_real_env
+
+        try:
+            evaluate_in_real_env("hopper", actor, episodes=200, seed=0, workers=2, progress=False)
+            outcome["result"] = "finished"
+        except P3BenchError as error:
+            outcome["error"] = str(error)
+
+    thread = threading.Thread(target=evaluate, daemon=True)
+    thread.start()
+    victim = _wait_for_children(os.getpid(), 1)[0]
+    time.sleep(0.5)
+    os.kill(victim, signal.SIGKILL)
+    thread.join(timeout=30)
+    assert not thread.is_alive(), "the evaluation hangs after its worker died"
+    assert "killed by SIGKILL" in outcome.get("error", ""), outcome
+
+
+def test_a_script_without_a_main_guard_is_refused_before_any_process_starts(tmp_path):
+    script = tmp_path / "user_script.py"
+    script.write_text(
+        "from p3bench.data.rollouts import CollectionJob, collect_transitions\n"
+        "collect_transitions([CollectionJob('hopper', None, 64, 0)], workers=2)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=60, cwd=tmp_path
+    )
+    assert result.returncode == 1
+    assert "if __name__" in result.stderr and "user_script.py" in result.stderr and "line 2" in result.stderr
+    assert "bootstrapping" not in result.stderr  # multiprocessing's own error never got a chance
+    guarded = tmp_path / "guarded.py"
+    guarded.write_text(
+        "from p3bench.data.rollouts import CollectionJob, collect_transitions\n"
+        "if __name__ == '__main__':\n"
+        "    print(len(collect_transitions([CollectionJob('hopper', None, 64, 0)], workers=2)[0]))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, str(guarded)], capture_output=True, text=True, timeout=120, cwd=tmp_path
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip() == "64"
+
+
+def test_ctrl_c_during_a_build_prints_one_line_and_no_worker_traceback(tmp_path):
+    process = subprocess.Popen(
+        [*CLI, "data", "build", "hopper-random", "--size", "2000000", "--workers", "2"],
+        env={**os.environ, "P3BENCH_HOME": str(tmp_path / "home"), "OMP_NUM_THREADS": "1"},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own process group, as a terminal's foreground job
+    )
+    try:
+        _wait_for_children(process.pid, 2)
+        time.sleep(1.5)
+        os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C sends: the whole group
+        _, err = process.communicate(timeout=30)
+    finally:
+        process.kill()
+    assert process.returncode == 130
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err
+    assert err.strip().splitlines()[-1].startswith("p3bench: interrupted")
+
+
+# --- items 5 and 6: one rule for every option, checked before any work --------------------------------------
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["run", "--algo", "p3", "--dataset", "hopper-random", "--seed", "-1"],
+        ["run", "--algo", "bc", "--dataset", "hopper-random", "--seed", "-1"],
+        ["model", "train", "--dataset", "hopper-random", "--seed", "-1"],
+        ["data", "build", "hopper-random", "--seed", "-1"],
+        ["behavior", "train", "hopper", "--seed", "-1"],
+        ["eval", "some-run", "--seed", "-1"],
+        ["run", "--dataset", "hopper-random", "--episodes", "0"],
+        ["run", "--dataset", "hopper-random", "--model-max-epochs", "0"],
+        ["run", "--dataset", "hopper-random", "--model-max-minutes", "-5"],
+    ],
+)
+def test_bad_numbers_are_one_line_errors_before_any_work(command, capsys, p3bench_home):
+    with pytest.raises(SystemExit) as stop:
+        main(command)
+    assert stop.value.code == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert "error: argument" in line and "--help" in line
+    assert not p3bench_home.exists(), "work started before the options were checked"
+
+
+def test_library_calls_take_the_same_seed_rule(p3bench_home):
+    with pytest.raises(P3BenchError, match="--seed -1"):
+        run_learner("p3", "hopper-random", "quick", seed=-1)
+    with pytest.raises(P3BenchError, match="--seed -1"):
+        plan_build("hopper-random", seed=-1)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_an_unusable_device_is_refused_before_any_run_starts(capsys, p3bench_home):
+    assert main(["run", "--dataset", "hopper-random", "--preset", "quick", "--device", "cuda"]) == 1
+    assert "cannot use CUDA" in _one_line_error(capsys.readouterr().err)
+    assert not (p3bench_home / "runs").exists() and not (p3bench_home / "datasets").exists()
+    assert main(["model", "train", "--dataset", "hopper-random", "--device", "gpu0"]) == 1
+    assert "not a torch device" in _one_line_error(capsys.readouterr().err)
+
+
+def test_episode_counts_that_do_not_fit_are_refused_before_training(capsys, p3bench_home):
+    assert main(["run", "--dataset", "hopper-random", "--episodes", "3", "--selection-episodes", "3"]) == 1
+    assert "1 <= K < E" in _one_line_error(capsys.readouterr().err)
+    assert not p3bench_home.exists()
+
+
+def test_an_unusable_home_is_one_line_before_any_work(tmp_path, monkeypatch, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv("P3BENCH_HOME", str(blocker / "home"))
+    assert main(["data", "build", "hopper-random", "--size", "64"]) == 1
+    assert "is a regular file" in _one_line_error(capsys.readouterr().err)
+    monkeypatch.setenv("P3BENCH_HOME", "/proc/p3bench-home")  # unwritable even for root
+    assert main(["run", "--dataset", "hopper-random", "--preset", "quick"]) == 1
+    assert "not writable" in _one_line_error(capsys.readouterr().err)
+
+
+def test_a_failed_run_is_recorded_as_failed_and_a_complete_one_points_to_eval(
+    monkeypatch, p3bench_home, capsys
+):
+    from p3bench.p3.algorithm import ParetoPolicyPool
+
+    def broken(self, resume=False):
+        raise RuntimeError("the learner broke")
+
+    arguments = dict(overrides=TINY, model_overrides={"max_epochs": 1}, dataset_size=600)
+    with monkeypatch.context() as patch:
+        patch.setattr(ParetoPolicyPool, "run", broken)
+        with pytest.raises(RuntimeError):
+            run_learner("p3", "hopper-random", "quick", seed=0, **arguments)
+    record = read_json(p3bench_home / "runs" / "p3-hopper-random-quick-s0-n600" / "run.json")
+    assert record["status"] == "failed" and "the learner broke" in record["error"]
+    outcome = run_learner("p3", "hopper-random", "quick", seed=0, **arguments)
+    assert outcome.record["status"] == "complete"
+    with pytest.raises(P3BenchError, match="already complete") as error:
+        run_learner("p3", "hopper-random", "quick", seed=0, **arguments)
+    assert "p3bench eval p3-hopper-random-quick-s0-n600" in str(error.value)
+
+
+# --- item 7: model caps --------------------------------------------------------------------------------------
+
+
+def test_model_train_honours_its_caps(capsys):
+    command = ["model", "train", "--dataset", "hopper-random", "--size", "600", "--preset", "quick"]
+    assert main([*command, "--model-max-epochs", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "2 epochs (stopped by max_epochs)" in out
+
+
+# --- item 8: a build verifies what it finds ------------------------------------------------------------------
+
+
+def test_a_truncated_cached_dataset_is_rebuilt_not_reported_built(capsys):
+    assert main(["data", "build", "hopper-random", "--size", "64", "--workers", "1"]) == 0
+    path = plan_build("hopper-random", 64).path
+    original = load_dataset("hopper-random", 64).content_hash()
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    capsys.readouterr()
+    with pytest.raises(DatasetError) as error:
+        load_dataset("hopper-random", 64)
+    assert "p3bench data build hopper-random --size 64" in str(error.value)
+    assert main(["data", "build", "hopper-random", "--size", "64", "--workers", "1"]) == 0
+    captured = capsys.readouterr()
+    assert "already built" not in captured.out and "not intact" in captured.err
+    assert load_dataset("hopper-random", 64).content_hash() == original
+
+
+# --- item 9: imports say what is wrong -----------------------------------------------------------------------
+
+
+def _rewrite(path: Path, key: str, values: np.ndarray) -> None:
+    with h5py.File(path, "a") as handle:
+        del handle[key]
+        handle.create_dataset(key, data=values)
+
+
+@pytest.mark.parametrize("strings", [["1.5"] * 300, ["abc"] * 300])
+def test_string_rewards_are_refused_naming_key_and_dtype(tmp_path, strings):
+    path = tmp_path / "hopper-medium-v2.hdf5"
+    write_d4rl_file(path)
+    _rewrite(path, "rewards", np.array(strings, dtype="S"))
+    with pytest.raises(DatasetError) as error:
+        import_d4rl(path, "hopper-medium")
+    message = str(error.value)
+    assert "'rewards'" in message and "byte strings" in message and "truncated" not in message
+
+
+def test_actions_outside_the_space_are_clipped_counted_and_reported(tmp_path, capsys):
+    path = tmp_path / "hopper-medium-v2.hdf5"
+    write_d4rl_file(path)
+    with h5py.File(path, "r") as handle:
+        actions = handle["actions"][()]
+    actions[:5, 0] = 1.5
+    actions[7, 2] = -2.0
+    _rewrite(path, "actions", actions)
+    import_d4rl(path, "hopper-medium")
+    assert "6 action value(s) in 6 transition(s)" in capsys.readouterr().err
+    dataset = load_dataset("hopper-medium@d4rl")
+    assert np.abs(dataset.actions).max() <= 1.0
+    assert dataset.metadata["actions_clipped"] == 6 and dataset.metadata[
+        "actions_max_excess"
+    ] == pytest.approx(1.0)
+
+
+# --- item 13: the bar advances by transitions ----------------------------------------------------------------
+
+
+def test_the_progress_bar_advances_within_a_job(monkeypatch):
+    updates: list[int] = []
+    real_tqdm = rollouts.tqdm
+
+    class Recording(real_tqdm):
+        def update(self, n=1):
+            updates.append(int(n))
+            return super().update(n)
+
+    monkeypatch.setattr(rollouts, "tqdm", Recording)
+    rollouts.collect_transitions([rollouts.CollectionJob("hopper", None, 8000, 0)], workers=1)
+    assert sum(updates) == 8000
+    assert len([n for n in updates if 0 < n < 4000]) >= 4, updates  # not one jump per 4000-step group
