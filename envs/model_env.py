@@ -16,11 +16,17 @@ a ``reward_space`` Box of shape (2,)), with ``u(s, a) = max_i ||sigma_i(s, a)||_
   the episode as terminated, with the penalty as its reward.
 
 Randomness: every trajectory (lane) owns a ``torch.Generator`` seeded from ``(seed, lane)`` and draws its
-noise in blocks, so lane ``b`` of a vector env and a single env seeded the same give the same trajectory.
+noise in blocks, so lane ``b`` of a vector env and a single env seeded the same give the same trajectory, and
+so do the two autoreset modes (a lane that waits for its reset step draws nothing).
+
+Rendering (``render_mode="rgb_array"`` on the single env): the model's state is written into the real MuJoCo
+task (its observation is ``qpos[1:]`` and ``qvel``, the x position is not observed and drawn as 0) and drawn
+by Gymnasium's MuJoCo renderer; without a display, ``MUJOCO_GL`` defaults to ``egl``.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +36,7 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from p3bench.dynamics.termination import termination_function
+from p3bench.tasks import get_task
 
 #: Steps of noise a lane draws at once (amortizes the per-lane generator call).
 NOISE_BLOCK = 64
@@ -46,16 +53,24 @@ class HaltingRule:
 class ModelVectorEnv(VectorEnv):
     """``num_envs`` trajectories through a learned model, stepped as one tensor batch on ``device``.
 
-    Finished trajectories reset in the same step (``AutoresetMode.SAME_STEP``): the returned observation
-    is the new episode's first, and ``info["final_obs"]`` / ``info["_final_obs"]`` hold the last one.
+    Two of Gymnasium's autoreset modes (``metadata["autoreset_mode"]``, https://farama.org/Vector-Autoreset-Mode):
+
+    - ``AutoresetMode.SAME_STEP`` (default; what :class:`p3bench.envs.sb3.SB3VecEnvAdapter` needs): a finished
+      trajectory resets in the step that ends it; the returned observation is the new episode's first, and
+      ``info["final_obs"]`` / ``info["_final_obs"]`` hold the last one.
+    - ``AutoresetMode.NEXT_STEP`` (what MO-Gymnasium's ``MORecordEpisodeStatistics`` assumes): the step that
+      ends a trajectory returns its last observation; the next step ignores that lane's action and returns the
+      new episode's first observation with a zero reward and ``terminated = truncated = False``.
 
     :param model: a trained ensemble (:class:`p3bench.dynamics.ensemble.GaussianEnsemble`).
     :param env: the task name, for its termination function and spaces.
     :param start_observations: the pool of start states, shape ``(N, observation_dim)``.
     :param kappa: the temperature of the uncertainty reward ``exp(-u / kappa)`` (Table 4: 1.5).
+    :param autoreset_mode: ``AutoresetMode.SAME_STEP`` or ``AutoresetMode.NEXT_STEP`` (or their values,
+        ``"SameStep"`` / ``"NextStep"``).
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(
         self,
@@ -67,7 +82,10 @@ class ModelVectorEnv(VectorEnv):
         kappa: float = 1.5,
         halting: HaltingRule | None = None,
         device: str | torch.device | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
     ) -> None:
+        self.autoreset_mode = _autoreset_mode(autoreset_mode)
+        self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
         self.model = model
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.num_envs = int(num_envs)
@@ -97,6 +115,8 @@ class ModelVectorEnv(VectorEnv):
         self._observations = torch.zeros(self.num_envs, observation_dim, device=self.device)
         self._elapsed = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self._lanes = torch.arange(self.num_envs, device=self.device)
+        # NEXT_STEP: lanes whose episode ended in the previous step and that reset in this one
+        self._pending_reset = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
 
     # -- randomness ------------------------------------------------------------------------------------
     def _seed_lanes(self, seed: int | list[int] | None) -> None:
@@ -141,6 +161,7 @@ class ModelVectorEnv(VectorEnv):
         if seed is not None or not self._generators:
             self._seed_lanes(seed)
         self._start(self._lanes)
+        self._pending_reset[:] = False
         return self._observations.cpu().numpy().copy(), {}
 
     @torch.no_grad()
@@ -149,35 +170,48 @@ class ModelVectorEnv(VectorEnv):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = torch.as_tensor(actions, dtype=torch.float32, device=self.device).reshape(self.num_envs, -1)
         actions = actions.clamp(-1.0, 1.0)
-        draws = self._draw(self._lanes)
-        elite_choice = self._normal_to_index(draws[:, 1], int(self.model.elites))
-        outcome = self.model.step(self._observations, actions, elite_choice, draws[:, 2:])
-        self._elapsed += 1
-        terminated = self.terminated_fn(outcome.next_observations) | outcome.invalid
-        rewards = outcome.rewards
-        uncertainty_reward = torch.exp(-outcome.uncertainty / self.kappa)
-        if self.halting is not None:
-            halted = outcome.disagreement > self.halting.threshold
-            terminated = terminated | halted
-            rewards = torch.where(halted, torch.full_like(rewards, -self.halting.penalty), rewards)
-        else:
-            halted = torch.zeros_like(terminated)
-        truncated = (self._elapsed >= self.horizon) & ~terminated
+        resetting = self._pending_reset.clone()
+        live = self._lanes if not resetting.any() else torch.nonzero(~resetting).flatten()
+        rewards = torch.zeros(self.num_envs, device=self.device)
+        uncertainty = torch.zeros(self.num_envs, device=self.device)
+        disagreement = torch.zeros(self.num_envs, device=self.device)
+        terminated = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        halted = torch.zeros_like(terminated)
+        invalid = 0
+        if live.numel():
+            draws = self._draw(live)
+            elite_choice = self._normal_to_index(draws[:, 1], int(self.model.elites))
+            outcome = self.model.step(self._observations[live], actions[live], elite_choice, draws[:, 2:])
+            self._elapsed[live] += 1
+            self._observations[live] = outcome.next_observations
+            terminated[live] = self.terminated_fn(outcome.next_observations) | outcome.invalid
+            rewards[live] = outcome.rewards
+            uncertainty[live] = outcome.uncertainty
+            disagreement[live] = outcome.disagreement
+            invalid = int(outcome.invalid.sum())
+            if self.halting is not None:
+                halted[live] = outcome.disagreement > self.halting.threshold
+                terminated |= halted
+                rewards = torch.where(halted, torch.full_like(rewards, -self.halting.penalty), rewards)
+        truncated = (self._elapsed >= self.horizon) & ~terminated & ~resetting
         done = terminated | truncated
-        final_observations = outcome.next_observations
-        self._observations = final_observations.clone()
+        uncertainty_reward = torch.where(resetting, 0.0, torch.exp(-uncertainty / self.kappa))
         info: dict[str, Any] = {
             "reward": rewards.cpu().numpy(),
-            "uncertainty": outcome.uncertainty.cpu().numpy(),
-            "disagreement": outcome.disagreement.cpu().numpy(),
-            "invalid": int(outcome.invalid.sum()),
+            "uncertainty": uncertainty.cpu().numpy(),
+            "disagreement": disagreement.cpu().numpy(),
+            "invalid": invalid,
             "halted": halted.cpu().numpy(),
         }
-        if done.any():
+        if resetting.any():
+            self._start(torch.nonzero(resetting).flatten())
+        if self.autoreset_mode is AutoresetMode.NEXT_STEP:
+            self._pending_reset = done
+        elif done.any():
             finished = torch.nonzero(done).flatten()
             mask = done.cpu().numpy()
             final = np.empty(self.num_envs, dtype=object)
-            finals = final_observations[finished].cpu().numpy()
+            finals = self._observations[finished].cpu().numpy()
             for slot, lane in enumerate(finished.tolist()):
                 final[lane] = finals[slot]
             info["final_obs"], info["_final_obs"] = final, mask
@@ -192,16 +226,50 @@ class ModelVectorEnv(VectorEnv):
         )
 
 
+def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
+    """``mode`` as an :class:`AutoresetMode` the model env implements (one-line error otherwise)."""
+    supported = (AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP)
+    try:
+        parsed = AutoresetMode(mode)
+    except ValueError:
+        parsed = None
+    if parsed not in supported:
+        raise ValueError(
+            f"autoreset_mode={mode!r} is not supported: use AutoresetMode.SAME_STEP or NEXT_STEP "
+            f"(or {[m.value for m in supported]})"
+        )
+    return parsed
+
+
 class ModelEnv(gym.Env):
     """A single learned-model environment: lane 0 of a one-lane :class:`ModelVectorEnv`.
 
     Passes ``gymnasium.utils.env_checker.check_env``; its reward is the vector of Eq. (4).
+
+    :param render_mode: ``None`` or ``"rgb_array"`` (the model's state drawn by the real MuJoCo task).
+    :param width: rendered frame width in pixels (Gymnasium's MuJoCo default, 480).
+    :param height: rendered frame height in pixels.
+    :param options: :class:`ModelVectorEnv` options (``horizon``, ``kappa``, ``halting``, ``device``).
     """
 
-    metadata = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, model: Any, env: str, start_observations: np.ndarray, **options: Any) -> None:
+    def __init__(
+        self,
+        model: Any,
+        env: str,
+        start_observations: np.ndarray,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+        **options: Any,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode={render_mode!r} is not supported: use None or one of {self.metadata['render_modes']}"
+            )
         self.env_name = env
+        self.render_mode = render_mode
         self.vector = ModelVectorEnv(model, env, start_observations, num_envs=1, **options)
         self.observation_space = self.vector.single_observation_space
         self.action_space = self.vector.single_action_space
@@ -209,17 +277,32 @@ class ModelEnv(gym.Env):
         # after an episode ends the vector env has already drawn the next start state; reset() hands it out
         # instead of drawing again, so a single env stays in step with lane 0 of a vector env
         self._next_start: np.ndarray | None = None
+        self._observation: np.ndarray | None = None  # the last observation handed out (what render() draws)
+        self._mujoco: gym.Env | None = None
+        if render_mode is not None:
+            if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+                os.environ["MUJOCO_GL"] = "egl"  # headless: MuJoCo's default (glfw) needs a display
+            self._mujoco = gym.make(
+                get_task(env).gym_id,
+                render_mode=render_mode,
+                width=width,
+                height=height,
+                disable_env_checker=True,
+            )
+            self._mujoco.reset(seed=0)  # the renderer draws whatever state set_mujoco_state writes
+            self.metadata = {**self.metadata, "render_fps": self._mujoco.metadata["render_fps"]}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         if seed is None and self._next_start is not None:
-            observation, self._next_start = self._next_start, None
-            return observation, {}
+            self._observation, self._next_start = self._next_start, None
+            return self._observation, {}
         if seed is None and not self.vector._generators:
             seed = int(self.np_random.integers(2**31))
         observation, _ = self.vector.reset(seed=seed)
         self._next_start = None
-        return observation[0], {}
+        self._observation = observation[0]
+        return self._observation, {}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, bool, dict]:
         observation, reward, terminated, truncated, info = self.vector.step(np.asarray(action)[None])
@@ -228,4 +311,36 @@ class ModelEnv(gym.Env):
             observation = info["final_obs"][:1]  # a single env returns the final state; the user resets
         single_info = {key: info[key][0] for key in ("reward", "uncertainty", "disagreement", "halted")}
         single_info["invalid"] = info["invalid"]
+        self._observation = observation[0]
         return observation[0], reward[0], bool(terminated[0]), bool(truncated[0]), single_info
+
+    def render(self) -> np.ndarray | None:
+        """The current model state drawn by MuJoCo (``render_mode="rgb_array"``): an ``(H, W, 3)`` uint8 frame."""
+        if self._mujoco is None:
+            gym.logger.warn("render() was called without a render_mode: pass render_mode='rgb_array'")
+            return None
+        if self._observation is None:
+            raise gym.error.ResetNeeded("call reset() before render()")
+        self.set_mujoco_state(self._observation)
+        return self._mujoco.render()
+
+    def set_mujoco_state(self, observation: np.ndarray) -> gym.Env:
+        """Write ``observation`` (``qpos[1:]``, then ``qvel``) into the real MuJoCo task; returns that task."""
+        if self._mujoco is None:
+            raise ValueError("set_mujoco_state needs render_mode='rgb_array'")
+        mujoco_env = self._mujoco.unwrapped
+        positions = mujoco_env.model.nq - 1  # the x position is not observed
+        velocities = mujoco_env.model.nv
+        if observation.shape != (positions + velocities,):
+            raise ValueError(
+                f"an observation of shape {observation.shape} is not {self.env_name}'s qpos[1:] and qvel "
+                f"({positions + velocities} values)"
+            )
+        qpos = np.concatenate([[0.0], observation[:positions]]).astype(np.float64)
+        mujoco_env.set_state(qpos, np.asarray(observation[positions:], np.float64))
+        return mujoco_env
+
+    def close(self) -> None:
+        if self._mujoco is not None:
+            self._mujoco.close()
+            self._mujoco = None

@@ -1,10 +1,14 @@
-"""The learned-model environments: Gymnasium's checker, single/vector agreement, rewards, bad input, SB3."""
+"""The learned-model environments: Gymnasium's checker, single/vector agreement, rewards, bad input, SB3,
+autoreset modes with Gymnasium's and MO-Gymnasium's episode statistics, rendering."""
 
 import gymnasium
 import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode
+from gymnasium.wrappers.vector import RecordEpisodeStatistics
+from mo_gymnasium.wrappers.vector import MORecordEpisodeStatistics
 
 from p3bench.dynamics.config import EnsembleConfig
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
@@ -167,3 +171,106 @@ def test_gymnasium_make_trains_and_caches_the_shared_model():
     from p3bench.dynamics.training import list_models
 
     assert len(list_models()) == 1
+
+
+def test_rgb_array_draws_the_model_state_in_mujoco():
+    env = ModelEnv(_model(), "hopper", _starts(), horizon=50, render_mode="rgb_array", width=64, height=48)
+    observation, _ = env.reset(seed=0)
+    first = env.render()
+    assert first.shape == (48, 64, 3) and first.dtype == np.uint8
+    # the MuJoCo state written from the model's observation gives back that observation
+    np.testing.assert_allclose(env.set_mujoco_state(observation)._get_obs(), observation, atol=1e-6)
+    tilted = observation.copy()
+    tilted[1] = 0.6  # torso angle (rad)
+    env.set_mujoco_state(tilted)
+    assert (env.unwrapped._mujoco.render() != first).any()
+    assert env.metadata["render_fps"] == 125  # Hopper-v5's
+    with pytest.warns(UserWarning, match="without a render_mode"):
+        assert ModelEnv(_model(), "hopper", _starts()).render() is None  # as Gymnasium's MuJoCo envs do
+
+
+def _policy(observations: np.ndarray) -> np.ndarray:
+    """A deterministic policy of the observation, so both autoreset modes take the same actions."""
+    return np.tanh(3.0 * observations[:, 2:5]).astype(np.float32)
+
+
+def _true_episodes(steps: int) -> list[list[tuple[int, np.ndarray]]]:
+    """Per lane, the ``(length, vector return)`` of each episode, accumulated by hand in SAME_STEP mode."""
+    env = ModelVectorEnv(_model(), "hopper", _starts(), num_envs=4, horizon=3)
+    observations, _ = env.reset(seed=5)
+    lengths, returns = np.zeros(4, int), np.zeros((4, 2))
+    episodes: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(4)]
+    for _ in range(steps):
+        observations, reward, terminated, truncated, _ = env.step(_policy(observations))
+        lengths += 1
+        returns += reward
+        for lane in np.flatnonzero(terminated | truncated):
+            episodes[lane].append((int(lengths[lane]), returns[lane].copy()))
+            lengths[lane], returns[lane] = 0, 0.0
+    return episodes
+
+
+def _recorded_episodes(env: gymnasium.vector.VectorEnv, steps: int) -> list[list[tuple[int, np.ndarray]]]:
+    """Per lane, the ``(length, return)`` that an episode-statistics wrapper reports in ``info["episode"]``."""
+    observations, _ = env.reset(seed=5)
+    episodes: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(env.num_envs)]
+    for _ in range(steps):
+        observations, *_, info = env.step(_policy(observations))
+        for lane in np.flatnonzero(info.get("_episode", [])):
+            episodes[lane].append((int(info["episode"]["l"][lane]), np.asarray(info["episode"]["r"][lane])))
+    return episodes
+
+
+def _assert_same_episodes(recorded, truth, weights=None) -> None:
+    for lane_recorded, lane_truth in zip(recorded, truth, strict=True):
+        assert len(lane_recorded) >= len(lane_truth)
+        for (length, episode_return), (true_length, true_return) in zip(
+            lane_recorded, lane_truth, strict=False
+        ):
+            assert length == true_length
+            expected = true_return if weights is None else true_return @ weights
+            np.testing.assert_allclose(episode_return, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_both_autoreset_modes_give_true_episode_statistics_in_gymnasium_and_mo_gymnasium():
+    truth = _true_episodes(30)
+    lengths = {length for lane in truth for length, _ in lane}
+    assert len(lengths) > 1 and 3 in lengths  # terminated episodes of several lengths and truncated ones
+    # NEXT_STEP spends one step per episode on the reset: 60 steps cover the 30 of the truth
+    next_step = ModelVectorEnv(
+        _model(), "hopper", _starts(), num_envs=4, horizon=3, autoreset_mode=AutoresetMode.NEXT_STEP
+    )
+    assert next_step.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
+    _assert_same_episodes(_recorded_episodes(MORecordEpisodeStatistics(next_step), 60), truth)
+    weights = np.array([1.0, 0.5])
+    for mode in ("SameStep", "NextStep"):
+        scalar = WeightedSumReward(
+            ModelVectorEnv(_model(), "hopper", _starts(), num_envs=4, horizon=3, autoreset_mode=mode), weights
+        )
+        _assert_same_episodes(_recorded_episodes(RecordEpisodeStatistics(scalar), 60), truth, weights)
+
+
+def test_next_step_returns_the_last_observation_then_resets_with_zero_reward():
+    same = ModelVectorEnv(_model(), "hopper", _starts(), num_envs=3, horizon=1)  # every episode is one step
+    nxt = ModelVectorEnv(_model(), "hopper", _starts(), num_envs=3, horizon=1, autoreset_mode="NextStep")
+    same.reset(seed=1)
+    nxt.reset(seed=1)
+    still = np.zeros((3, 3), np.float32)
+    new_starts, _, _, _, same_info = same.step(still)
+    last, _, terminated, truncated, info = nxt.step(still)
+    assert (terminated | truncated).all() and "final_obs" not in info
+    np.testing.assert_allclose(last, np.stack(list(same_info["final_obs"])), rtol=1e-5, atol=1e-6)
+    # the reset step ignores the actions and gives the start state SAME_STEP drew, with a zero reward
+    first, reward, terminated, truncated, info = nxt.step(np.full((3, 3), 9.0, np.float32))
+    assert not (terminated | truncated).any() and (reward == 0).all() and (info["uncertainty"] == 0).all()
+    np.testing.assert_array_equal(first, new_starts)
+
+
+def test_unsupported_autoreset_mode_and_sb3_adapter_on_next_step_are_refused():
+    with pytest.raises(ValueError, match="autoreset_mode='Disabled' is not supported"):
+        ModelVectorEnv(_model(), "hopper", _starts(), autoreset_mode="Disabled")
+    next_step = ModelVectorEnv(
+        _model(), "hopper", _starts(), num_envs=2, autoreset_mode=AutoresetMode.NEXT_STEP
+    )
+    with pytest.raises(ValueError, match="needs autoreset_mode=AutoresetMode.SAME_STEP"):
+        SB3VecEnvAdapter(WeightedSumReward(next_step))
