@@ -1,4 +1,9 @@
-"""Wrappers that turn the multi-reward model environment into the scalar MDPs of the baselines."""
+"""Wrappers that turn the multi-reward model environment into the scalar MDPs of the baselines.
+
+For Stable-Baselines3's ``make_vec_env``, use the registered id ``p3bench/ModelScalar-v0`` (these wrappers
+applied by the entry point): as a ``wrapper_class`` they would sit outside SB3's ``Monitor``, which needs the
+scalar reward already.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import VectorEnv, VectorWrapper
+
+from p3bench.envs import SCALAR_ENVIRONMENT_ID
 
 
 class WeightedSumReward(VectorWrapper):
@@ -22,6 +29,11 @@ class WeightedSumReward(VectorWrapper):
     def __init__(
         self, env: VectorEnv, weights: tuple[float, float] = (1.0, 0.0), uncertainty_penalty: float = 0.0
     ) -> None:
+        if not isinstance(env, VectorEnv):
+            raise TypeError(
+                f"WeightedSumReward wraps a gymnasium VectorEnv, not {type(env).__name__}: for a single env use "
+                f"SingleWeightedSumReward, for SB3's make_vec_env the id '{SCALAR_ENVIRONMENT_ID}'"
+            )
         super().__init__(env)
         self.weights = np.asarray(weights, dtype=np.float32)
         self.uncertainty_penalty = float(uncertainty_penalty)
@@ -35,12 +47,30 @@ class WeightedSumReward(VectorWrapper):
         return observations, scalar.astype(np.float32), terminated, truncated, info
 
 
+def _refuse_outside_monitor(env: gym.Env) -> None:
+    """One clear line instead of SB3 Monitor's ``float()`` error on the vector reward it would see first."""
+    try:
+        from stable_baselines3.common.monitor import Monitor
+    except ImportError:  # without SB3 there is no Monitor to sit outside of
+        return
+    layer = env
+    while isinstance(layer, gym.Wrapper):
+        if isinstance(layer, Monitor):
+            raise TypeError(
+                "SingleWeightedSumReward must sit inside SB3's Monitor (which needs a scalar reward): use "
+                f"make_vec_env('{SCALAR_ENVIRONMENT_ID}', env_kwargs={{'dataset': ..., 'uncertainty_penalty': ...}})"
+            )
+        layer = layer.env
+
+
 class SingleWeightedSumReward(gym.Wrapper):
-    """:class:`WeightedSumReward` for a single :class:`envs.model_env.ModelEnv`."""
+    """:class:`WeightedSumReward` for a single :class:`p3bench.envs.model_env.ModelEnv` (the wrapper behind
+    ``p3bench/ModelScalar-v0``)."""
 
     def __init__(
         self, env: gym.Env, weights: tuple[float, float] = (1.0, 0.0), uncertainty_penalty: float = 0.0
     ) -> None:
+        _refuse_outside_monitor(env)
         super().__init__(env)
         self.weights = np.asarray(weights, dtype=np.float32)
         self.uncertainty_penalty = float(uncertainty_penalty)

@@ -1,6 +1,8 @@
 """The learned-model environments: Gymnasium's checker, single/vector agreement, rewards, bad input, SB3,
 autoreset modes with Gymnasium's and MO-Gymnasium's episode statistics, rendering."""
 
+import warnings
+
 import gymnasium
 import numpy as np
 import pytest
@@ -15,6 +17,9 @@ from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.envs.model_env import HaltingRule, ModelEnv, ModelVectorEnv
 from p3bench.envs.sb3 import SB3VecEnvAdapter
 from p3bench.envs.wrappers import SingleWeightedSumReward, WeightedSumReward
+
+#: ``gymnasium.make`` kwargs of a dataset small enough to build and train on in a test.
+TINY_DATASET = {"dataset": "hopper-random", "dataset_size": 2000}
 
 
 def _model(seed: int = 0) -> ProbabilisticEnsemble:
@@ -153,24 +158,49 @@ def test_unmodified_sb3_sac_trains_inside_the_model_environment():
     assert actions.shape == (4, 3)
 
 
-def test_gymnasium_make_trains_and_caches_the_shared_model():
-    env = gymnasium.make("p3bench/Model-v0", dataset="hopper-random", dataset_size=2000, horizon=20)
+def test_gymnasium_make_trains_and_caches_the_shared_model(capfd: pytest.CaptureFixture):
+    env = gymnasium.make("p3bench/Model-v0", horizon=20, **TINY_DATASET)
+    # the long work is announced before it starts (the README's call builds 1M transitions)
+    announced = capfd.readouterr().err
+    assert "dataset 'hopper-random' is not in the cache: building it now (2,000 transitions" in announced
+    assert "no cached 'quick' dynamics model for 'hopper-random'" in announced
+    assert announced.index("building it now") < announced.index("no cached 'quick'")
     observation, _ = env.reset(seed=0)
     assert observation.shape == (11,)
     _, reward, *_ = env.step(env.action_space.sample())
     assert reward.shape == (2,)
+    # the cached dataset and model are loaded without a word
+    gymnasium.make("p3bench/Model-v0", **TINY_DATASET)
+    assert "p3bench:" not in capfd.readouterr().err
     vector = gymnasium.make_vec(
-        "p3bench/Model-v0",
-        num_envs=8,
-        vectorization_mode="vector_entry_point",
-        dataset="hopper-random",
-        dataset_size=2000,
+        "p3bench/Model-v0", 8, vectorization_mode="vector_entry_point", **TINY_DATASET
     )
     assert vector.reset(seed=0)[0].shape == (8, 11)
     # one cached model per (dataset, preset, seed): the vector env loaded the one the single env trained
     from p3bench.dynamics.training import list_models
 
     assert len(list_models()) == 1
+
+
+def test_registered_env_takes_render_mode_and_skips_the_float_reward_check():
+    env = gymnasium.make("p3bench/Model-v0", render_mode="rgb_array", width=32, height=24, **TINY_DATASET)
+    assert env.spec.disable_env_checker and env.unwrapped.reward_space.shape == (2,)  # as mo_gymnasium.make
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the checker warned "reward ... must be a float" on the first step
+        env.reset(seed=0)
+        _, reward, *_ = env.step(env.action_space.sample())
+    assert reward.shape == (2,)
+    assert env.render().shape == (24, 32, 3)
+    vector = gymnasium.make_vec(
+        "p3bench/Model-v0",
+        3,
+        vectorization_mode="vector_entry_point",
+        autoreset_mode="NextStep",
+        **TINY_DATASET,
+    )
+    assert vector.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
+    with pytest.raises(ValueError, match="render_mode='human' is not supported"):
+        ModelEnv(_model(), "hopper", _starts(), render_mode="human")
 
 
 def test_rgb_array_draws_the_model_state_in_mujoco():
@@ -274,3 +304,34 @@ def test_unsupported_autoreset_mode_and_sb3_adapter_on_next_step_are_refused():
     )
     with pytest.raises(ValueError, match="needs autoreset_mode=AutoresetMode.SAME_STEP"):
         SB3VecEnvAdapter(WeightedSumReward(next_step))
+
+
+def test_sb3_make_vec_env_trains_ppo_on_the_registered_scalar_model_env():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    kwargs = {**TINY_DATASET, "horizon": 20, "uncertainty_penalty": 1.0}
+    vector = make_vec_env("p3bench/ModelScalar-v0", n_envs=8, env_kwargs=kwargs, seed=0)
+    agent = PPO(
+        "MlpPolicy", vector, n_steps=32, batch_size=64, n_epochs=2, policy_kwargs={"net_arch": [16]}, seed=0
+    )
+    agent.learn(512)
+    assert agent.num_timesteps >= 512
+    assert agent.ep_info_buffer and all(1 <= episode["l"] <= 20 for episode in agent.ep_info_buffer)
+    # the scalar reward SB3 sees is MOPO's r_hat - lambda * u
+    vector.reset()
+    _, rewards, _, infos = vector.step(np.zeros((8, 3), np.float32))
+    expected = [info["reward"] - 1.0 * info["uncertainty"] for info in infos]
+    np.testing.assert_allclose(rewards, expected, rtol=1e-5)
+
+
+def test_scalarizing_wrappers_as_sb3_wrapper_class_fail_in_one_clear_line():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    def single() -> ModelEnv:
+        return ModelEnv(_model(), "hopper", _starts(), horizon=10)
+
+    with pytest.raises(TypeError, match="for SB3's make_vec_env the id 'p3bench/ModelScalar-v0'"):
+        make_vec_env(single, n_envs=2, wrapper_class=WeightedSumReward)
+    with pytest.raises(TypeError, match="must sit inside SB3's Monitor"):
+        make_vec_env(single, n_envs=2, wrapper_class=SingleWeightedSumReward)
