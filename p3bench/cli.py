@@ -506,6 +506,88 @@ def command_fqe_tradeoff(arguments: argparse.Namespace) -> None:
     print(f"{payload['policies']} policies; written to {directory / TRADEOFF_FILE}")
 
 
+def command_ope_check(arguments: argparse.Namespace) -> None:
+    import shutil
+
+    from p3bench.evaluation.ope_check import bench_path, ope_check
+
+    payload = ope_check(
+        arguments.env,
+        arguments.dataset,
+        arguments.size,
+        tuple(filter(None, arguments.estimators.split(";"))),
+        arguments.policies,
+        arguments.episodes,
+        arguments.seed,
+        arguments.device,
+        arguments.workers,
+    )
+    truth, rows = payload["truth"], payload["estimators"]
+    print(
+        f"{len(payload['policies'])} {payload['env']} checkpoints, {truth['episodes']} real episodes each "
+        f"(gamma {truth['gamma']}); estimators fitted on {payload['dataset']['name']} "
+        f"({payload['dataset']['size']:,} transitions, generator {payload['dataset']['generator_version']})"
+    )
+    _print_table(
+        [
+            [
+                str(policy["step"]),
+                f"{score:.1f}",
+                f"{value:.1f} +- {sem:.1f}",
+                *(f"{row['values'][index]:.1f}" for row in rows),
+            ]
+            for index, (policy, score, value, sem) in enumerate(
+                zip(
+                    payload["policies"],
+                    payload["truth_scores"],
+                    truth["discounted_mean"],
+                    truth["discounted_sem"],
+                    strict=True,
+                )
+            )
+        ],
+        ["step", "score", "V (real, disc.)", *(row["estimator"] for row in rows)],
+    )
+
+    def shown(value: float | None) -> str:
+        return "n/a" if value is None else f"{value:.2f}"
+
+    _print_table(
+        [
+            [
+                row["estimator"],
+                shown(row["discounted"]["spearman_rho"]),
+                shown(row["discounted"]["kendall_tau"]),
+                shown(row["discounted"]["regret_at_1"]),
+                shown(row["undiscounted"]["spearman_rho"]),
+                shown(row["undiscounted"]["regret_at_1"]),
+                f"{row['absolute_error']:.1f}",
+                f"{row['relative_error']:.2f}",
+                f"{row['wall_seconds']:.0f}",
+                f"{row['gflop_per_second']:.0f}",
+            ]
+            for row in rows
+        ],
+        [
+            "estimator",
+            "rho",
+            "tau",
+            "regret@1",
+            "rho (undisc.)",
+            "regret (undisc.)",
+            "|error|",
+            "rel. error",
+            "s",
+            "GFLOP/s",
+        ],
+    )
+    path = bench_path(payload["env"], payload["dataset"]["name"])
+    print(f"written to {path}")
+    if arguments.output:
+        shutil.copyfile(path, arguments.output)
+        print(f"copied to {arguments.output}")
+
+
 def command_report(arguments: argparse.Namespace) -> None:
     from pathlib import Path
 
@@ -736,6 +818,30 @@ def build_parser() -> argparse.ArgumentParser:
     tradeoff.add_argument("--device", default="cpu")
     tradeoff.add_argument("--seed", type=SEED, default=0)
     tradeoff.set_defaults(function=command_fqe_tradeoff, writes_home=True)
+
+    bench = commands.add_parser(
+        "ope-check", help="off-policy estimators against Monte Carlo truth on checkpoints of known value"
+    )
+    bench.add_argument("env", help="halfcheetah, hopper or walker2d")
+    bench.add_argument(
+        "--dataset", default=None, help="the data the estimators fit (default: ENV-medium-replay)"
+    )
+    bench.add_argument(
+        "--estimators",
+        default="lstdq;fqe-quick",
+        help="';'-separated specs: fqe-paper, fqe-quick, lstdq, lstdq-quick, each with optional "
+        "':field=value,...' (default: 'lstdq;fqe-quick')",
+    )
+    bench.add_argument("--size", type=COUNT, default=None, help="dataset size (default: the dataset's)")
+    bench.add_argument("--policies", type=COUNT, default=12, help="checkpoints, spread over their scores")
+    bench.add_argument("--episodes", type=COUNT, default=20, help="real episodes per checkpoint (the truth)")
+    bench.add_argument("--seed", type=SEED, default=0)
+    bench.add_argument("--device", default="cpu")
+    bench.add_argument("--workers", type=COUNT, default=None, help="MuJoCo worker processes (default: 2)")
+    bench.add_argument(
+        "-o", "--output", default=None, help="also copy the stored JSON here (e.g. reports/ope/)"
+    )
+    bench.set_defaults(function=command_ope_check, writes_home=True)
 
     report = commands.add_parser("report", help="Tables 1 and 2 and Figs. 1/4, 5, 6 from stored results")
     report.add_argument(

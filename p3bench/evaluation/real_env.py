@@ -53,6 +53,9 @@ class RealEvaluation:
     :param wall_seconds: wall time of the whole evaluation.
     :param startup_seconds: the part of it spent starting the workers and resetting the first episodes.
     :param workers: processes stepping MuJoCo, this one included (1: this process alone).
+    :param discounted_returns: ``[M, E]`` ``sum_t discount^t r_t`` of each episode from its start state (the
+        quantity an off-policy estimator such as FQE estimates), when a ``discount`` was asked for.
+    :param discount: the discount of ``discounted_returns``.
     """
 
     env: str
@@ -63,6 +66,8 @@ class RealEvaluation:
     wall_seconds: float
     startup_seconds: float
     workers: int
+    discounted_returns: np.ndarray | None = None
+    discount: float | None = None
 
     @property
     def scores(self) -> np.ndarray:
@@ -168,6 +173,7 @@ def evaluate_in_real_env(
     workers: int | None = None,
     slots_per_worker: int = SLOTS_PER_WORKER,
     progress: bool = True,
+    discount: float | None = None,
 ) -> RealEvaluation:
     """Run ``episodes`` deterministic episodes of every policy of ``actor`` in ``env``'s Gymnasium v5 env.
 
@@ -178,6 +184,7 @@ def evaluate_in_real_env(
     :param workers: processes stepping MuJoCo (default: both cores), this one included: this process steps
         one shard while ``workers - 1`` spawned workers step the others. The returns do not depend on it.
     :param slots_per_worker: environment instances per worker.
+    :param discount: also accumulate each episode's discounted return at this discount (``gamma``).
     """
     task = get_task(env)
     count = actor.policy_count
@@ -189,6 +196,7 @@ def evaluate_in_real_env(
     row_seeds = np.tile(seeds, count)  # row m * E + e has episode e's seed
     started = time.perf_counter()
     returns = np.zeros(total)
+    discounted = np.zeros(total)
     lengths = np.zeros(total, dtype=np.int64)
     terminated = np.zeros(total, bool)
     context = multiprocessing.get_context("spawn")
@@ -233,6 +241,8 @@ def evaluate_in_real_env(
                 for shard in shards:
                     stepped, rewards, ended, cut, next_rows, next_observations = shard.receive()
                     returns[stepped] += rewards  # a row is stepped at most once per round
+                    if discount is not None:
+                        discounted[stepped] += rewards * discount ** lengths[stepped]
                     lengths[stepped] += 1
                     terminated[stepped] |= ended
                     finished += int((ended | cut).sum())
@@ -252,4 +262,6 @@ def evaluate_in_real_env(
         wall_seconds=time.perf_counter() - started,
         startup_seconds=startup_seconds,
         workers=workers,
+        discounted_returns=discounted.reshape(count, episodes) if discount is not None else None,
+        discount=discount,
     )

@@ -1,0 +1,122 @@
+"""Off-policy estimators of a pool's values, by name, with one interface: ``V_hat`` for every policy at 0 real
+steps, with its wall time, FLOPs and settings (what an offline pick and ``p3bench ope-check`` need).
+
+Names: ``fqe-paper`` / ``fqe-quick`` (Algorithm 3, :mod:`~p3bench.evaluation.fqe`) and ``lstdq`` /
+``lstdq-quick`` (:mod:`~p3bench.evaluation.lstdq`). A spec may override fields: ``lstdq:features=2048,ridge=0.01``
+or ``fqe-paper:steps=50000,learning_rate=0.001``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from p3bench.data.dataset import OfflineDataset
+from p3bench.errors import P3BenchError
+from p3bench.evaluation.fqe import FQE_PRESETS, FQEConfig, critic_step_flops, fitted_q_evaluation
+from p3bench.evaluation.lstdq import LSTDQ_PRESETS, LSTDQConfig, lstdq_values
+from p3bench.pools import BatchedActor
+from p3bench.tasks import unknown_name_error
+
+#: name -> (family, preset config)
+ESTIMATORS: dict[str, tuple[str, FQEConfig | LSTDQConfig]] = {
+    "fqe-paper": ("fqe", FQE_PRESETS["paper"]),
+    "fqe-quick": ("fqe", FQE_PRESETS["quick"]),
+    "lstdq": ("lstdq", LSTDQ_PRESETS["default"]),
+    "lstdq-quick": ("lstdq", LSTDQ_PRESETS["quick"]),
+}
+
+
+@dataclass(frozen=True)
+class Estimator:
+    """A parsed estimator spec: its name as given, its family and its full config."""
+
+    spec: str
+    family: str
+    config: FQEConfig | LSTDQConfig
+
+    @property
+    def gamma(self) -> float:
+        return self.config.gamma
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """``V_hat`` of every policy and what it cost."""
+
+    estimator: Estimator
+    values: np.ndarray
+    wall_seconds: float
+    flops: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "estimator": self.estimator.spec,
+            "family": self.estimator.family,
+            "config": dataclasses.asdict(self.estimator.config),
+            "values": self.values.tolist(),
+            "wall_seconds": self.wall_seconds,
+            "flops": self.flops,
+            "gflop_per_second": self.flops / max(self.wall_seconds, 1e-9) / 1e9,
+        }
+
+
+def _converted(field: dataclasses.Field, text: str) -> Any:
+    kind = str(field.type)
+    if "tuple" in kind:
+        return tuple(int(part) for part in text.split("x"))
+    if "bool" in kind:
+        return text.lower() in ("1", "true", "yes")
+    if "int" in kind and "float" not in kind:
+        return None if text.lower() == "none" else int(text)
+    return float(text)
+
+
+def parse_estimator(spec: str) -> Estimator:
+    """``name[:field=value,...]`` to an :class:`Estimator` (one-line errors for unknown names and fields)."""
+    name, _, settings = spec.partition(":")
+    if name not in ESTIMATORS:
+        raise unknown_name_error("estimator", name, sorted(ESTIMATORS))
+    family, config = ESTIMATORS[name]
+    fields = {field.name: field for field in dataclasses.fields(config)}
+    overrides: dict[str, Any] = {}
+    for item in filter(None, settings.split(",")):
+        key, _, value = item.partition("=")
+        if key not in fields or not value:
+            raise P3BenchError(
+                f"Estimator setting {item!r} of {spec!r} is not FIELD=VALUE with a field of {name}.",
+                f"use fields of {type(config).__name__}: {', '.join(fields)}.",
+            )
+        try:
+            overrides[key] = _converted(fields[key], value)
+        except ValueError:
+            raise P3BenchError(
+                f"{key}={value!r} in {spec!r} is not a number.", "e.g. features=2048."
+            ) from None
+    return Estimator(spec, family, dataclasses.replace(config, **overrides))
+
+
+def estimate_values(
+    estimator: Estimator,
+    dataset: OfflineDataset,
+    actor: BatchedActor,
+    seed: int = 0,
+    progress: bool = True,
+) -> Estimate:
+    """``V_hat`` of every policy of ``actor`` on ``dataset`` (on ``actor.device``), at 0 real steps."""
+    if estimator.family == "fqe":
+        assert isinstance(estimator.config, FQEConfig)
+        result = fitted_q_evaluation(
+            dataset, actor, estimator.config, actor.device, seed=seed, progress=progress
+        )
+        input_dim = dataset.observations.shape[1] + dataset.actions.shape[1]
+        flops = estimator.config.steps * critic_step_flops(
+            input_dim, tuple(estimator.config.hidden_sizes), actor.policy_count, estimator.config.batch_size
+        )
+        return Estimate(estimator, result.values, result.wall_seconds, flops)
+    assert isinstance(estimator.config, LSTDQConfig)
+    result = lstdq_values(dataset, actor, estimator.config, seed=seed, progress=progress)
+    return Estimate(estimator, result.values, result.wall_seconds, result.flops)

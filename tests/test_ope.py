@@ -1,0 +1,176 @@
+"""Off-policy estimation (issue 14): LSTD-Q against an exact answer, batching invariance, the discounted truth of
+the real-environment evaluator, and the ``ope-check`` bench end to end on tiny settings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from p3bench.cli import main
+from p3bench.common.files import read_json
+from p3bench.data.dataset import OfflineDataset
+from p3bench.errors import P3BenchError
+from p3bench.evaluation.estimators import parse_estimator
+from p3bench.evaluation.lstdq import LSTDQConfig, lstdq_values
+from p3bench.evaluation.ope_check import agreement, bench_path
+from p3bench.evaluation.real_env import evaluate_in_real_env
+from tests.test_evaluation import random_actor
+
+STATES, ACTIONS, GAMMA = 5, 2, 0.9
+
+
+class TabularActor:
+    """Deterministic tabular policies: ``table[i, s]`` is policy i's action index, sent as -0.5 / +0.5."""
+
+    def __init__(self, table: np.ndarray) -> None:
+        self.table = torch.as_tensor(table)
+
+    @property
+    def policy_count(self) -> int:
+        return self.table.shape[0]
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device("cpu")
+
+    def act(self, policy_index: torch.Tensor, observations: torch.Tensor) -> torch.Tensor:
+        chosen = self.table[policy_index, observations.argmax(-1)]
+        return (chosen.float() - 0.5)[:, None]
+
+    def act_grouped(self, observations: torch.Tensor) -> torch.Tensor:
+        policies = torch.arange(self.policy_count)[:, None].expand(-1, observations.shape[1])
+        return (self.table[policies, observations.argmax(-1)].float() - 0.5)[..., None]
+
+
+def tabular_features(observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    index = observations.argmax(-1) * ACTIONS + (actions[..., 0] > 0).long()
+    return torch.nn.functional.one_hot(index, STATES * ACTIONS).float()
+
+
+def test_lstdq_is_exact_on_a_tabular_mdp():
+    rng = np.random.default_rng(3)
+    successor = rng.integers(STATES, size=(STATES, ACTIONS))
+    reward = rng.normal(size=(STATES, ACTIONS))
+    terminal = rng.random((STATES, ACTIONS)) < 0.2
+    pairs = [(s, a) for s in range(STATES) for a in range(ACTIONS)]
+    eye = np.eye(STATES, dtype=np.float32)
+    dataset = OfflineDataset(
+        observations=np.stack([eye[s] for s, _ in pairs]),
+        actions=np.array([[a - 0.5] for _, a in pairs], np.float32),
+        rewards=np.array([reward[s, a] for s, a in pairs], np.float32),
+        next_observations=np.stack([eye[successor[s, a]] for s, a in pairs]),
+        terminals=np.array([terminal[s, a] for s, a in pairs]),
+        timeouts=np.array([not terminal[s, a] for s, a in pairs]),  # every row starts an episode
+        metadata={},
+    )
+    table = rng.integers(ACTIONS, size=(3, STATES))
+    config = LSTDQConfig(ridge=0.0, transitions=None, gamma=GAMMA, policy_chunk=2)
+    result = lstdq_values(dataset, TabularActor(table), config, progress=False, features=tabular_features)
+    for policy in range(3):
+        # Q = R + gamma P_pi Q on the (s, a) pairs, solved exactly
+        transition = np.zeros((len(pairs), len(pairs)))
+        for row, (s, a) in enumerate(pairs):
+            if not terminal[s, a]:
+                following = successor[s, a]
+                transition[row, following * ACTIONS + table[policy, following]] = 1.0
+        q = np.linalg.solve(np.eye(len(pairs)) - GAMMA * transition, reward.reshape(-1))
+        starts = [s * ACTIONS + table[policy, s] for s, _ in pairs]  # V over every row's state
+        assert result.values[policy] == pytest.approx(q[starts].mean(), rel=1e-4, abs=1e-4)
+
+
+def _small_dataset(seed: int = 0, length: int = 400) -> OfflineDataset:
+    rng = np.random.default_rng(seed)
+    observations = rng.standard_normal((length, 11)).astype(np.float32)
+    terminals = np.zeros(length, bool)
+    terminals[49::50] = True
+    return OfflineDataset(
+        observations=observations,
+        actions=rng.uniform(-1, 1, (length, 3)).astype(np.float32),
+        rewards=rng.standard_normal(length).astype(np.float32),
+        next_observations=np.roll(observations, -1, axis=0),
+        terminals=terminals,
+        timeouts=np.zeros(length, bool),
+        metadata={},
+    )
+
+
+def test_lstdq_values_do_not_depend_on_chunking():
+    dataset, actor = _small_dataset(), random_actor(11, 3, count=5, seed=2)
+    config = LSTDQConfig(features=64, transitions=None)
+    together = lstdq_values(dataset, actor, config, progress=False)
+    apart = lstdq_values(
+        dataset,
+        actor,
+        LSTDQConfig(features=64, transitions=None, policy_chunk=1, row_chunk=37),
+        progress=False,
+    )
+    np.testing.assert_allclose(together.values, apart.values, rtol=1e-4, atol=1e-4)
+    assert together.flops > 0 and np.isfinite(together.values).all()
+
+
+def test_estimator_specs_parse_and_refuse_clearly():
+    estimator = parse_estimator("lstdq:features=64,ridge=0.01,transitions=none")
+    assert (
+        estimator.config.features == 64
+        and estimator.config.ridge == 0.01
+        and estimator.config.transitions is None
+    )
+    assert parse_estimator("fqe-quick:hidden_sizes=8x8,steps=10").config.hidden_sizes == (8, 8)
+    with pytest.raises(P3BenchError, match="Did you mean 'lstdq'"):
+        parse_estimator("lstqd")
+    with pytest.raises(P3BenchError, match="features=lots"):
+        parse_estimator("lstdq:features=lots")
+    with pytest.raises(P3BenchError, match="not FIELD=VALUE"):
+        parse_estimator("lstdq:colour=red")
+
+
+def test_discounted_returns_of_the_real_evaluator():
+    actor = random_actor(11, 3, count=2, seed=1)
+    undiscounted = evaluate_in_real_env("hopper", actor, 2, seed=4, workers=1, progress=False, discount=1.0)
+    np.testing.assert_allclose(undiscounted.discounted_returns, undiscounted.returns, rtol=1e-12)
+    discounted = evaluate_in_real_env("hopper", actor, 2, seed=4, workers=1, progress=False, discount=0.9)
+    assert (np.abs(discounted.discounted_returns) < np.abs(discounted.returns) + 1e-9).all()
+    assert (
+        evaluate_in_real_env("hopper", actor, 2, seed=4, workers=1, progress=False).discounted_returns is None
+    )
+
+
+def test_agreement_metrics_by_hand():
+    truth = np.array([10.0, 20.0, 30.0])
+    perfect = agreement(truth + 1.0, truth, truth * 3)
+    assert perfect["discounted"]["spearman_rho"] == pytest.approx(1.0)
+    assert perfect["discounted"]["regret_at_1"] == 0.0 and perfect["absolute_error"] == pytest.approx(1.0)
+    reversed_ = agreement(-truth, truth, truth)
+    assert reversed_["discounted"]["spearman_rho"] == pytest.approx(-1.0)
+    assert reversed_["discounted"]["regret_at_1"] == pytest.approx(
+        1.0
+    )  # picks the worst: (30 - 10) / (30 - 10)
+
+
+def test_ope_check_end_to_end_and_rows_accumulate(capsys, p3bench_home):
+    common = ["ope-check", "hopper", "--dataset", "hopper-random", "--size", "2000", "--policies", "3"]
+    common += ["--episodes", "2", "--workers", "1"]
+    assert main([*common, "--estimators", "lstdq:features=32,transitions=1000"]) == 0
+    out = capsys.readouterr().out
+    assert "lstdq:features=32,transitions=1000" in out and "regret@1" in out
+    assert main([*common, "--estimators", "fqe-quick:steps=20,hidden_sizes=8x8"]) == 0
+    payload = read_json(bench_path("hopper", "hopper-random"))
+    assert [row["estimator"] for row in payload["estimators"]] == [
+        "lstdq:features=32,transitions=1000",
+        "fqe-quick:steps=20,hidden_sizes=8x8",
+    ]
+    assert len(payload["policies"]) == 3 and len(payload["truth"]["discounted_mean"]) == 3
+    steps = [policy["step"] for policy in payload["policies"]]
+    scores = [policy["stored_score"] for policy in payload["policies"]]
+    assert scores == sorted(scores) and len(set(steps)) == 3  # spread over the score range
+    for row in payload["estimators"]:
+        assert len(row["values"]) == 3 and row["discounted"]["regret_at_1"] is not None
+
+
+def test_ope_check_refuses_bad_input_before_work(capsys, p3bench_home):
+    assert main(["ope-check", "hopper", "--dataset", "walker2d-random"]) == 1
+    assert "not a hopper dataset" in capsys.readouterr().err
+    assert main(["ope-check", "hopper", "--estimators", "lstdq;fqe-quick:gamma=0.9"]) == 1
+    assert "different discounts" in capsys.readouterr().err
+    assert not (p3bench_home / "ope-check").exists()
