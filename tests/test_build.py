@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from p3bench.cli import main
-from p3bench.data.build import build_dataset, plan_build
+from p3bench.data.build import GENERATOR_VERSION, build_dataset, plan_build
 from p3bench.data.registry import list_datasets, load_dataset
 from p3bench.errors import P3BenchError
 
@@ -25,7 +25,7 @@ def test_random_build_is_deterministic_and_keyed(p3bench_home: Path):
     assert load_dataset("hopper-random", size=400, seed=4).content_hash() != first.content_hash()
     # the default dataset (1M, seed 0) is a different cache entry: a small build never passes for it
     assert plan_build("hopper-random").path != path and not plan_build("hopper-random").path.exists()
-    for key in ("n400", "s3", "g1", "uniform"):
+    for key in ("n400", "s3", f"g{GENERATOR_VERSION}", "uniform"):
         assert key in path.name
 
 
@@ -95,7 +95,7 @@ def test_interrupted_build_leaves_no_file_and_rerun_succeeds(
 
 def test_bad_build_arguments(no_shipped_policies: Path):
     with pytest.raises(P3BenchError, match="too small"):
-        plan_build("hopper-random", size=3)
+        plan_build("hopper-random", size=0)
     with pytest.raises(P3BenchError, match="imported dataset and cannot be built"):
         plan_build("hopper-random@d4rl")
     with pytest.raises(P3BenchError, match="p3bench behavior train hopper"):
@@ -109,7 +109,7 @@ def test_data_list_shows_size_score_and_hash_of_built_files(p3bench_home: Path, 
     assert rows["hopper-random"].state == "can be built" and rows["hopper-random"].transitions is None
     (built,) = [row for row in rows.values() if row.state.startswith("built (non-default")]
     assert built.transitions == 500 and built.content_hash == dataset.content_hash()
-    assert built.episodes == dataset.num_episodes and built.generator_version == 1
+    assert built.episodes == dataset.num_episodes and built.generator_version == GENERATOR_VERSION
     assert built.behavior_score == pytest.approx(dataset.metadata["behavior_normalized_score"])
     assert main(["data", "list", "--markdown"]) == 0
     table = capsys.readouterr().out.splitlines()
@@ -152,3 +152,48 @@ def test_build_all_without_behaviour_policies_fails_before_building_anything(
     assert main(["data", "build", "all", "--size", "64", "--workers", "1"]) != 0
     assert "p3bench behavior train" in capsys.readouterr().err
     assert not list(p3bench_home.rglob("*.hdf5")), "the random datasets are not built before the error"
+
+
+def test_lanes_of_a_short_job_hold_full_episodes_and_long_jobs_keep_sixteen():
+    from p3bench.data.rollouts import (
+        GROUPS_PER_JOB,
+        LANES_PER_JOB,
+        MAX_EPISODE_STEPS,
+        MIN_EPISODES_PER_LANE,
+        group_lanes,
+        lane_budgets,
+    )
+
+    for steps in (1, 999, 3000, 10_000, 12_345, 47_999, 48_000, 62_500, 1_000_000):
+        budgets = lane_budgets(steps)
+        assert budgets.sum() == steps and 1 <= budgets.size <= LANES_PER_JOB
+        if steps >= MIN_EPISODES_PER_LANE * MAX_EPISODE_STEPS:
+            assert budgets.min() >= MIN_EPISODES_PER_LANE * MAX_EPISODE_STEPS
+        # the groups cover every lane once, in order
+        covered = [lane for group in range(GROUPS_PER_JOB) for lane in group_lanes(steps, group)]
+        assert covered == list(range(budgets.size))
+    assert lane_budgets(1_000_000).size == LANES_PER_JOB, "a 1M build keeps generator 1's 16 lanes"
+
+
+def test_a_short_collection_job_completes_episodes():
+    # one medium-replay checkpoint's share (10k steps) of HalfCheetah, whose episodes all last 1000 steps:
+    # generator 1 cut it into 16 lanes of 625 steps and completed no episode
+    from p3bench.data.rollouts import CollectionJob, collect_transitions
+
+    (dataset,) = collect_transitions([CollectionJob("halfcheetah", None, 10_000, seed=0)], workers=1)
+    dataset.metadata = {"max_episode_steps": 1000}
+    complete = dataset.complete_episode_mask()
+    assert len(dataset) == 10_000 and complete.sum() >= 9
+    assert np.all(dataset.episode_lengths()[complete] == 1000)
+    inside = np.setdiff1d(np.arange(len(dataset) - 1), dataset.episode_ends)
+    np.testing.assert_array_equal(dataset.next_observations[inside], dataset.observations[inside + 1])
+
+
+def test_every_medium_replay_gets_a_finite_behaviour_score(p3bench_home: Path):
+    # a reduced halfcheetah-medium-replay: each of its 12 checkpoints collects ~1.7k steps, one lane each
+    build_dataset("halfcheetah-medium-replay", size=24_000, workers=2)
+    dataset = load_dataset("halfcheetah-medium-replay", size=24_000)
+    assert dataset.metadata["generator_version"] == GENERATOR_VERSION
+    assert np.isfinite(dataset.metadata["behavior_normalized_score"])
+    plan = plan_build("halfcheetah-medium-replay", size=24_000)
+    assert dataset.metadata["num_complete_episodes"] >= len(plan.parts), "a complete episode per checkpoint"

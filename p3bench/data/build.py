@@ -28,12 +28,13 @@ from p3bench.data.behavior import checkpoint_entry, load_manifest, replay_checkp
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.hdf5 import read_hdf5, write_hdf5
 from p3bench.data.names import DatasetName, parse_dataset_name
-from p3bench.data.rollouts import LANES_PER_JOB, MAX_EPISODE_STEPS, CollectionJob, collect_transitions
+from p3bench.data.rollouts import MAX_EPISODE_STEPS, CollectionJob, collect_transitions
 from p3bench.errors import P3BenchError
 from p3bench.tasks import normalized_score
 
-#: Bump when a change to the recipes or the rollout machinery changes what a build produces.
-GENERATOR_VERSION = 1
+#: Bump when a change to the recipes or the rollout machinery changes what a build produces. 2: a short
+#: collection job runs in fewer lanes, so that its episodes complete (see :mod:`p3bench.data.rollouts`).
+GENERATOR_VERSION = 2
 DEFAULT_SIZE = 1_000_000
 
 
@@ -79,8 +80,8 @@ def plan_build(reference: str | DatasetName, size: int | None = None, seed: int 
         raise P3BenchError(
             f"'{name}' is an imported dataset and cannot be built.", f"build '{name.base}' instead."
         )
-    if size is not None and size < LANES_PER_JOB:
-        raise P3BenchError(f"--size {size} is too small.", f"use at least {LANES_PER_JOB} transitions.")
+    if size is not None and size < 1:
+        raise P3BenchError(f"--size {size} is too small.", "use at least 1 transition.")
     if seed < 0:
         raise P3BenchError(f"--seed {seed} is negative.", "use a seed >= 0.")
     if name.dataset_type == "random":

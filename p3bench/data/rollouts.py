@@ -1,9 +1,16 @@
 """Rollouts in the real Gymnasium MuJoCo environments: transition collection and return evaluation.
 
-Collection splits every job into :data:`LANES_PER_JOB` lanes (independent environment instances, each with
-its own seeds and step budget) run as Gymnasium ``SyncVectorEnv`` groups of :data:`LANES_PER_GROUP`, with one
-batched policy forward per step and group. Groups are spread over worker processes (both cores), and the
-content depends only on the jobs and seeds, never on the number of workers.
+Collection splits every job into lanes (independent environment instances, each with its own seeds and step
+budget) run as :data:`GROUPS_PER_JOB` Gymnasium ``SyncVectorEnv`` groups, with one batched policy forward per
+step and group. Groups are spread over worker processes (both cores), and the content depends only on the jobs
+and seeds, never on the number of workers.
+
+Lane sizing (generator version 2): a job gets up to :data:`LANES_PER_JOB` lanes, but never so many that a
+lane's budget falls below :data:`MIN_EPISODES_PER_LANE` full episodes (:data:`MAX_EPISODE_STEPS` each), so a
+short job (one medium-replay checkpoint's 10k steps) still completes whole episodes; a job shorter than that
+runs in one lane. Generator 1 always used 16 lanes, which cut every 1,000-step HalfCheetah episode of a
+10k-step job. Jobs of at least 16 x 3,000 steps (every 1M build) get the 16 lanes of generator 1, with the
+same seeds, so their content is unchanged.
 """
 
 from __future__ import annotations
@@ -24,9 +31,12 @@ from p3bench.tasks import get_task
 
 LANES_PER_GROUP = 8
 GROUPS_PER_JOB = 2
+#: The most lanes of one job.
 LANES_PER_JOB = LANES_PER_GROUP * GROUPS_PER_JOB
 #: Gymnasium's time limit for all three tasks.
 MAX_EPISODE_STEPS = 1000
+#: A lane's budget holds at least this many full-length episodes (unless the whole job is shorter).
+MIN_EPISODES_PER_LANE = 3
 
 
 @dataclass(frozen=True)
@@ -47,11 +57,25 @@ class CollectionJob:
     part: int = 0
 
 
+def lane_count(steps: int) -> int:
+    """Lanes of a job of ``steps``: as many as fit :data:`MIN_EPISODES_PER_LANE` full episodes each, 1 to
+    :data:`LANES_PER_JOB`."""
+    return int(np.clip(steps // (MIN_EPISODES_PER_LANE * MAX_EPISODE_STEPS), 1, LANES_PER_JOB))
+
+
 def lane_budgets(steps: int) -> np.ndarray:
-    """Split ``steps`` over :data:`LANES_PER_JOB` lanes as evenly as possible (earlier lanes take the rest)."""
-    budgets = np.full(LANES_PER_JOB, steps // LANES_PER_JOB, dtype=np.int64)
-    budgets[: steps % LANES_PER_JOB] += 1
+    """Split ``steps`` over :func:`lane_count` lanes as evenly as possible (earlier lanes take the rest)."""
+    lanes = lane_count(steps)
+    budgets = np.full(lanes, steps // lanes, dtype=np.int64)
+    budgets[: steps % lanes] += 1
     return budgets
+
+
+def group_lanes(steps: int, group: int) -> range:
+    """The lanes that group ``group`` (of :data:`GROUPS_PER_JOB`) of a job of ``steps`` runs; may be empty."""
+    lanes = lane_count(steps)
+    per_group = -(-lanes // GROUPS_PER_JOB)
+    return range(min(lanes, group * per_group), min(lanes, (group + 1) * per_group))
 
 
 _progress_counter = None
@@ -68,8 +92,10 @@ def _initialize_worker(counter: object) -> None:
 def _collect_group(job: CollectionJob, group: int) -> dict[str, np.ndarray]:
     """Run one group of lanes to their budgets; return its transitions, lanes concatenated in order."""
     task = get_task(job.env)
-    lanes = range(group * LANES_PER_GROUP, (group + 1) * LANES_PER_GROUP)
+    lanes = group_lanes(job.steps, group)
     budgets = lane_budgets(job.steps)[list(lanes)]
+    if not lanes:  # a short job runs in fewer lanes than one per group
+        return _empty_transitions(task.observation_dim, task.action_dim)
     sequences = [np.random.SeedSequence([job.seed, job.part, lane]) for lane in lanes]
     generators = [np.random.default_rng(sequence) for sequence in sequences]
     env_seeds = [int(sequence.generate_state(1)[0]) for sequence in sequences]
@@ -139,6 +165,18 @@ def _collect_group(job: CollectionJob, group: int) -> dict[str, np.ndarray]:
             ("terminals", terminals),
             ("timeouts", timeouts),
         )
+    }
+
+
+def _empty_transitions(observation_dim: int, action_dim: int) -> dict[str, np.ndarray]:
+    """The arrays of a group without lanes: no transitions, the right dtypes and widths."""
+    return {
+        "observations": np.zeros((0, observation_dim), np.float32),
+        "actions": np.zeros((0, action_dim), np.float32),
+        "rewards": np.zeros(0, np.float32),
+        "next_observations": np.zeros((0, observation_dim), np.float32),
+        "terminals": np.zeros(0, bool),
+        "timeouts": np.zeros(0, bool),
     }
 
 
