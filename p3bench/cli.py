@@ -158,7 +158,13 @@ def _print_manifest(manifest: dict) -> None:
     ]
     _print_table(rows, ["step", "return", "score", "det. score", "minutes", "level"])
     for level, entry in levels.items():
-        print(f"{level}: step {entry['step']} ({entry['rule']})")
+        rescored = (
+            f"; {entry['rescored_score']:.1f} over {entry['rescored_episodes']} fresh episodes, "
+            f"{entry['choosing_score']:.1f} at the evaluation that made it a candidate"
+            if "rescored_score" in entry
+            else ""
+        )
+        print(f"{level}: step {entry['step']} ({entry['rule']}{rescored})")
 
 
 def command_behavior_info(arguments: argparse.Namespace) -> None:
@@ -170,9 +176,28 @@ def command_behavior_info(arguments: argparse.Namespace) -> None:
 
 
 def command_behavior_ship(arguments: argparse.Namespace) -> None:
-    from p3bench.data.behavior import ship_behavior
+    from pathlib import Path
 
-    print(f"shipped to {ship_behavior(arguments.env)}")
+    from p3bench.common.files import read_json
+    from p3bench.data.behavior import MANIFEST, ship_behavior
+    from p3bench.tasks import get_task
+
+    get_task(arguments.env)
+    source = Path(arguments.source) if arguments.source else paths.behavior_dir() / arguments.env
+    if not (source / MANIFEST).is_file():
+        raise P3BenchError(
+            f"{source} holds no behaviour training ({MANIFEST} is missing).",
+            f"train with 'p3bench behavior train {arguments.env}' or pass --source DIR.",
+        )
+    destination = ship_behavior(arguments.env, source)
+    manifest = read_json(destination / MANIFEST)
+    for level, entry in manifest["levels"].items():
+        print(
+            f"{level}: step {entry['step']}, {entry['rescored_score']:.1f} over {entry['rescored_episodes']} "
+            f"fresh episodes ({entry['choosing_score']:.1f} at its training evaluation)"
+        )
+    print(f"re-scoring: {manifest['level_choice']['rescore_seconds']:.1f} s of evaluation")
+    print(f"shipped to {destination}")
 
 
 def command_model_train(arguments: argparse.Namespace) -> None:
@@ -614,10 +639,17 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(function=command_behavior_train)
     for verb, function, help_text in (
         ("info", command_behavior_info, "checkpoints, scores and the medium / expert choice"),
-        ("ship", command_behavior_ship, "copy the trained series into the package (developers)"),
+        ("ship", command_behavior_ship, "re-score, choose, copy the series into the package (developers)"),
     ):
         sub = behavior.add_parser(verb, help=help_text)
         sub.add_argument("env")
+        if verb == "ship":
+            sub.add_argument(
+                "--source",
+                default=None,
+                help="training directory (default: $P3BENCH_HOME/behavior/ENV); the package's own "
+                "p3bench/behavior_policies/ENV re-chooses among the shipped checkpoints in place",
+            )
         sub.set_defaults(function=function)
 
     model = commands.add_parser("model", help="train and list dynamics ensembles").add_subparsers(

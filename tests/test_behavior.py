@@ -15,6 +15,8 @@ from p3bench.common.files import read_json, write_json
 from p3bench.data import behavior
 from p3bench.data.behavior import (
     BEHAVIOR_PRESETS,
+    LevelChoiceConfig,
+    choose_levels,
     replay_checkpoints,
     select_levels,
     ship_behavior,
@@ -82,6 +84,79 @@ def test_level_selection_rules():
     ]
 
 
+def _fake_rescorer(true_returns: dict[int, float], calls: list[int]):
+    """A stand-in for a 50-episode evaluation: the checkpoint's 'true' return, and a log of who was scored."""
+
+    def rescore(entry: dict) -> dict:
+        calls.append(entry["step"])
+        value = true_returns.get(entry["step"], entry["stochastic_return"])
+        return {
+            "episodes": 50,
+            "seed": 1_000_000 + entry["step"],
+            "stochastic_return": value,
+            "stochastic_score": normalized_score("hopper", value),
+            "seconds": 0.5,
+        }
+
+    return rescore
+
+
+def test_choice_on_rescored_returns_undoes_a_lucky_expert_and_records_both_scores():
+    # step 40 was lucky at its 10-episode evaluation (3300); over 50 fresh episodes it is 2600, below step 30
+    training = {0: 10.0, 10: 700.0, 20: 1000.0, 30: 3000.0, 40: 3300.0, 50: 900.0}
+    true = {30: 2950.0, 40: 2600.0, 20: 1200.0, 10: 960.0}
+    checkpoints = [{"step": s, "stochastic_return": r} for s, r in training.items()]
+    calls: list[int] = []
+    config = LevelChoiceConfig(candidates=2, episodes=50)
+    levels = choose_levels("hopper", checkpoints, _fake_rescorer(true, calls), config, choosing_episodes=10)
+    assert levels["expert"]["step"] == 30, "the re-scored best, not the best 10-episode evaluation"
+    hopper = get_task("hopper")
+    target = hopper.ref_min_score + (2950.0 - hopper.ref_min_score) / 3  # ~970: 10 (960) beats 20 (1200)
+    assert levels["medium"]["step"] == 10 and f"{target:.1f}" in levels["medium"]["rule"]
+    expert = levels["expert"]
+    assert expert["choosing_score"] == pytest.approx(normalized_score("hopper", 3000.0))
+    assert expert["rescored_score"] == pytest.approx(normalized_score("hopper", 2950.0))
+    assert expert["choosing_episodes"] == 10 and expert["rescored_episodes"] == 50
+    assert [c["step"] for c in expert["candidates"]] == [40, 30]
+    # medium's candidates are the two up to the expert nearest the target by training return: 20 and 10
+    assert sorted(c["step"] for c in levels["medium"]["candidates"]) == [10, 20]
+    assert sorted(calls) == [10, 20, 30, 40], "each candidate is re-scored once"
+    # the re-scores are cached in the entries: choosing again evaluates nothing
+    choose_levels("hopper", checkpoints, _fake_rescorer(true, calls), config)
+    assert len(calls) == 4
+    # only the available checkpoints (the shipped ones) are candidates
+    levels = choose_levels(
+        "hopper", checkpoints, _fake_rescorer(true, calls), config, available=lambda e: e["step"] != 30
+    )
+    assert levels["expert"]["step"] == 40 and "the checkpoints kept" in levels["expert"]["rule"]
+    with pytest.raises(P3BenchError, match="at least 1 candidate"):
+        choose_levels("hopper", checkpoints, _fake_rescorer(true, calls), LevelChoiceConfig(candidates=0))
+
+
+def test_rescoring_a_shipped_checkpoint_is_a_fresh_50_episode_evaluation():
+    directory, manifest = behavior.load_manifest("hopper")
+    entry = min(manifest["checkpoints"], key=lambda e: e["step"])  # the untrained policy: short episodes
+    record = behavior.rescore_checkpoint("hopper", directory, entry, LevelChoiceConfig())
+    assert record["episodes"] == 50 and record["seed"] == 1_000_000 + entry["step"]
+    assert record["stochastic_score"] == pytest.approx(
+        normalized_score("hopper", record["stochastic_return"])
+    )
+    assert record["seconds"] > 0 and record["stochastic_return_std"] > 0
+    again = behavior.rescore_checkpoint("hopper", directory, entry, LevelChoiceConfig())
+    assert again["stochastic_return"] == record["stochastic_return"], "re-scoring is deterministic"
+
+
+def test_shipped_manifests_record_the_rescored_choice():
+    for env in ("halfcheetah", "hopper", "walker2d"):
+        _, manifest = behavior.load_manifest(env)
+        for level in ("medium", "expert"):
+            entry = manifest["levels"][level]
+            assert entry["rescored_episodes"] >= 50 and np.isfinite(entry["rescored_score"])
+            assert entry["step"] in [c["step"] for c in entry["candidates"]]
+            chosen = behavior.checkpoint_entry(manifest, entry["step"])
+            assert chosen["rescore"]["stochastic_score"] == entry["rescored_score"]
+
+
 def test_training_checkpoints_resumes_and_feeds_every_dataset_type(
     monkeypatch: pytest.MonkeyPatch, p3bench_home: Path, no_shipped_policies: Path
 ):
@@ -106,6 +181,9 @@ def test_training_checkpoints_resumes_and_feeds_every_dataset_type(
     assert steps == [0, 1024, 2048, 3072, 4096], "a resumed run continues from its last checkpoint"
     assert all((directory / entry["file"]).exists() for entry in manifest["checkpoints"])
     assert set(manifest["levels"]) == {"medium", "expert"}
+    # the end of training chooses on fresh 50-episode evaluations and records them
+    assert manifest["levels"]["expert"]["rescored_episodes"] == 50
+    assert manifest["level_choice"]["rescore_seconds"] > 0
     with pytest.raises(P3BenchError, match="another config or seed"):
         train_behavior("hopper", dataclasses.replace(config, learning_rate=1e-3), seed=0)
 
@@ -165,7 +243,8 @@ def test_ship_copies_what_a_build_needs_and_removes_what_a_reship_no_longer_need
 
     # hopper: REF_MIN -20.3, so expert 3000 at step 20 puts medium (target ~987) at step 10
     write_manifest({0: -20.0, 10: 1000.0, 20: 3000.0, 30: 100.0})
-    destination = ship_behavior("hopper", source)
+    rescore = _fake_rescorer({}, [])
+    destination = ship_behavior("hopper", source, rescore=rescore)
     assert sorted(path.name for path in (destination / "checkpoints").iterdir()) == [
         "step_000000000.pt",
         "step_000000010.pt",
@@ -173,7 +252,7 @@ def test_ship_copies_what_a_build_needs_and_removes_what_a_reship_no_longer_need
     ]
     # longer training: a better expert at step 40 (medium stays at 10), so step 20 is no longer needed
     write_manifest({0: -20.0, 10: 1000.0, 20: 3000.0, 30: 100.0, 40: 3200.0})
-    ship_behavior("hopper", source)
+    ship_behavior("hopper", source, rescore=rescore)
     shipped = read_json(destination / "manifest.json")
     assert shipped["levels"]["expert"]["step"] == 40 and shipped["levels"]["medium"]["step"] == 10
     assert sorted(path.name for path in (destination / "checkpoints").iterdir()) == [

@@ -13,6 +13,13 @@ A training run of one environment lives in a directory with:
 - ``resume/``: the full SB3 state (model, replay buffer or normalizer) to continue an interrupted run.
 
 The stochastic policy is scored because it is the one that collects the data (as D4RL did).
+
+Two stages of the choice. While training runs, each new checkpoint re-applies :func:`select_levels` to the
+10-episode evaluations (cheap, provisional). When training ends and at ``p3bench behavior ship``,
+:func:`choose_levels` re-scores the candidates over :attr:`LevelChoiceConfig.episodes` (50) episodes and
+picks on those: the best of many 10-episode evaluations is biased upwards (the expert wins partly by luck),
+a fresh evaluation of the few best is not. Both scores, the candidates and the cost are recorded; re-scores
+are cached in the checkpoints' entries (``rescore``), so a re-ship does not repeat them.
 Datasets are built from the run in ``$P3BENCH_HOME/behavior/<env>`` if there is one, else from the series
 shipped in the package (``p3bench/behavior_policies/<env>``).
 """
@@ -22,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,7 +39,7 @@ from tqdm import tqdm
 
 from p3bench import paths
 from p3bench.common.files import atomic_path, read_json, write_json
-from p3bench.data.policies import BehaviorPolicy, export_sb3_policy, file_sha256, save_policy
+from p3bench.data.policies import BehaviorPolicy, export_sb3_policy, file_sha256, load_policy, save_policy
 from p3bench.data.rollouts import evaluate_returns
 from p3bench.errors import P3BenchError
 from p3bench.tasks import Task, get_task, normalized_score
@@ -206,15 +214,18 @@ def _save_resume_state(model: Any, normalizer: Any, resume: Path) -> None:
             normalizer.save(str(temporary))
 
 
+def _stochastic_returns(env: str, policy: BehaviorPolicy, episodes: int, seed: int) -> np.ndarray:
+    """Returns of ``episodes`` episodes of the stochastic policy (the one that collects data)."""
+    action_dim = get_task(env).action_dim
+    return evaluate_returns(
+        env, lambda obs, rng: policy.act(obs, rng.standard_normal((len(obs), action_dim))), episodes, seed
+    )
+
+
 def evaluate_policy(env: str, policy: BehaviorPolicy, episodes: int, seed: int) -> dict[str, float]:
     """Mean returns of the stochastic and the deterministic policy over ``episodes`` episodes each."""
     task = get_task(env)
-    stochastic = evaluate_returns(
-        env,
-        lambda obs, rng: policy.act(obs, rng.standard_normal((len(obs), task.action_dim))),
-        episodes,
-        seed,
-    )
+    stochastic = _stochastic_returns(env, policy, episodes, seed)
     deterministic = evaluate_returns(env, lambda obs, rng: policy.act(obs), episodes, seed + 10_000)
     return {
         "stochastic_return": float(stochastic.mean()),
@@ -248,13 +259,168 @@ def select_levels(env: str, checkpoints: list[dict[str, Any]]) -> dict[str, dict
     }
 
 
+@dataclass(frozen=True)
+class LevelChoiceConfig:
+    """How :func:`choose_levels` re-scores the candidates for expert and medium.
+
+    :param candidates: checkpoints re-scored per level: the best ``candidates`` by their training evaluation
+        for expert; the ``candidates`` up to the expert nearest to medium's target for medium.
+    :param episodes: episodes of the stochastic policy per re-scoring (at least 50: the issue's bar).
+    :param seed: base of the re-scoring seeds (checkpoint ``s`` uses ``seed + s``), away from the training
+        evaluations' seeds.
+    """
+
+    candidates: int = 5
+    episodes: int = 50
+    seed: int = 1_000_000
+
+
+#: Re-scores one manifest entry: returns its ``rescore`` record (see :func:`rescore_checkpoint`).
+Rescorer = Callable[[dict[str, Any]], dict[str, Any]]
+
+
+def rescore_checkpoint(
+    env: str, directory: Path, entry: dict[str, Any], config: LevelChoiceConfig
+) -> dict[str, Any]:
+    """Evaluate the stochastic policy of one checkpoint over ``config.episodes`` episodes, timed."""
+    policy, _ = load_policy(directory / entry["file"])
+    seed = config.seed + int(entry["step"])
+    start = time.perf_counter()
+    returns = _stochastic_returns(env, policy, config.episodes, seed)
+    return {
+        "episodes": config.episodes,
+        "seed": seed,
+        "stochastic_return": float(returns.mean()),
+        "stochastic_return_std": float(returns.std()),
+        "stochastic_score": float(normalized_score(env, returns.mean())),
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def choose_levels(
+    env: str,
+    checkpoints: list[dict[str, Any]],
+    rescore: Rescorer,
+    config: LevelChoiceConfig = LevelChoiceConfig(),
+    available: Callable[[dict[str, Any]], bool] | None = None,
+    choosing_episodes: int | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Choose ``expert`` and ``medium`` on re-scored returns (the rule of ``behavior ship``).
+
+    Expert: of the ``config.candidates`` checkpoints with the best training-evaluation stochastic return,
+    the best by a fresh ``config.episodes``-episode evaluation. Medium: the target is a third of the way
+    from REF_MIN to the re-scored expert (:func:`select_levels`' rule); of the ``config.candidates``
+    checkpoints up to the expert nearest to it by their training evaluation, the nearest by re-scoring.
+    Ties go to the earlier checkpoint.
+
+    :param checkpoints: manifest entries; each re-scored one gets (or reuses) its ``rescore`` record.
+    :param rescore: evaluates one entry (:func:`rescore_checkpoint`, or a stand-in in tests).
+    :param available: only these entries are candidates (the shipped ones, when the rest are gone).
+    :param choosing_episodes: episodes of the training evaluations, recorded beside their scores.
+    """
+    if config.candidates < 1 or config.episodes < 1:
+        raise P3BenchError(
+            f"Level choice needs at least 1 candidate and 1 episode, got {config}.", "use the defaults."
+        )
+    order = sorted(range(len(checkpoints)), key=lambda index: checkpoints[index]["step"])
+    pool = [index for index in order if available is None or available(checkpoints[index])]
+    if not pool:
+        raise P3BenchError("No checkpoint file is there to choose medium and expert from.", "retrain.")
+
+    def training_return(index: int) -> float:
+        return float(checkpoints[index]["stochastic_return"])
+
+    def rescored_return(index: int) -> float:
+        entry = checkpoints[index]
+        cached = entry.get("rescore")
+        if (
+            not cached
+            or cached.get("episodes") != config.episodes
+            or cached.get("seed") != config.seed + entry["step"]
+        ):
+            entry["rescore"] = rescore(entry)
+        return float(entry["rescore"]["stochastic_return"])
+
+    def record(index: int, rule: str, candidates: list[int]) -> dict[str, Any]:
+        def scores(position: int) -> dict[str, Any]:
+            entry = checkpoints[position]
+            return {
+                "step": entry["step"],
+                "choosing_score": float(normalized_score(env, training_return(position))),
+                "rescored_score": entry["rescore"]["stochastic_score"],
+            }
+
+        return {
+            **scores(index),
+            "rule": rule,
+            "choosing_episodes": choosing_episodes,
+            "rescored_episodes": config.episodes,
+            "candidates": [scores(position) for position in candidates],
+        }
+
+    task = get_task(env)
+    restricted = "" if available is None or len(pool) == len(order) else "; candidates: the checkpoints kept"
+    top = sorted(pool, key=lambda index: (-training_return(index), order.index(index)))[: config.candidates]
+    expert = max(top, key=lambda index: (rescored_return(index), -order.index(index)))
+    target = task.ref_min_score + (rescored_return(expert) - task.ref_min_score) / 3.0
+    before = pool[: pool.index(expert) + 1]
+    near = sorted(before, key=lambda index: (abs(training_return(index) - target), order.index(index)))
+    near = near[: config.candidates]
+    medium = min(near, key=lambda index: (abs(rescored_return(index) - target), order.index(index)))
+    return {
+        "expert": record(
+            expert,
+            f"best stochastic return over {config.episodes} fresh episodes, among the {len(top)} best "
+            f"checkpoints by their training evaluation{restricted}",
+            top,
+        ),
+        "medium": record(
+            medium,
+            f"stochastic return over {config.episodes} fresh episodes nearest to REF_MIN + (expert - REF_MIN) / 3"
+            f" = {target:.1f} (expert re-scored), among the {len(near)} checkpoints up to the expert nearest "
+            f"to it by their training evaluation{restricted}",
+            near,
+        ),
+    }
+
+
+def _choose_in_directory(
+    env: str, directory: Path, manifest: dict[str, Any], config: LevelChoiceConfig, rescore: Rescorer | None
+) -> None:
+    """Apply :func:`choose_levels` to the checkpoints whose files ``directory`` holds; record its cost."""
+    rescore = rescore or (lambda entry: rescore_checkpoint(env, directory, entry, config))
+    manifest["levels"] = choose_levels(
+        env,
+        manifest["checkpoints"],
+        rescore,
+        config,
+        available=lambda entry: (directory / entry["file"]).is_file(),
+        choosing_episodes=manifest.get("config", {}).get("evaluation_episodes"),
+    )
+    steps = {c["step"] for level in manifest["levels"].values() for c in level["candidates"]}
+    manifest["level_choice"] = {
+        **dataclasses.asdict(config),
+        "rescored_steps": sorted(steps),
+        "rescore_seconds": sum(
+            entry["rescore"].get("seconds", 0.0)
+            for entry in manifest["checkpoints"]
+            if entry["step"] in steps
+        ),
+    }
+
+
 def train_behavior(
-    env: str, config: BehaviorTrainingConfig, seed: int = 0, directory: Path | None = None
+    env: str,
+    config: BehaviorTrainingConfig,
+    seed: int = 0,
+    directory: Path | None = None,
+    choice: LevelChoiceConfig = LevelChoiceConfig(),
 ) -> dict[str, Any]:
     """Train (or resume training of) the behaviour policy of ``env``; return the final manifest.
 
     Interrupting is safe at any point: every file is written atomically, and a rerun continues from the
-    last checkpoint (the SB3 state saved with it; the environments restart their episodes).
+    last checkpoint (the SB3 state saved with it; the environments restart their episodes). At the end,
+    medium and expert are chosen on re-scored returns (:func:`choose_levels`, configured by ``choice``).
     """
     import torch
 
@@ -320,6 +486,7 @@ def train_behavior(
                 score=f"{last['stochastic_score']:.1f}", best=manifest["levels"]["expert"]["step"]
             )
             bar.update(int(model.num_timesteps) - bar.n)
+    _choose_in_directory(env, directory, manifest, choice, None)
     manifest["training_complete"] = True
     write_json(manifest_path, manifest)
     return manifest
@@ -389,21 +556,35 @@ def replay_checkpoints(manifest: dict[str, Any]) -> list[tuple[dict[str, Any], i
     ]
 
 
-def ship_behavior(env: str, source: Path | None = None) -> Path:
+def ship_behavior(
+    env: str,
+    source: Path | None = None,
+    choice: LevelChoiceConfig = LevelChoiceConfig(),
+    rescore: Rescorer | None = None,
+) -> Path:
     """Copy the checkpoints that a fresh-clone build needs (the replay series, medium, expert) into the package,
-    and remove the shipped ones that it no longer needs."""
+    and remove the shipped ones that it no longer needs.
+
+    Medium and expert are chosen by :func:`choose_levels` among the checkpoints whose files ``source`` holds
+    (all of a training run; only the shipped ones when ``source`` is the package's own directory, which
+    re-chooses in place). The re-scores are written back to the source manifest too, so they are not repeated.
+    """
     source = source or paths.behavior_dir() / env
     manifest = read_json(source / MANIFEST)
-    manifest["levels"] = select_levels(env, manifest["checkpoints"])  # the current rule, recorded
+    _choose_in_directory(env, source, manifest, choice, rescore)  # the current rule, recorded
     manifest.setdefault("training_complete", False)
     needed = {step for step in (manifest["levels"]["medium"]["step"], manifest["levels"]["expert"]["step"])}
     needed |= {entry["step"] for entry, _ in replay_checkpoints(manifest)}
     destination = SHIPPED_DIRECTORY / env
     (destination / "checkpoints").mkdir(parents=True, exist_ok=True)
+    in_place = source.resolve() == destination.resolve()
+    if not in_place:
+        write_json(source / MANIFEST, manifest)
     for entry in manifest["checkpoints"]:
         entry["shipped"] = entry["step"] in needed
         if entry["shipped"]:
-            shutil.copy2(source / entry["file"], destination / entry["file"])
+            if not in_place:
+                shutil.copy2(source / entry["file"], destination / entry["file"])
             if file_sha256(destination / entry["file"]) != entry["sha256"]:
                 raise P3BenchError(
                     f"Checkpoint {entry['file']} does not match its recorded hash.", "retrain it."
