@@ -34,6 +34,7 @@ def write_run(
     fqe: int = 0,
     extra_entry: dict | None = None,
     budget: dict | None = None,
+    generator: int = 1,
 ) -> Path:
     """A run directory with run.json, pool.json and evaluation.json of known per-episode scores ``[M][E]``."""
     directory = root / run_id
@@ -51,7 +52,7 @@ def write_run(
                 "size": 50_000,
                 "source": "built",
                 "behavior_normalized_score": 1.25,
-                "generator_version": 1,
+                "generator_version": generator,
                 "content_hash": "abc",
             },
             "config": config if config is not None else p3_config("hopper", "quick").as_dict(),
@@ -243,9 +244,32 @@ def test_table_1_rows_numbers_and_provenance_by_hand(runs: Path, tmp_path: Path)
         "| Dataset | P3 (held-out) | P3 (oracle best-of-pool) | P3+FQE | MOPO (held-out) | TD3+BC (single policy) |"
         in markdown
     )
-    assert "| hopper-random (50k, quick) | 21.0 ± 9.4 |" in markdown and "percentile bootstrap" in markdown
+    assert (
+        "| hopper-random (50k, quick, generator 1) | 21.0 ± 9.4 |" in markdown
+        and "percentile bootstrap" in markdown
+    )
     latex = (tmp_path / "out" / "table1.tex").read_text()
     assert r"\begin{tabular}" in latex and r"21.0 $\pm$ 9.4" in latex and "percentile bootstrap" in latex
+
+
+def test_runs_on_generator_1_and_2_data_are_separate_labelled_rows(runs: Path, tmp_path: Path):
+    # a generator-2 rebuild of the same name, size and preset: its runs are never pooled with generator 1's
+    write_run(
+        runs, "p3-hopper-random-quick-s0-g2", [[0.0] * 4, [1.0, 50.0, 50.0, 50.0]], held_out=1, generator=2
+    )
+    results, _ = collect_results([], runs)
+    write_report(results, tmp_path / "out")
+    rows = [
+        row
+        for row in _csv_rows(tmp_path / "out" / "table1.csv")
+        if (row["method"], row["selection"]) == ("P3", "held-out")
+    ]
+    by_generator = {row["generator_version"]: row for row in rows}
+    assert set(by_generator) == {"1", "2"}
+    assert (by_generator["1"]["n"], float(by_generator["2"]["score_mean"])) == ("3", 50.0)
+    markdown = (tmp_path / "out" / "table1.md").read_text()
+    assert "| hopper-random (50k, quick, generator 1) | 21.0 ± 9.4 |" in markdown
+    assert "| hopper-random (50k, quick, generator 2) | 50.0 ± 0.0 |" in markdown
 
 
 def test_table_2_holds_p3_and_its_ablations(runs: Path, tmp_path: Path):

@@ -68,16 +68,33 @@ class DatasetSetting:
     :param name: the dataset name (``hopper-random``, ``hopper-medium@d4rl``).
     :param size: transitions.
     :param preset: the run preset (``paper``, ``quick``).
+    :param generator: the dataset generator version of locally built data (from the run record's
+        ``dataset.generator_version``; 0 for imported data, ``None`` where the record has none). Runs on
+        data of different generators are never pooled into one row.
     """
 
     name: str
     size: int
     preset: str
+    generator: int | None = None
+
+    @property
+    def generator_label(self) -> str:
+        """``generator 1`` for locally built data; empty for imported data or an unknown generator."""
+        return f"generator {self.generator}" if self.generator else ""
+
+    @property
+    def label(self) -> str:
+        """The row label of the tables: ``hopper-random (1.0M, paper, generator 1)``."""
+        parts = [transitions_label(self.size), self.preset, self.generator_label]
+        return f"{self.name} ({', '.join(part for part in parts if part)})"
 
     @property
     def slug(self) -> str:
-        """A file-name part: ``hopper-random-n1000000-paper``."""
-        return f"{self.name.replace('@', '_at_')}-n{self.size}-{self.preset}"
+        """A file-name part: ``hopper-random-n1000000-paper`` (generator 1, the first, has no suffix; later
+        generators add ``-g2``, so figures of both stay apart)."""
+        suffix = f"-g{self.generator}" if self.generator and self.generator > 1 else ""
+        return f"{self.name.replace('@', '_at_')}-n{self.size}-{self.preset}{suffix}"
 
     @property
     def short_label(self) -> str:
@@ -96,6 +113,7 @@ class DatasetSetting:
             f"{env_short}-{kind_short.get(kind, kind)}"
             + (f"@{source}" if source else "")
             + f" {transitions_label(self.size)}"
+            + (f" g{self.generator}" if self.generator else "")
         )
 
 
@@ -135,7 +153,13 @@ class RunResult:
     def setting(self) -> DatasetSetting:
         dataset = self.dataset
         size = dataset.get("size") or (self.evaluation.get("dataset") or {}).get("size") or 0
-        return DatasetSetting(str(dataset.get("name")), int(size), str(self.record.get("preset", "?")))
+        generator = dataset.get("generator_version")
+        return DatasetSetting(
+            str(dataset.get("name")),
+            int(size),
+            str(self.record.get("preset", "?")),
+            None if generator is None else int(generator),
+        )
 
     @property
     def is_p3_family(self) -> bool:

@@ -150,8 +150,8 @@ def variant_sort_key(variant: str) -> tuple[int, str]:
     return (len(ABLATION_ORDER), variant)
 
 
-def setting_sort_key(setting: DatasetSetting) -> tuple[str, int, str]:
-    return (setting.name, setting.size, setting.preset)
+def setting_sort_key(setting: DatasetSetting) -> tuple[str, int, str, int]:
+    return (setting.name, setting.size, setting.preset, setting.generator or 0)
 
 
 def _build_rows(
@@ -480,7 +480,7 @@ def _matrix(rows: Sequence[TableRow], by_setting_rows: bool) -> tuple[list[str],
         (row.setting, row.column_label): f"{_fixed(row.spread.mean)} ± {_fixed(row.spread.std)}"
         for row in rows
     }
-    setting_names = [f"{setting.name} ({_count(setting.size)}, {setting.preset})" for setting in settings]
+    setting_names = [setting.label for setting in settings]
     if by_setting_rows:
         order = sorted(
             columns,
