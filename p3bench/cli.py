@@ -125,6 +125,27 @@ def command_data_import(arguments: argparse.Namespace) -> None:
     print(f"imported to {path} (use it as '{path.stem}')")
 
 
+def command_data_export(arguments: argparse.Namespace) -> None:
+    import time
+
+    from p3bench.data.minari_export import export_minari, minari_root, plan_exports
+
+    exports = plan_exports(
+        arguments.minari, arguments.id, arguments.size, arguments.seed, arguments.force
+    )  # every error before any work
+    start_all = time.perf_counter()
+    for export in exports:
+        start = time.perf_counter()
+        path = export_minari(export)
+        print(
+            f"exported {export.name} as Minari '{export.dataset_id}' in {time.perf_counter() - start:.1f} s: {path}"
+        )
+    if len(exports) > 1:
+        print(
+            f"{len(exports)} datasets exported to {minari_root()} in {time.perf_counter() - start_all:.1f} s"
+        )
+
+
 def command_behavior_train(arguments: argparse.Namespace) -> None:
     from p3bench.data.behavior import BEHAVIOR_PRESETS, DEFAULT_PRESET, train_behavior
     from p3bench.tasks import get_task
@@ -623,6 +644,17 @@ def build_parser() -> argparse.ArgumentParser:
     importer.add_argument("--minari", metavar="ID", help="a local Minari dataset id")
     importer.add_argument("--name", help="the p3bench name to import as, e.g. hopper-medium")
     importer.set_defaults(function=command_data_import)
+    exporter = data.add_parser("export", help="write a built dataset as a Minari dataset (needs [minari])")
+    exporter.add_argument(
+        "--minari", metavar="NAME", required=True, help="<env>-<type> (a local build), or 'all' for the 15"
+    )
+    exporter.add_argument("--id", default=None, help="Minari id (default: p3bench/<env>/<type>-v<generator>)")
+    exporter.add_argument("--size", type=int, default=None, help="the build's transitions (default: D4RL's)")
+    exporter.add_argument("--seed", type=int, default=0, help="the build's seed")
+    exporter.add_argument(
+        "--force", action="store_true", help="replace an existing Minari dataset of that id"
+    )
+    exporter.set_defaults(function=command_data_export)
 
     behavior = commands.add_parser("behavior", help="train and inspect behaviour policies").add_subparsers(
         dest="behavior_command", required=True

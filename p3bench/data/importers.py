@@ -132,7 +132,8 @@ def import_minari(dataset_id: str, name: str | None = None) -> Path:
             "check 'minari list local' and $MINARI_DATASETS_PATH; remote downloads are not possible here.",
         ) from error
     env_id = source.spec.env_spec.id if source.spec.env_spec is not None else ""
-    name = name or infer_minari_name(dataset_id, env_id)
+    # a p3bench export names itself; otherwise the id and env tell
+    name = name or source.storage.metadata.get("p3bench_name") or infer_minari_name(dataset_id, env_id)
     if name is None:
         raise P3BenchError(
             f"Cannot tell which p3bench dataset '{dataset_id}' (env {env_id or 'unknown'}) is.",
