@@ -197,3 +197,19 @@ def test_every_medium_replay_gets_a_finite_behaviour_score(p3bench_home: Path):
     assert np.isfinite(dataset.metadata["behavior_normalized_score"])
     plan = plan_build("halfcheetah-medium-replay", size=24_000)
     assert dataset.metadata["num_complete_episodes"] >= len(plan.parts), "a complete episode per checkpoint"
+
+
+def test_the_paper_preset_runs_on_d4rls_full_sizes(p3bench_home: Path):
+    # the comparison path (run --preset paper without --size) takes the default build of every name
+    from p3bench.data.behavior import load_manifest, replay_checkpoints
+    from p3bench.data.build import DEFAULT_SIZE
+    from p3bench.experiment import PRESET_DATASET_SIZE
+
+    assert PRESET_DATASET_SIZE["paper"] is None
+    for env in ("halfcheetah", "hopper", "walker2d"):
+        for kind in ("random", "medium", "expert"):
+            assert plan_build(f"{env}-{kind}").size == DEFAULT_SIZE == 1_000_000
+        assert plan_build(f"{env}-medium-expert").size == 2 * DEFAULT_SIZE
+        _, manifest = load_manifest(env)
+        covered = sum(steps for _, steps in replay_checkpoints(manifest))
+        assert plan_build(f"{env}-medium-replay").size == covered == manifest["levels"]["medium"]["step"]
