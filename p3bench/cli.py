@@ -159,6 +159,27 @@ def command_data_import(arguments: argparse.Namespace) -> None:
     print(f"imported to {path} (use it as '{path.stem}')")
 
 
+def command_data_export(arguments: argparse.Namespace) -> None:
+    import time
+
+    from p3bench.data.minari_export import export_minari, minari_root, plan_exports
+
+    exports = plan_exports(
+        arguments.minari, arguments.id, arguments.size, arguments.seed, arguments.force
+    )  # every error before any work
+    start_all = time.perf_counter()
+    for export in exports:
+        start = time.perf_counter()
+        path = export_minari(export)
+        print(
+            f"exported {export.name} as Minari '{export.dataset_id}' in {time.perf_counter() - start:.1f} s: {path}"
+        )
+    if len(exports) > 1:
+        print(
+            f"{len(exports)} datasets exported to {minari_root()} in {time.perf_counter() - start_all:.1f} s"
+        )
+
+
 def command_behavior_train(arguments: argparse.Namespace) -> None:
     from p3bench.data.behavior import BEHAVIOR_PRESETS, DEFAULT_PRESET, train_behavior
     from p3bench.tasks import get_task
@@ -192,7 +213,13 @@ def _print_manifest(manifest: dict) -> None:
     ]
     _print_table(rows, ["step", "return", "score", "det. score", "minutes", "level"])
     for level, entry in levels.items():
-        print(f"{level}: step {entry['step']} ({entry['rule']})")
+        rescored = (
+            f"; {entry['rescored_score']:.1f} over {entry['rescored_episodes']} fresh episodes, "
+            f"{entry['choosing_score']:.1f} at the evaluation that made it a candidate"
+            if "rescored_score" in entry
+            else ""
+        )
+        print(f"{level}: step {entry['step']} ({entry['rule']}{rescored})")
 
 
 def command_behavior_info(arguments: argparse.Namespace) -> None:
@@ -204,9 +231,28 @@ def command_behavior_info(arguments: argparse.Namespace) -> None:
 
 
 def command_behavior_ship(arguments: argparse.Namespace) -> None:
-    from p3bench.data.behavior import ship_behavior
+    from pathlib import Path
 
-    print(f"shipped to {ship_behavior(arguments.env)}")
+    from p3bench.common.files import read_json
+    from p3bench.data.behavior import MANIFEST, ship_behavior
+    from p3bench.tasks import get_task
+
+    get_task(arguments.env)
+    source = Path(arguments.source) if arguments.source else paths.behavior_dir() / arguments.env
+    if not (source / MANIFEST).is_file():
+        raise P3BenchError(
+            f"{source} holds no behaviour training ({MANIFEST} is missing).",
+            f"train with 'p3bench behavior train {arguments.env}' or pass --source DIR.",
+        )
+    destination = ship_behavior(arguments.env, source)
+    manifest = read_json(destination / MANIFEST)
+    for level, entry in manifest["levels"].items():
+        print(
+            f"{level}: step {entry['step']}, {entry['rescored_score']:.1f} over {entry['rescored_episodes']} "
+            f"fresh episodes ({entry['choosing_score']:.1f} at its training evaluation)"
+        )
+    print(f"re-scoring: {manifest['level_choice']['rescore_seconds']:.1f} s of evaluation")
+    print(f"shipped to {destination}")
 
 
 def command_model_train(arguments: argparse.Namespace) -> None:
@@ -711,6 +757,19 @@ def build_parser() -> argparse.ArgumentParser:
     importer.add_argument("--minari", metavar="ID", help="a local Minari dataset id")
     importer.add_argument("--name", help="the p3bench name to import as, e.g. hopper-medium")
     importer.set_defaults(function=command_data_import, writes_home=True)
+    exporter = data.add_parser("export", help="write a built dataset as a Minari dataset (needs [minari])")
+    exporter.add_argument(
+        "--minari", metavar="NAME", required=True, help="<env>-<type> (a local build), or 'all' for the 15"
+    )
+    exporter.add_argument("--id", default=None, help="Minari id (default: p3bench/<env>/<type>-v<generator>)")
+    exporter.add_argument(
+        "--size", type=COUNT, default=None, help="the build's transitions (default: D4RL's)"
+    )
+    exporter.add_argument("--seed", type=SEED, default=0, help="the build's seed")
+    exporter.add_argument(
+        "--force", action="store_true", help="replace an existing Minari dataset of that id"
+    )
+    exporter.set_defaults(function=command_data_export)
 
     behavior = commands.add_parser("behavior", help="train and inspect behaviour policies").add_subparsers(
         dest="behavior_command", required=True
@@ -727,10 +786,17 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(function=command_behavior_train, writes_home=True)
     for verb, function, help_text in (
         ("info", command_behavior_info, "checkpoints, scores and the medium / expert choice"),
-        ("ship", command_behavior_ship, "copy the trained series into the package (developers)"),
+        ("ship", command_behavior_ship, "re-score, choose, copy the series into the package (developers)"),
     ):
         sub = behavior.add_parser(verb, help=help_text)
         sub.add_argument("env")
+        if verb == "ship":
+            sub.add_argument(
+                "--source",
+                default=None,
+                help="training directory (default: $P3BENCH_HOME/behavior/ENV); the package's own "
+                "p3bench/behavior_policies/ENV re-chooses among the shipped checkpoints in place",
+            )
         sub.set_defaults(function=function)
 
     model = commands.add_parser("model", help="train and list dynamics ensembles").add_subparsers(
