@@ -97,12 +97,13 @@ def _small_dataset(seed: int = 0, length: int = 400) -> OfflineDataset:
 
 def test_lstdq_values_do_not_depend_on_chunking():
     dataset, actor = _small_dataset(), random_actor(11, 3, count=5, seed=2)
-    config = LSTDQConfig(features=64, transitions=None)
+    # a well-conditioned system (ridge 0.05 on 400 rows), so float32 rounding cannot move the answer
+    config = LSTDQConfig(features=64, transitions=None, ridge=0.05)
     together = lstdq_values(dataset, actor, config, progress=False)
     apart = lstdq_values(
         dataset,
         actor,
-        LSTDQConfig(features=64, transitions=None, policy_chunk=1, row_chunk=37),
+        LSTDQConfig(features=64, transitions=None, ridge=0.05, policy_chunk=1, row_chunk=37),
         progress=False,
     )
     np.testing.assert_allclose(together.values, apart.values, rtol=1e-4, atol=1e-4)

@@ -40,7 +40,9 @@ class LSTDQConfig:
     """LSTD-Q's settings (chosen by measurement on ``p3bench ope-check``; see the README's selection section).
 
     :param features: random Fourier features ``d`` (a constant feature is added).
-    :param bandwidth: the kernel width in standardized input units (``W ~ N(0, 1 / bandwidth^2)``).
+    :param bandwidth: the kernel width in standardized input units, as a multiple of ``sqrt(input dim)`` (the
+        typical distance between two standardized inputs grows with it): ``W ~ N(0, 1 / (bandwidth^2 dim))``.
+    :param repeats: independent feature draws whose ``V_hat`` are averaged (less variance from the draw).
     :param ridge: ``lambda``, relative to the mean diagonal of ``Phi^T Phi / n`` (keeps ``A_i`` invertible
         where the data do not excite a feature).
     :param transitions: transitions used (a seeded subsample; ``None``: all).
@@ -50,7 +52,8 @@ class LSTDQConfig:
     """
 
     features: int = 1024
-    bandwidth: float = 1.0
+    bandwidth: float = 2.0
+    repeats: int = 1
     ridge: float = 1e-3
     transitions: int | None = 200_000
     gamma: float = 0.99
@@ -96,7 +99,8 @@ class RandomFourierFeatures:
         generator = torch.Generator().manual_seed(seed)
         self.mean, self.std = mean, std.clamp_min(1e-6)
         device = mean.device
-        self.weights = (torch.randn(mean.shape[0], features, generator=generator) / bandwidth).to(device)
+        width = bandwidth * math.sqrt(mean.shape[0])
+        self.weights = (torch.randn(mean.shape[0], features, generator=generator) / width).to(device)
         self.phases = (torch.rand(features, generator=generator) * 2 * math.pi).to(device)
         self.scale = math.sqrt(2.0 / features)
 
@@ -122,7 +126,6 @@ class LSTDQResult:
     initial_states: int
 
 
-@torch.no_grad()
 def lstdq_values(
     dataset: OfflineDataset,
     actor: BatchedActor,
@@ -131,11 +134,38 @@ def lstdq_values(
     progress: bool = True,
     features: Any = None,
 ) -> LSTDQResult:
-    """V_hat of every policy of ``actor`` by LSTD-Q (module docstring), on ``actor.device``.
+    """V_hat of every policy of ``actor`` by LSTD-Q (module docstring), on ``actor.device``: the mean over
+    ``config.repeats`` independent draws of the random features (the transitions' subsample is shared).
 
     :param features: a feature map ``(observations, actions) -> [..., d]`` to use instead of random Fourier
-        features (the tests use an exact tabular one).
+        features (the tests use an exact tabular one; ``repeats`` is then 1).
     """
+    started = time.perf_counter()
+    draws = [
+        _lstdq_once(dataset, actor, config, seed, repeat, progress, features)
+        for repeat in range(1 if features is not None else max(1, config.repeats))
+    ]
+    return LSTDQResult(
+        values=np.mean([draw.values for draw in draws], axis=0),
+        config=config,
+        wall_seconds=time.perf_counter() - started,
+        flops=sum(draw.flops for draw in draws),
+        transitions=draws[0].transitions,
+        initial_states=draws[0].initial_states,
+    )
+
+
+@torch.no_grad()
+def _lstdq_once(
+    dataset: OfflineDataset,
+    actor: BatchedActor,
+    config: LSTDQConfig,
+    seed: int,
+    repeat: int,
+    progress: bool,
+    features: Any,
+) -> LSTDQResult:
+    """One feature draw (``repeat``) of :func:`lstdq_values`."""
     started = time.perf_counter()
     device = actor.device
     count = actor.policy_count
@@ -159,20 +189,23 @@ def lstdq_values(
     if features is None:
         joined = torch.cat([observations, actions], dim=1)
         features = RandomFourierFeatures(
-            joined.mean(0), joined.std(0), config.features, config.bandwidth, seed
+            joined.mean(0), joined.std(0), config.features, config.bandwidth, seed * 1009 + repeat
         )
     n = observations.shape[0]
     phi = features(observations, actions)  # [n, d], shared by every policy
     d = phi.shape[1]
-    gram = phi.T @ phi / n
-    b = phi.T @ rewards / n
-    ridge = config.ridge * float(torch.diagonal(gram).mean()) * torch.eye(d, device=device)
+    # products in float32 (the GEMMs), sums and the solve in float64: A_i can be ill-conditioned
+    gram = (phi.T @ phi).double() / n
+    b = (phi.T @ rewards).double() / n
+    ridge = (
+        config.ridge * float(torch.diagonal(gram).mean()) * torch.eye(d, dtype=torch.float64, device=device)
+    )
     values = torch.empty(count, dtype=torch.float64)
     chunks = range(0, count, max(1, config.policy_chunk))
     for start in tqdm(chunks, desc=f"LSTD-Q {count} policies", unit="chunk", disable=not progress):
         policies = slice(start, min(start + config.policy_chunk, count))
         m = policies.stop - policies.start
-        cross = torch.zeros(m, d, d, device=device)
+        cross = torch.zeros(m, d, d, dtype=torch.float64, device=device)
         for first in range(0, n, config.row_chunk):
             block = slice(first, first + config.row_chunk)
             states = next_observations[block].expand(m, -1, -1)
@@ -182,7 +215,7 @@ def lstdq_values(
             product = phi[block].T @ successor.transpose(0, 1).reshape(successor.shape[1], m * d)
             cross += product.reshape(d, m, d).transpose(0, 1)
         system = gram - config.gamma * cross / n + ridge  # [m, d, d]
-        weights = torch.linalg.solve(system, b.expand(m, -1).unsqueeze(-1)).squeeze(-1)  # [m, d]
+        weights = torch.linalg.solve(system, b.expand(m, -1).unsqueeze(-1)).squeeze(-1).float()  # [m, d]
         starts = initial.expand(m, -1, -1)
         start_features = features(starts, _act(actor, policies, starts))  # [m, S, d]
         values[policies] = (start_features @ weights.unsqueeze(-1)).squeeze(-1).mean(1).double().cpu()
