@@ -411,6 +411,7 @@ def command_run(arguments: argparse.Namespace) -> None:
             arguments.device,
             arguments.seed,
             arguments.workers,
+            estimators=tuple(filter(None, arguments.estimators.split(";"))),
         )
     if arguments.record:
         _record(str(outcome.directory), arguments.record, None, 1000, None, arguments.device)
@@ -462,7 +463,8 @@ def command_run(arguments: argparse.Namespace) -> None:
 
 def _print_evaluation(payload: dict) -> None:
     rows = []
-    for method in ("online", "held_out", "fqe"):
+    offline = [key for key in payload["selections"] if key.startswith("offline:")]
+    for method in ("online", "held_out", "fqe", *offline):
         selection = payload["selections"][method]
         rows.append(
             [
@@ -486,6 +488,13 @@ def _print_evaluation(payload: dict) -> None:
         f"FQE vs real: Spearman rho {shown(metrics['spearman_rho'])}, Kendall tau {shown(metrics['kendall_tau'])}, "
         f"regret@1 {shown(metrics['regret_at_1'])}"
     )
+    for spec, entry in (payload.get("offline") or {}).items():
+        ranks = entry["agreement"]
+        print(
+            f"{spec} vs real: Spearman rho {shown(ranks['undiscounted']['spearman_rho'])} (discounted "
+            f"{shown(ranks['discounted']['spearman_rho'])}), regret@1 {shown(ranks['undiscounted']['regret_at_1'])}"
+            f" (range-normalized), {entry['wall_seconds']:.0f} s"
+        )
     print(
         "hypervolume: "
         + ", ".join(
@@ -514,6 +523,7 @@ def command_eval(arguments: argparse.Namespace) -> None:
         arguments.device,
         arguments.seed,
         arguments.workers,
+        estimators=tuple(filter(None, arguments.estimators.split(";"))),
     )
     _print_evaluation(payload)
     print(f"written to {directory / 'evaluation.json'}")
@@ -704,6 +714,12 @@ def _add_evaluation_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--fqe-preset", default=None, help="paper or quick (default: the run's preset)")
     parser.add_argument("--workers", type=COUNT, default=None, help="MuJoCo worker processes (default: 2)")
+    parser.add_argument(
+        "--estimators",
+        default="",
+        help="';'-separated further offline estimators, each with its own 0-real-step pick (e.g. 'lstdq'; "
+        "see 'p3bench ope-check')",
+    )
 
 
 def _not_built(name: str) -> Callable[[argparse.Namespace], None]:
@@ -947,6 +963,9 @@ def _check_before_work(arguments: argparse.Namespace) -> None:
         from p3bench.evaluation.run import check_episodes
 
         check_episodes(arguments.episodes, arguments.selection_episodes)
+        from p3bench.evaluation.estimators import check_estimators
+
+        check_estimators(list(filter(None, arguments.estimators.split(";"))))
     if getattr(arguments, "writes_home", False):
         check_writable_home()
 

@@ -250,6 +250,38 @@ def test_evaluate_run_refuses_without_a_pool_then_writes_a_complete_evaluation(p
         evaluate_run(directory, episodes=3, selection_episodes=3, fqe_config=config, workers=1)
 
 
+def test_evaluate_run_adds_an_offline_pick_per_estimator_and_discounted_agreement(p3bench_home):
+    directory, result = fake_run(p3bench_home)
+    save_pool(directory, result)
+    config = fqe_config("quick", steps=20, hidden_sizes=(16,), batch_size=32)
+    spec = "lstdq:features=16,transitions=none"
+    payload = evaluate_run(
+        directory,
+        episodes=3,
+        selection_episodes=1,
+        fqe_config=config,
+        workers=1,
+        progress=False,
+        estimators=(spec,),
+    )
+    chosen = payload["selections"][f"offline:{spec}"]
+    values = payload["offline"][spec]["values"]
+    assert chosen["selection_real_steps"] == 0 and chosen["policy"] == int(np.argmax(values))
+    assert payload["discount"] == config.gamma
+    assert all(len(policy["discounted_returns"]) == 3 for policy in payload["policies"])
+    for agreement in (payload["offline"][spec]["agreement"], payload["metrics"]["discounted"]):
+        assert set(agreement) >= {"discounted", "undiscounted", "absolute_error"}
+    with pytest.raises(P3BenchError, match="different discounts"):
+        evaluate_run(
+            directory,
+            episodes=3,
+            selection_episodes=1,
+            fqe_config=config,
+            workers=1,
+            estimators=("lstdq:gamma=0.9",),
+        )
+
+
 def test_fqe_tradeoff_milestones_equal_shorter_runs(p3bench_home):
     directory, result = fake_run(p3bench_home)
     save_pool(directory, result)

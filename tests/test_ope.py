@@ -13,7 +13,8 @@ from p3bench.data.dataset import OfflineDataset
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.estimators import parse_estimator
 from p3bench.evaluation.lstdq import LSTDQConfig, lstdq_values
-from p3bench.evaluation.ope_check import agreement, bench_path
+from p3bench.evaluation.metrics import agreement
+from p3bench.evaluation.ope_check import bench_path
 from p3bench.evaluation.real_env import evaluate_in_real_env
 from tests.test_evaluation import random_actor
 

@@ -120,3 +120,15 @@ def estimate_values(
     assert isinstance(estimator.config, LSTDQConfig)
     result = lstdq_values(dataset, actor, estimator.config, seed=seed, progress=progress)
     return Estimate(estimator, result.values, result.wall_seconds, result.flops)
+
+
+def check_estimators(specs: list[str]) -> list[Estimator]:
+    """Every spec parsed, and all with one gamma (they are compared with one discounted truth)."""
+    estimators = [parse_estimator(spec) for spec in specs]
+    gammas = {estimator.gamma for estimator in estimators}
+    if len(gammas) > 1:
+        raise P3BenchError(
+            f"The estimators use different discounts ({', '.join(map(str, sorted(gammas)))}).",
+            "give them one gamma (e.g. lstdq:gamma=0.99), so one discounted truth serves all.",
+        )
+    return estimators

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from scipy import stats
@@ -76,3 +77,22 @@ def hypervolume_2d(points: np.ndarray, reference: np.ndarray) -> float:
 def finite_or_none(value: float | None) -> float | None:
     """A metric for JSON, which has no NaN: undefined (non-finite) values become ``None``."""
     return None if value is None or not math.isfinite(value) else float(value)
+
+
+def agreement(values: np.ndarray, discounted: np.ndarray, undiscounted: np.ndarray) -> dict[str, Any]:
+    """Ranks of ``values`` against the discounted truth (what an estimator estimates) and the undiscounted one
+    (what a pool is ranked by), regret@1 in DOPE's range-normalized form, and the error of ``values`` against the
+    discounted truth."""
+    result: dict[str, Any] = {}
+    for label, truth in (("discounted", discounted), ("undiscounted", undiscounted)):
+        ranks = rank_correlations(values, truth)
+        result[label] = {
+            "spearman_rho": finite_or_none(ranks["spearman_rho"]),
+            "kendall_tau": finite_or_none(ranks["kendall_tau"]),
+            "regret_at_1": finite_or_none(regret_at_k(values, truth, 1, normalization="range")),
+        }
+    error = values - discounted
+    result["absolute_error"] = float(np.abs(error).mean())
+    result["relative_error"] = float(np.mean(np.abs(error) / np.maximum(np.abs(discounted), 1e-9)))
+    result["bias"] = float(error.mean())
+    return result

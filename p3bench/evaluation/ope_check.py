@@ -33,8 +33,8 @@ from p3bench.data.names import parse_dataset_name
 from p3bench.data.policies import load_policy
 from p3bench.data.registry import load_dataset
 from p3bench.errors import P3BenchError
-from p3bench.evaluation.estimators import Estimate, Estimator, estimate_values, parse_estimator
-from p3bench.evaluation.metrics import finite_or_none, rank_correlations, regret_at_k
+from p3bench.evaluation.estimators import Estimate, check_estimators, estimate_values
+from p3bench.evaluation.metrics import agreement
 from p3bench.evaluation.real_env import evaluate_in_real_env
 from p3bench.pools import ModulePoolActor
 from p3bench.tasks import get_task, normalized_score
@@ -107,35 +107,6 @@ def ground_truth(
     }
     write_json(path, truth)
     return truth
-
-
-def agreement(values: np.ndarray, discounted: np.ndarray, undiscounted: np.ndarray) -> dict[str, Any]:
-    """Ranks and errors of ``values`` against both truths (DOPE's metrics)."""
-    result: dict[str, Any] = {}
-    for label, truth in (("discounted", discounted), ("undiscounted", undiscounted)):
-        ranks = rank_correlations(values, truth)
-        result[label] = {
-            "spearman_rho": finite_or_none(ranks["spearman_rho"]),
-            "kendall_tau": finite_or_none(ranks["kendall_tau"]),
-            "regret_at_1": finite_or_none(regret_at_k(values, truth, 1, normalization="range")),
-        }
-    error = values - discounted
-    result["absolute_error"] = float(np.abs(error).mean())
-    result["relative_error"] = float(np.mean(np.abs(error) / np.maximum(np.abs(discounted), 1e-9)))
-    result["bias"] = float(error.mean())
-    return result
-
-
-def check_estimators(specs: list[str]) -> list[Estimator]:
-    """Every spec parsed, and all with one gamma (they are compared with one discounted truth)."""
-    estimators = [parse_estimator(spec) for spec in specs]
-    gammas = {estimator.gamma for estimator in estimators}
-    if len(gammas) > 1:
-        raise P3BenchError(
-            f"The estimators use different discounts ({', '.join(map(str, sorted(gammas)))}).",
-            "give them one gamma (e.g. lstdq:gamma=0.99), so one discounted truth serves all.",
-        )
-    return estimators
 
 
 def ope_check(

@@ -25,9 +25,16 @@ from p3bench.data.dataset import OfflineDataset
 from p3bench.data.names import parse_dataset_name
 from p3bench.data.registry import dataset_path, load_dataset
 from p3bench.errors import P3BenchError
+from p3bench.evaluation.estimators import check_estimators, estimate_values
 from p3bench.evaluation.fqe import FQEConfig, fitted_q_evaluation
 from p3bench.evaluation.fqe import fqe_config as preset_config
-from p3bench.evaluation.metrics import finite_or_none, hypervolume_2d, rank_correlations, regret_at_k
+from p3bench.evaluation.metrics import (
+    agreement,
+    finite_or_none,
+    hypervolume_2d,
+    rank_correlations,
+    regret_at_k,
+)
 from p3bench.evaluation.real_env import evaluate_in_real_env
 from p3bench.evaluation.selection import held_out_selection, offline_selection, online_selection
 from p3bench.pools import load_pool_actor
@@ -109,6 +116,7 @@ def evaluate_run(
     workers: int | None = None,
     dataset: OfflineDataset | None = None,
     progress: bool = True,
+    estimators: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Score a run's pool (real env, selections, FQE, metrics) and write ``evaluation.json`` atomically.
 
@@ -120,12 +128,15 @@ def evaluate_run(
     :param seed: seeds the episodes' reset seeds and FQE's random numbers.
     :param workers: MuJoCo worker processes (default: both cores).
     :param dataset: the dataset for FQE (default: the run's, from ``run.json``).
+    :param estimators: further off-policy estimators (:mod:`~p3bench.evaluation.estimators` specs, e.g.
+        ``lstdq``), each with its own offline pick (0 real steps) and agreement, stored under ``offline``.
     :return: what was written to ``evaluation.json``.
     """
     directory = Path(directory)
     _check_pool(directory)
     config = preset_config(fqe_config) if isinstance(fqe_config, str) else fqe_config
     check_episodes(episodes, selection_episodes)
+    extra = check_estimators([*estimators, f"fqe-paper:gamma={config.gamma}"])[:-1]  # one gamma for all
     record = read_record(directory) if (directory / RUN_RECORD).exists() else {}
     if dataset is None:
         dataset = run_dataset(directory, record)
@@ -151,10 +162,14 @@ def evaluate_run(
         )
     started = time.perf_counter()
 
-    real = evaluate_in_real_env(env, actor, episodes, seed=seed, workers=workers, progress=progress)
+    real = evaluate_in_real_env(
+        env, actor, episodes, seed=seed, workers=workers, progress=progress, discount=config.gamma
+    )
     estimate = fitted_q_evaluation(dataset, actor, config, device=device, seed=seed, progress=progress)
 
     truths = real.returns.mean(1)
+    assert real.discounted_returns is not None
+    discounted_truths = real.discounted_returns.mean(1)
     summary = real.summary()
     selections = {
         "online": online_selection(real).as_dict(),
@@ -168,12 +183,25 @@ def evaluate_run(
         "kendall_tau": finite_or_none(correlations["kendall_tau"]),
         "regret_at_1": finite_or_none(regret_at_k(estimate.values, truths, 1, "best")),
         "regret_at_1_range": finite_or_none(regret_at_k(estimate.values, truths, 1, "range")),
+        # against what FQE estimates: the discounted return at its gamma (issue 14: both are reported)
+        "discounted": agreement(estimate.values, discounted_truths, truths),
     }
+    offline: dict[str, Any] = {}
+    for estimator in extra:
+        other = estimate_values(estimator, dataset, actor, seed=seed, progress=progress)
+        selections[f"offline:{estimator.spec}"] = offline_selection(
+            real, other.values, estimator.spec
+        ).as_dict()
+        offline[estimator.spec] = {
+            **other.as_dict(),
+            "agreement": agreement(other.values, discounted_truths, truths),
+        }
     policies = [
         {
             "index": index,
             **{key: entry[key] for key in ("policy", "phase", "update", "reference") if key in entry},
             "returns": real.returns[index].tolist(),
+            "discounted_returns": real.discounted_returns[index].tolist(),
             "lengths": real.lengths[index].tolist(),
             "scores": real.scores[index].tolist(),
             "return_mean": float(summary["return_mean"][index]),
@@ -217,10 +245,13 @@ def evaluate_run(
             "wall_seconds": estimate.wall_seconds,
         },
         "metrics": metrics,
+        "offline": offline,
+        "discount": config.gamma,
         "hypervolume": _hypervolumes(entries),
         "wall_seconds": {
             "real_environment": real.wall_seconds,
             "fqe": estimate.wall_seconds,
+            **{f"offline:{spec}": entry["wall_seconds"] for spec, entry in offline.items()},
             "total": time.perf_counter() - started,
         },
     }
