@@ -637,7 +637,7 @@ def command_ope_check(arguments: argparse.Namespace) -> None:
             "GFLOP/s",
         ],
     )
-    path = bench_path(payload["env"], payload["dataset"]["name"])
+    path = bench_path(payload["env"], payload["dataset"]["name"], truth["gamma"])
     print(f"written to {path}")
     if arguments.output:
         shutil.copyfile(path, arguments.output)
@@ -906,7 +906,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("env", help="halfcheetah, hopper or walker2d")
     bench.add_argument(
-        "--dataset", default=None, help="the data the estimators fit (default: ENV-medium-replay)"
+        "--dataset",
+        default=None,
+        help="the data the estimators fit (default: ENV-medium-replay; 'A+B' joins datasets)",
     )
     bench.add_argument(
         "--estimators",

@@ -157,7 +157,7 @@ def test_ope_check_end_to_end_and_rows_accumulate(capsys, p3bench_home):
     out = capsys.readouterr().out
     assert "lstdq:features=32,transitions=1000" in out and "regret@1" in out
     assert main([*common, "--estimators", "fqe-quick:steps=20,hidden_sizes=8x8"]) == 0
-    payload = read_json(bench_path("hopper", "hopper-random"))
+    payload = read_json(bench_path("hopper", "hopper-random", 0.99))
     assert [row["estimator"] for row in payload["estimators"]] == [
         "lstdq:features=32,transitions=1000",
         "fqe-quick:steps=20,hidden_sizes=8x8",

@@ -8,7 +8,8 @@ distribution, which is the distribution of the dataset's episode starts that the
 each policy the mean discounted return at the estimators' gamma (what they estimate) and the mean undiscounted
 return (the score a pool is ranked by), over ``episodes`` episodes with common seeds. Every estimator is fitted
 on one dataset (default ``ENV-medium-replay``, which covers the checkpoints up to *medium*; the expert lies
-outside its support, the hard case DOPE also includes) and compared with both truths: Spearman, Kendall,
+outside its support, the hard case DOPE also includes; ``ENV-medium-replay+ENV-expert`` joins the expert's data
+to cover it) and compared with both truths: Spearman, Kendall,
 regret@1 in DOPE's normalized form ``(best - chosen) / (best - worst)``, and the absolute and relative error of
 ``V_hat`` against the discounted truth.
 """
@@ -29,6 +30,7 @@ from p3bench import paths
 from p3bench.common.files import read_json, write_json
 from p3bench.common.provenance import package_versions
 from p3bench.data.behavior import load_manifest
+from p3bench.data.dataset import OfflineDataset
 from p3bench.data.names import parse_dataset_name
 from p3bench.data.policies import load_policy
 from p3bench.data.registry import load_dataset
@@ -124,16 +126,25 @@ def ope_check(
     """The bench of the module docstring; returns what it stores (``$P3BENCH_HOME/ope-check/ENV-DATASET.json``)."""
     task = get_task(env)
     dataset_name = dataset_name or f"{task.name}-medium-replay"
-    if parse_dataset_name(dataset_name).env != task.name:
-        raise P3BenchError(
-            f"Dataset {dataset_name} is not a {task.name} dataset.", f"use a {task.name}-* dataset."
-        )
+    parts = dataset_name.split("+")
+    for part in parts:
+        if parse_dataset_name(part).env != task.name:
+            raise P3BenchError(
+                f"Dataset {part} is not a {task.name} dataset.", f"use {task.name}-* datasets."
+            )
     estimators = check_estimators(list(estimator_specs))  # every check before any work
     policies = bench_policies(task.name, policy_count)
     actor = ModulePoolActor([load_policy(policy.path)[0] for policy in policies], device)
     gamma = estimators[0].gamma
     truth = ground_truth(task.name, actor, policies, episodes, seed, gamma, workers)
-    dataset = load_dataset(dataset_name, size=dataset_size, build_if_missing=True)
+    # 'a+b' joins datasets end to end (e.g. medium-replay + expert, so that the expert's states are covered)
+    loaded = [load_dataset(part, size=dataset_size, build_if_missing=True) for part in parts]
+    generator = loaded[0].metadata.get("generator_version")
+    dataset = (
+        loaded[0]
+        if len(loaded) == 1
+        else OfflineDataset.concatenate(loaded, {"generator_version": generator})
+    )
     discounted, undiscounted = np.array(truth["discounted_mean"]), np.array(truth["return_mean"])
     rows: list[dict[str, Any]] = []
     for estimator in estimators:
@@ -161,7 +172,7 @@ def ope_check(
         "package_versions": package_versions(),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    path = bench_path(task.name, dataset_name)
+    path = bench_path(task.name, dataset_name, gamma)
     if path.exists():  # keep the rows of estimators run before on the same data, policies and truth
         before = read_json(path)
         if (before.get("dataset", {}).get("content_hash"), before.get("policies"), before.get("truth")) == (
@@ -175,6 +186,7 @@ def ope_check(
     return payload
 
 
-def bench_path(env: str, dataset_name: str) -> Path:
-    """Where the bench of ``env`` on ``dataset_name`` is stored (every estimator run on it, one row each)."""
-    return paths.home() / "ope-check" / f"{env}-{dataset_name}.json"
+def bench_path(env: str, dataset_name: str, gamma: float) -> Path:
+    """Where the bench of ``env`` on ``dataset_name`` at discount ``gamma`` is stored (every estimator run on
+    it, one row each)."""
+    return paths.home() / "ope-check" / f"{env}-{dataset_name}-gamma{gamma:g}.json"
