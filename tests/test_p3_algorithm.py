@@ -136,6 +136,51 @@ def test_ablations_keep_the_budget_and_pool_size(switch):
     assert updates == TINY.total_updates and len(result.entries) == TINY.pool_size
 
 
+@pytest.mark.parametrize(("every", "behavior_cloning"), [(1, True), (2, True), (2, False)])
+def test_guided_candidates_grow_the_pool_by_exactly_the_kept_policies(every, behavior_cloning):
+    base = dataclasses.replace(TINY, behavior_cloning=behavior_cloning)
+    plain = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), base, seed=2).run()
+    config = dataclasses.replace(base, guided_candidate_every=every)
+    kept = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), config, seed=2).run()
+    n, t_g = TINY.reference_count, TINY.guided_updates
+    candidates = [e for e in kept.entries if e["phase"] in ("start", "guided")]
+    updates = list(range(0, t_g, every))
+    if behavior_cloning:  # the start is one policy shared by the n: stored once
+        expected = [(-1, "start", 0)] + [(i, "guided", u) for i in range(n) for u in updates if u > 0]
+    else:
+        expected = [(i, "guided", u) for i in range(n) for u in updates]
+    assert sorted((e["policy"], e["phase"], e["update"]) for e in candidates) == sorted(expected)
+    assert len(candidates) == config.candidate_count == len(expected)
+    assert (
+        len(kept.entries)
+        == kept.parameters.shape[0]
+        == config.pool_size
+        == plain.parameters.shape[0] + len(expected)
+    )
+    # Algorithm 1's own pool is untouched: the same policies in the same order
+    algorithm_1 = [i for i, e in enumerate(kept.entries) if e["phase"] not in ("start", "guided")]
+    torch.testing.assert_close(kept.parameters[algorithm_1], plain.parameters)
+    # the candidates are the policies the guided phase went through: distinct, and not the pool's
+    rows = [i for i, e in enumerate(kept.entries) if e["phase"] in ("start", "guided")]
+    assert torch.cdist(kept.parameters[rows], kept.parameters[rows]).fill_diagonal_(1.0).min() > 0
+    assert torch.cdist(kept.parameters[rows], plain.parameters).min() > 0
+
+
+def test_ars_step_is_the_paper_step_times_2_nu_over_the_ranks_std():
+    # with rank shaping and no ties, every objective's 2k centered ranks have the same std, so the MGDA weights
+    # and the stage do not change and the first update of the ARS rule is the paper's times 2 nu / sigma_ranks
+    k, nu = TINY.perturbations, TINY.perturbation_std
+    moves = {}
+    for rule in ("paper", "ars"):
+        config = dataclasses.replace(TINY, step_rule=rule, guided_candidate_every=1)
+        result = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), config, seed=4).run()
+        by_key = {(e["policy"], e["update"]): i for i, e in enumerate(result.entries)}
+        start = result.parameters[by_key[(-1, 0)]]
+        moves[rule] = torch.stack([result.parameters[by_key[(i, 1)]] - start for i in range(2)])
+    sigma_ranks = float((torch.arange(2 * k) / (2 * k - 1) - 0.5).std(correction=0))
+    torch.testing.assert_close(moves["ars"], moves["paper"] * (2 * nu / sigma_ranks), rtol=1e-4, atol=1e-7)
+
+
 def test_resume_ends_with_the_same_pool_as_an_uninterrupted_run(tmp_path):
     reference = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), TINY, seed=3).run()
 

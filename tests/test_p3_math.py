@@ -107,6 +107,48 @@ def test_es_estimate_matches_the_true_gradient_of_a_quadratic():
     assert torch.nn.functional.cosine_similarity(shaped, truth, dim=0) > 0.95  # ranks keep the direction
 
 
+def _hand_case() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """k = 2 unit perturbations in 2-D, one objective: F(+eps) = (4, 1), F(-eps) = (2, 3)."""
+    eps = torch.eye(2)[None]
+    return eps, torch.tensor([[[4.0], [1.0]]]), torch.tensor([[[2.0], [3.0]]])
+
+
+@pytest.mark.parametrize(
+    ("rank_shaping", "step_rule", "expected"),
+    [
+        # differences (2, -2); 1 / (2 k nu) = 1 / 2
+        (False, "paper", [1.0, -1.0]),
+        # values (4, 1, 2, 3): population std sqrt(1.25); 1 / (k sigma) = 1 / (2 sqrt(1.25))
+        (False, "ars", [2.0 / (2.0 * 1.25**0.5), -2.0 / (2.0 * 1.25**0.5)]),
+        # centered ranks (1/2, -1/2, -1/6, 1/6): differences (2/3, -2/3), times 1 / 2
+        (True, "paper", [1.0 / 3.0, -1.0 / 3.0]),
+        # the ranks' std is sqrt(5) / 6: (2/3) / (2 sqrt(5) / 6) = 2 / sqrt(5)
+        (True, "ars", [2.0 / 5**0.5, -2.0 / 5**0.5]),
+    ],
+)
+def test_both_step_rules_on_a_hand_computed_case(rank_shaping, step_rule, expected):
+    eps, plus, minus = _hand_case()
+    gradient = antithetic_gradients(eps, plus, minus, 0.5, rank_shaping, step_rule)
+    assert gradient.shape == (1, 1, 2)
+    np.testing.assert_allclose(gradient[0, 0].numpy(), expected, rtol=1e-6)
+
+
+def test_ars_step_is_independent_of_nu_and_of_the_values_scale_and_the_paper_step_is_not():
+    generator = torch.Generator().manual_seed(0)
+    eps = torch.randn(3, 6, 5, generator=generator)
+    plus, minus = torch.randn(3, 6, 2, generator=generator), torch.randn(3, 6, 2, generator=generator)
+    for shaping in (False, True):
+        small = antithetic_gradients(eps, plus, minus, 0.01, shaping, "ars")
+        large = antithetic_gradients(eps, 100.0 * plus, 100.0 * minus, 1.0, shaping, "ars")
+        torch.testing.assert_close(small, large)
+        paper_small = antithetic_gradients(eps, plus, minus, 0.01, shaping, "paper")
+        paper_large = antithetic_gradients(eps, plus, minus, 1.0, shaping, "paper")
+        torch.testing.assert_close(paper_small, 100.0 * paper_large)
+    # every value equal: the zero step, not a division by zero
+    flat = antithetic_gradients(eps, torch.ones(3, 6, 2), torch.ones(3, 6, 2), 0.03, False, "ars")
+    assert torch.equal(flat, torch.zeros_like(flat))
+
+
 def test_correction_stage_ascends_the_objective_that_line_3_says():
     references = torch.tensor([[0.9, 0.1], [0.1, 0.9], [0.5, 0.5]])
     objectives = torch.tensor([[0.5, 0.5], [0.5, 0.5], [0.4, 0.4]])  # first: return lags; second: J^u lags

@@ -13,6 +13,9 @@ Schedule (``T = n (T_g + 2 T_l)`` updates in total, so 200 per policy and 250 po
    pi_i and run side by side as 2n branches; with ``"sequential"`` (Alg. 1 read literally) the v_i^- phase
    continues from where the v_i^+ phase ended. Before each of these updates the current policy is stored in
    the pool (line 12), with its objective estimates, its reference vector and its update index.
+3. Off by default, departing from Alg. 1 (``guided_candidate_every = m > 0``): the pool also keeps the start
+   and every m-th guided-phase policy as candidates, so that selection can fall back on policies nearer the
+   data (the behaviour-cloned start, the early guided updates) when the model's optimum does not transfer.
 
 Rules the paper leaves open, made here:
 
@@ -237,14 +240,18 @@ class ParetoPolicyPool:
         estimate = normalized.mean(dim=1)  # J(theta_t): the mean over the 2k antithetic rollouts
         if config.scalarization:
             scalar = (normalized * references[:, None]).sum(-1, keepdim=True)  # weighted sum, no constraint
-            gradients = antithetic_gradients(eps, scalar[:, :k], scalar[:, k:], nu, config.rank_shaping)
+            gradients = antithetic_gradients(
+                eps, scalar[:, :k], scalar[:, k:], nu, config.rank_shaping, config.step_rule
+            )
             direction = gradients[:, 0]
             stage = torch.full((branches,), ASCEND, dtype=torch.long)
             constraint = constraint_value(estimate, references)
         else:
             psi_values = constraint_value(normalized, references[:, None])  # Psi of every trajectory (Eq. 22)
             values = torch.cat([normalized, psi_values[..., None]], dim=-1)
-            gradients = antithetic_gradients(eps, values[:, :k], values[:, k:], nu, config.rank_shaping)
+            gradients = antithetic_gradients(
+                eps, values[:, :k], values[:, k:], nu, config.rank_shaping, config.step_rule
+            )
             step = two_stage_step(estimate, references, gradients, config.psi)
             direction, stage, constraint = step.direction, step.stage, step.constraint
         previous = state.parameters
@@ -259,6 +266,43 @@ class ParetoPolicyPool:
             "invalid": totals.invalid,
             "mean_length": float(totals.lengths.float().mean()),
         }
+
+    # -- the pool --------------------------------------------------------------------------------------------------
+    def _store(
+        self,
+        state: P3State,
+        outcome: dict[str, Any],
+        branch: int,
+        policy: int | None = None,
+        phase: str | None = None,
+    ) -> None:
+        """Store the policy that ``branch`` updated from, with the estimates of that update's ES step."""
+        phase = state.phase_of_branch[branch] if phase is None else phase
+        state.pool_parameters.append(outcome["previous"][branch].detach().cpu().clone())
+        state.pool_entries.append(
+            {
+                "policy": state.policy_of_branch[branch] if policy is None else policy,
+                "phase": phase,
+                "update": self._policy_update(state.update, phase),
+                "reference": state.references[branch].tolist(),
+                "objectives": outcome["raw_estimate"][branch].tolist(),
+                "normalized_objectives": outcome["estimate"][branch].tolist(),
+                "constraint": float(outcome["constraint"][branch]),
+            }
+        )
+
+    def _store_guided_candidates(self, state: P3State, outcome: dict[str, Any]) -> None:
+        """``guided_candidate_every = m > 0`` (departs from Alg. 1): store the guided-phase policies at updates
+        0, m, 2m, ... as candidates; the behaviour-cloned start, shared by the n policies, is stored once
+        (``policy`` -1, ``phase`` ``"start"``, with the estimates of branch 0's step, taken against v_1)."""
+        every = self.config.guided_candidate_every
+        if every == 0 or state.update % every != 0:
+            return
+        if state.update == 0 and self.config.behavior_cloning:
+            self._store(state, outcome, 0, policy=-1, phase="start")
+            return
+        for branch in range(outcome["previous"].shape[0]):
+            self._store(state, outcome, branch)
 
     # -- the run ---------------------------------------------------------------------------------------------------
     def _save(self, state: P3State) -> None:
@@ -293,18 +337,9 @@ class ParetoPolicyPool:
                 outcome = self._update(state, generator)
                 if phase != "guided":  # Alg. 1 line 12: store pi_i before the update of line 13
                     for branch in range(outcome["previous"].shape[0]):
-                        state.pool_parameters.append(outcome["previous"][branch].detach().cpu().clone())
-                        state.pool_entries.append(
-                            {
-                                "policy": state.policy_of_branch[branch],
-                                "phase": state.phase_of_branch[branch],
-                                "update": self._policy_update(state.update, state.phase_of_branch[branch]),
-                                "reference": state.references[branch].tolist(),
-                                "objectives": outcome["raw_estimate"][branch].tolist(),
-                                "normalized_objectives": outcome["estimate"][branch].tolist(),
-                                "constraint": float(outcome["constraint"][branch]),
-                            }
-                        )
+                        self._store(state, outcome, branch)
+                else:
+                    self._store_guided_candidates(state, outcome)
                 record = {
                     "update": state.update,
                     "phase": phase,

@@ -13,6 +13,20 @@ from p3bench.tasks import get_task, unknown_name_error
 #: section 4.2.2 says both phases fine-tune from pi_i. The default follows section 4.2.2.
 EXTENSION_STARTS = ("from-pareto-policy", "sequential")
 
+#: The ES step (:func:`p3bench.p3.evolution_strategy.antithetic_gradients`): ``paper`` is Eq. (21) as it reads,
+#: ``1 / (2 k nu)`` times the (rank-shaped) value differences; ``ars`` is ARS's update (Mania et al. 2018),
+#: ``1 / (k sigma_R)`` with sigma_R the std of the 2k values used, and no ``1 / nu``. ``paper`` stays the
+#: default until the runs on hopper-random and halfcheetah-random decide (issue 15, item 3).
+STEP_RULES = ("paper", "ars")
+
+#: The ablations of Table 2 that ``p3bench run --ablation`` names, each as the P3 config fields it changes.
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "no-extension": {"pareto_extension": False},
+    "no-rank-shaping": {"rank_shaping": False},
+    "no-state-normalization": {"state_normalization": False},
+    "no-bc": {"behavior_cloning": False},
+}
+
 
 @dataclass(frozen=True)
 class P3Config:
@@ -39,6 +53,13 @@ class P3Config:
     :param scalarization: the ablation of Table 2: each policy ascends a weighted sum of the normalized
         objectives with random weights instead of Algorithm 2 (no constraint, no extension stage).
     :param behavior_cloning_steps: Adam steps of behaviour cloning (MSE on the dataset's actions).
+    :param step_rule: the ES step, one of :data:`STEP_RULES`: ``paper`` (default for now: Eq. 21 as it reads)
+        or ``ars`` (ARS's ``1 / (k sigma_R)``); which one stays the default is decided by runs still to come.
+    :param guided_candidate_every: 0 (default, Algorithm 1): the pool holds only what line 12 stores. m > 0
+        (departs from Alg. 1): the pool also holds, as candidates for selection, every guided-phase policy at
+        updates 0, m, 2m, ... < T_g; update 0 is the start, which with behaviour cloning is one policy shared by
+        the n (stored once, as ``policy`` -1, ``phase`` ``"start"``). Each is stored with the objective
+        estimate of the ES step taken from it.
     """
 
     step_size: float = 2e-2
@@ -64,10 +85,19 @@ class P3Config:
     behavior_cloning_batch_size: int = 256
     behavior_cloning_learning_rate: float = 1e-3
     checkpoint_every: int = 5
+    step_rule: str = "paper"
+    guided_candidate_every: int = 0
 
     def __post_init__(self) -> None:
         if self.extension_start not in EXTENSION_STARTS:
             raise unknown_name_error("extension start", self.extension_start, list(EXTENSION_STARTS))
+        if self.step_rule not in STEP_RULES:
+            raise unknown_name_error("ES step rule", self.step_rule, list(STEP_RULES))
+        if self.guided_candidate_every < 0:
+            raise P3BenchError(
+                f"guided_candidate_every must be >= 0, got {self.guided_candidate_every}.",
+                "use 0 (Algorithm 1's pool) or a positive update interval.",
+            )
         if not 0 < self.epsilon < self.tau_a:
             raise P3BenchError(
                 f"Eq. (8) needs 0 < epsilon < tau_a, got {self.epsilon}, {self.tau_a}.", "fix epsilon."
@@ -96,9 +126,20 @@ class P3Config:
         return self.guided_updates + (1 if self.parallel_extension else 2) * self.extension_updates
 
     @property
+    def candidate_count(self) -> int:
+        """Pool entries beyond Algorithm 1's (``m = guided_candidate_every``; none when m = 0): the guided-phase
+        policies at updates 0, m, 2m, ... < T_g of each of the n policies, the shared BC start counted once."""
+        every = self.guided_candidate_every
+        if every == 0 or self.guided_updates == 0:
+            return 0
+        per_policy = (self.guided_updates - 1) // every + 1
+        shared_start = self.reference_count - 1 if self.behavior_cloning else 0
+        return self.reference_count * per_policy - shared_start
+
+    @property
     def pool_size(self) -> int:
-        """Policies stored by Algorithm 1 line 12: 2 T_l per reference vector."""
-        return self.reference_count * 2 * self.extension_updates
+        """Policies stored by Algorithm 1 line 12 (2 T_l per reference vector), plus :attr:`candidate_count`."""
+        return self.reference_count * 2 * self.extension_updates + self.candidate_count
 
     def as_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}

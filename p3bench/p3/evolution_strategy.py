@@ -5,6 +5,19 @@
 from the same 2k rollouts. With rank shaping, each objective's 2k values are replaced by OpenAI-ES's
 centered ranks (ranks over the 2k values in [0, 2k - 1], divided by 2k - 1, minus 0.5), so that outlier
 perturbations carry no more weight than any other; the objectives then share one scale, which suits MGDA.
+
+Two step rules (:data:`p3bench.p3.config.STEP_RULES`), which differ only in the factor before the sum:
+
+- ``paper``: Eq. (21) as it reads, ``1 / (2 k nu)``, applied to the (rank-shaped) values. With centered
+  ranks the sum no longer estimates a gradient of F's scale, so ``1 / nu`` sets the step's length: Table 4's
+  (eta, nu, k) = (0.02, 0.03, 30) then move ``eta / (2 k nu) ~ 0.011`` per unit of the sum.
+- ``ars``: ARS's update (Mania et al. 2018, Alg. 2 with all b = k directions),
+  ``alpha / (b sigma_R) sum_i (r_i+ - r_i-) eps_i``, with sigma_R the (population) std of the 2k values
+  used (after rank shaping, when on) of that policy and objective, and no ``1 / nu``: the step is
+  invariant to nu's scale and to the values' scale. Table 4's (eta, nu, k) for HalfCheetah are ARS's
+  HalfCheetah settings (Mania et al. 2018, Table 9), which were tuned for this rule.
+
+``paper`` is the default until the runs on hopper-random and halfcheetah-random decide (issue 15, item 3).
 """
 
 from __future__ import annotations
@@ -28,20 +41,28 @@ def antithetic_gradients(
     values_minus: torch.Tensor,
     nu: float,
     rank_shaping: bool = True,
+    step_rule: str = "paper",
 ) -> torch.Tensor:
-    """ES gradients of several objectives for several policies at once (Eq. 21).
+    """ES gradients of several objectives for several policies at once (Eq. 21, or ARS's update).
 
     :param perturbations: ``eps``, shape ``(policies, k, parameters)``.
     :param values_plus: ``F(theta + nu eps_i)``, shape ``(policies, k, objectives)``.
     :param values_minus: ``F(theta - nu eps_i)``, same shape.
     :param rank_shaping: replace each objective's 2k values of a policy by centered ranks; without it the
         values are used as given (callers pass normalized objectives so that objectives share a scale).
+    :param step_rule: ``paper`` (``1 / (2 k nu)``, Eq. 21) or ``ars`` (``1 / (k sigma_R)``, no ``nu``).
     :return: shape ``(policies, objectives, parameters)``.
     """
     k = perturbations.shape[1]
+    values = torch.cat([values_plus, values_minus], dim=1).transpose(1, 2)  # (n, m, 2k)
     if rank_shaping:
-        shaped = centered_ranks(torch.cat([values_plus, values_minus], dim=1).transpose(1, 2))  # (n, m, 2k)
-        difference = shaped[..., :k] - shaped[..., k:]
-    else:
-        difference = (values_plus - values_minus).transpose(1, 2)
-    return torch.bmm(difference, perturbations) / (2.0 * k * nu)
+        values = centered_ranks(values)
+    difference = values[..., :k] - values[..., k:]
+    summed = torch.bmm(difference, perturbations)
+    if step_rule == "paper":
+        return summed / (2.0 * k * nu)
+    if step_rule == "ars":
+        # all 2k values equal: every difference is 0, so any positive floor gives the zero step
+        sigma = values.std(dim=-1, correction=0).clamp_min(torch.finfo(values.dtype).tiny)
+        return summed / (k * sigma[..., None])
+    raise ValueError(f"unknown ES step rule {step_rule!r}: use 'paper' or 'ars'")
