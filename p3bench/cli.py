@@ -347,6 +347,24 @@ def _baseline_overrides(arguments: argparse.Namespace) -> dict:
     return overrides
 
 
+def _p3_overrides(arguments: argparse.Namespace) -> dict:
+    """The P3 config fields set by ``--ablation`` (Table 2's switches) and ``--step-rule``; both are refused for
+    the baselines, which have neither."""
+    from p3bench.p3.config import ABLATIONS
+
+    overrides: dict = {}
+    for flag, value in (("--ablation", arguments.ablation), ("--step-rule", arguments.step_rule)):
+        if value is not None and arguments.algo not in ("p3", "scalarized"):
+            raise P3BenchError(
+                f"{flag} does not apply to --algo {arguments.algo}.", "use it with --algo p3 or scalarized."
+            )
+    if arguments.ablation is not None:
+        overrides.update(ABLATIONS[arguments.ablation])
+    if arguments.step_rule is not None:
+        overrides["step_rule"] = arguments.step_rule
+    return overrides
+
+
 def _print_baseline_run(outcome: object, evaluation: dict | None) -> None:
     entries, record = outcome.result.entries, outcome.record
     scored = evaluation["policies"] if evaluation else [{}] * len(entries)
@@ -387,7 +405,7 @@ def command_run(arguments: argparse.Namespace) -> None:
     from p3bench.baselines import BASELINES
     from p3bench.experiment import run_learner
 
-    overrides = _baseline_overrides(arguments)
+    overrides = {**_baseline_overrides(arguments), **_p3_overrides(arguments)}
     outcome = run_learner(
         arguments.algo,
         arguments.dataset,
@@ -723,6 +741,8 @@ def _add_model_caps(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from p3bench.p3.config import ABLATIONS, STEP_RULES
+
     parser = _Parser(prog="p3bench", description="Model-based offline RL benchmark around P3.")
     parser.add_argument("--version", action="version", version=f"p3bench {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -848,6 +868,18 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="baselines: wall-clock limit of the whole run (all policies)",
+    )
+    run.add_argument(
+        "--ablation",
+        choices=list(ABLATIONS),
+        default=None,
+        help="p3, scalarized: one of Table 2's ablations (part of the run id)",
+    )
+    run.add_argument(
+        "--step-rule",
+        choices=list(STEP_RULES),
+        default=None,
+        help="p3, scalarized: the ES step, Eq. 21 as it reads (paper, default) or ARS's update (ars)",
     )
     _add_model_caps(run)
     run.add_argument(

@@ -28,6 +28,7 @@ from p3bench.dynamics.training import METADATA_FILE, load_model, load_or_train, 
 from p3bench.errors import P3BenchError
 from p3bench.p3.algorithm import ParetoPolicyPool, PoolResult
 from p3bench.p3.config import p3_config
+from p3bench.p3.config import variant_suffix as p3_variant_suffix
 from p3bench.p3.diagnostics import guided_outcome, stage_shares
 from p3bench.p3.pool import save_pool
 from p3bench.pools import save_module_pool
@@ -111,6 +112,8 @@ def run_learner(
     identifier = run_id(algorithm, dataset_name, preset, seed, dataset_size)
     if baseline:
         identifier += _variant_suffix(overrides)
+    else:
+        identifier += p3_variant_suffix(overrides)
     directory = run_directory(identifier)
     checkpoint = directory / "checkpoint.pt"
     status = read_record(directory).get("status") if (directory / RUN_RECORD).exists() else None

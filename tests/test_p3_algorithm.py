@@ -181,6 +181,20 @@ def test_ars_step_is_the_paper_step_times_2_nu_over_the_ranks_std():
     torch.testing.assert_close(moves["ars"], moves["paper"] * (2 * nu / sigma_ranks), rtol=1e-4, atol=1e-7)
 
 
+def test_scalarization_weights_are_fixed_by_the_seed():
+    config = dataclasses.replace(TINY, scalarization=True)
+
+    def weights(seed: int) -> list[list[float]]:
+        result = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), config, seed=seed).run()
+        return result.history[0]["references"]
+
+    first, again, other = weights(5), weights(5), weights(6)
+    assert first == again and first != other
+    for row in first:  # on the simplex, one weight vector per policy
+        assert min(row) >= 0 and sum(row) == pytest.approx(1.0)
+    assert len(first) == TINY.reference_count and first[0] != first[1]
+
+
 def test_resume_ends_with_the_same_pool_as_an_uninterrupted_run(tmp_path):
     reference = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), TINY, seed=3).run()
 

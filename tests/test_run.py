@@ -1,10 +1,12 @@
 """``p3bench run``: the whole chain on tiny settings writes a complete, resumable run record."""
 
+import pytest
 import torch
 
 from p3bench.cli import main
 from p3bench.common.files import read_json
 from p3bench.experiment import run_learner
+from p3bench.p3.config import ABLATIONS, variant_suffix
 from p3bench.p3.pool import load_pool
 
 TINY = {
@@ -121,3 +123,70 @@ def test_cli_passes_every_run_option_through(monkeypatch):
     )
     assert seen["args"] == ("scalarized", "walker2d-random", "quick", 4, "cpu", True)
     assert seen["kwargs"] == {"model_overrides": {"max_minutes": 1.5, "max_epochs": 3}, "dataset_size": 900}
+
+
+def test_ablations_and_the_step_rule_reach_the_config_the_record_and_the_run_id(p3bench_home, capsys):
+    def run(**overrides: object):
+        return run_learner(
+            "p3",
+            "hopper-random",
+            "quick",
+            seed=0,
+            overrides={**TINY, **overrides},
+            model_overrides={"max_epochs": 2},
+            dataset_size=600,
+        )
+
+    default = run()
+    # neither resumes nor is refused by the default run: each has its own id, directory and checkpoint
+    ablated = run(**ABLATIONS["no-rank-shaping"], step_rule="ars")
+    assert ablated.directory != default.directory
+    assert ablated.record["run_id"] == default.record["run_id"] + "-no-rank-shaping-step-ars"
+    recorded = read_json(ablated.directory / "run.json")["config"]
+    assert recorded["rank_shaping"] is False and recorded["step_rule"] == "ars"
+    assert read_json(default.directory / "run.json")["config"]["step_rule"] == "paper"
+    assert not torch.equal(load_pool(ablated.directory)[0], load_pool(default.directory)[0])
+
+
+def test_every_ablation_and_step_rule_names_its_own_run_id():
+    suffixes = [variant_suffix(fields) for fields in ABLATIONS.values()]
+    assert suffixes == [f"-{name}" for name in ABLATIONS]
+    assert variant_suffix({}) == variant_suffix({"step_rule": "paper"}) == ""
+    assert variant_suffix({"rank_shaping": True, "pareto_extension": True}) == ""  # defaults name nothing
+    assert variant_suffix({"behavior_cloning": False, "step_rule": "ars"}) == "-no-bc-step-ars"
+    assert variant_suffix({"guided_candidate_every": 10}) == "-candidates10"
+
+
+@pytest.mark.parametrize("algorithm", ["mopo", "morel", "td3bc", "bc"])
+@pytest.mark.parametrize("flag", [["--ablation", "no-bc"], ["--step-rule", "ars"]])
+def test_p3_flags_are_refused_for_baselines_in_one_line(capsys, algorithm, flag):
+    assert main(["run", "--algo", algorithm, "--dataset", "hopper-random", *flag]) == 1
+    error = capsys.readouterr().err.strip()
+    assert error == (
+        f"p3bench: error: {flag[0]} does not apply to --algo {algorithm}. Fix: use it with --algo p3 or scalarized."
+    )
+
+
+def test_cli_passes_the_ablation_and_the_step_rule_as_config_overrides(monkeypatch):
+    import p3bench.experiment
+
+    seen = {}
+
+    def fake_run_learner(*args, **kwargs):
+        seen["kwargs"] = kwargs
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(p3bench.experiment, "run_learner", fake_run_learner)
+    command = [
+        "run",
+        "--dataset",
+        "hopper-random",
+        "--ablation",
+        "no-state-normalization",
+        "--step-rule",
+        "ars",
+    ]
+    assert main(command) == 130
+    assert seen["kwargs"]["overrides"] == {"state_normalization": False, "step_rule": "ars"}
+    assert main(["run", "--algo", "scalarized", "--dataset", "hopper-random", "--ablation", "no-bc"]) == 130
+    assert seen["kwargs"]["overrides"] == {"behavior_cloning": False}

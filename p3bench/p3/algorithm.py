@@ -149,9 +149,10 @@ class ParetoPolicyPool:
             )
             loss = float("nan")
         if config.scalarization:
-            # random weights on the simplex, one per policy, in place of the reference vectors
-            weights = torch.distributions.Dirichlet(torch.ones(2)).sample((count,))
-            references = weights.to(torch.float32)
+            # random weights, uniform on the simplex (Dirichlet(1, 1): normalized exponentials), one per policy in
+            # place of the reference vectors, drawn from the run's seeded generator so that a seed fixes them
+            exponentials = -torch.log1p(-torch.rand(count, 2, generator=generator))
+            references = (exponentials / exponentials.sum(1, keepdim=True)).to(torch.float32)
         else:
             references = self.base_references.clone()
         return P3State(

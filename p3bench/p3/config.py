@@ -151,6 +151,22 @@ class P3Config:
         return cls(**values)
 
 
+def variant_suffix(overrides: dict[str, Any]) -> str:
+    """The part of a P3 run id that names a non-default ablation, step rule or candidate setting, so that such a
+    run never resumes the default run's checkpoint: ``-no-rank-shaping``, ``-step-ars``, ``-candidates10``."""
+    parts = [
+        name
+        for name, fields in ABLATIONS.items()
+        if all(overrides.get(field, not value) == value for field, value in fields.items())
+    ]
+    defaults = P3Config()
+    if overrides.get("step_rule", defaults.step_rule) != defaults.step_rule:
+        parts.append(f"step-{overrides['step_rule']}")
+    if overrides.get("guided_candidate_every", 0):
+        parts.append(f"candidates{overrides['guided_candidate_every']}")
+    return "".join(f"-{part}" for part in parts)
+
+
 #: Table 4's per-environment values: (eta, k, nu).
 TABLE_4 = {
     "halfcheetah": {"step_size": 2e-2, "perturbations": 30, "perturbation_std": 3e-2},
