@@ -9,7 +9,8 @@ a ``reward_space`` Box of shape (2,)), with ``u(s, a) = max_i ||sigma_i(s, a)||_
 - Start states: the dataset's initial states (rho_0 hat) by default, or any dataset state (``start="any"``,
   the branched rollouts of MOPO-style training, with a short ``horizon``).
 - ``horizon`` (default 1000) truncates; the task's termination function terminates; a non-finite or
-  exploding prediction terminates that trajectory too (counted in ``info["invalid"]``), so no NaN is passed on.
+  exploding prediction terminates that trajectory too (counted in ``info["invalid"]``, flagged per lane in
+  ``info["invalid_lanes"]``), so no NaN is passed on; its reward is 0 (``r_hat`` = 0, ``exp(-u / kappa)`` = 0).
 - Actions outside [-1, 1] are clipped into the action space before the model sees them (as MuJoCo's
   ``ctrlrange`` clamps them in the real environment).
 - Optional halting (MOReL's pessimistic MDP): a step whose ensemble disagreement exceeds a threshold ends
@@ -177,7 +178,7 @@ class ModelVectorEnv(VectorEnv):
         disagreement = torch.zeros(self.num_envs, device=self.device)
         terminated = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         halted = torch.zeros_like(terminated)
-        invalid = 0
+        invalid_lanes = torch.zeros_like(terminated)
         if live.numel():
             draws = self._draw(live)
             elite_choice = self._normal_to_index(draws[:, 1], int(self.model.elites))
@@ -188,7 +189,7 @@ class ModelVectorEnv(VectorEnv):
             rewards[live] = outcome.rewards
             uncertainty[live] = outcome.uncertainty
             disagreement[live] = outcome.disagreement
-            invalid = int(outcome.invalid.sum())
+            invalid_lanes[live] = outcome.invalid
             if self.halting is not None:
                 halted[live] = outcome.disagreement > self.halting.threshold
                 terminated |= halted
@@ -200,7 +201,8 @@ class ModelVectorEnv(VectorEnv):
             "reward": rewards.cpu().numpy(),
             "uncertainty": uncertainty.cpu().numpy(),
             "disagreement": disagreement.cpu().numpy(),
-            "invalid": invalid,
+            "invalid": int(invalid_lanes.sum()),
+            "invalid_lanes": invalid_lanes.cpu().numpy(),
             "halted": halted.cpu().numpy(),
         }
         if resetting.any():
@@ -309,7 +311,9 @@ class ModelEnv(gym.Env):
         if terminated[0] or truncated[0]:
             self._next_start = observation[0]
             observation = info["final_obs"][:1]  # a single env returns the final state; the user resets
-        single_info = {key: info[key][0] for key in ("reward", "uncertainty", "disagreement", "halted")}
+        single_info = {
+            key: info[key][0] for key in ("reward", "uncertainty", "disagreement", "halted", "invalid_lanes")
+        }
         single_info["invalid"] = info["invalid"]
         self._observation = observation[0]
         return observation[0], reward[0], bool(terminated[0]), bool(truncated[0]), single_info

@@ -16,11 +16,30 @@ from gymnasium.vector import VectorEnv, VectorWrapper
 from p3bench.envs import SCALAR_ENVIRONMENT_ID
 
 
+def weighted_sum(
+    vector_reward: np.ndarray,
+    weights: np.ndarray,
+    uncertainty_penalty: float,
+    uncertainty: np.ndarray,
+    invalid: np.ndarray,
+) -> np.ndarray:
+    """``w . [r_hat, exp(-u / kappa)] - uncertainty_penalty * u``, with no penalty on an invalid prediction.
+
+    An invalid (non-finite or exploding) prediction reports ``u`` = the ensemble's prediction bound (1e4), so
+    MOPO's penalty would give that step ``-lambda * 1e4``, an outlier for the critic. The model env terminates
+    such a step (no bootstrap) with ``r_hat`` = 0 and ``exp(-u / kappa)`` = 0, as P3's rollouts count it; the
+    penalty is left out there too, so the step's reward is 0.
+    """
+    penalty = uncertainty_penalty * np.where(invalid, 0.0, np.asarray(uncertainty, np.float32))
+    return (vector_reward @ weights - penalty).astype(np.float32)
+
+
 class WeightedSumReward(VectorWrapper):
-    """Scalar reward ``w . [r_hat, exp(-u / kappa)] - uncertainty_penalty * u``.
+    """Scalar reward ``w . [r_hat, exp(-u / kappa)] - uncertainty_penalty * u`` (:func:`weighted_sum`).
 
     MOPO's penalized reward ``r_hat - lambda * u`` is ``weights=(1, 0), uncertainty_penalty=lambda``; the raw
-    vector reward stays in ``info["vector_reward"]`` and the raw ``u`` in ``info["uncertainty"]``.
+    vector reward stays in ``info["vector_reward"]`` and the raw ``u`` in ``info["uncertainty"]``. A step
+    whose prediction is invalid is terminated by the model env and gets reward 0 (no ``-lambda * 1e4``).
 
     :param weights: weights of the two components of the vector reward.
     :param uncertainty_penalty: lambda, the weight of the raw uncertainty ``u`` (MOPO).
@@ -40,11 +59,11 @@ class WeightedSumReward(VectorWrapper):
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         observations, vector_reward, terminated, truncated, info = self.env.step(actions)
-        scalar = vector_reward @ self.weights - self.uncertainty_penalty * np.asarray(
-            info["uncertainty"], np.float32
+        scalar = weighted_sum(
+            vector_reward, self.weights, self.uncertainty_penalty, info["uncertainty"], info["invalid_lanes"]
         )
         info["vector_reward"] = vector_reward
-        return observations, scalar.astype(np.float32), terminated, truncated, info
+        return observations, scalar, terminated, truncated, info
 
 
 def _refuse_outside_monitor(env: gym.Env) -> None:
@@ -77,6 +96,14 @@ class SingleWeightedSumReward(gym.Wrapper):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         observation, vector_reward, terminated, truncated, info = self.env.step(action)
-        scalar = float(vector_reward @ self.weights - self.uncertainty_penalty * info["uncertainty"])
+        scalar = float(
+            weighted_sum(
+                vector_reward,
+                self.weights,
+                self.uncertainty_penalty,
+                info["uncertainty"],
+                info["invalid_lanes"],
+            )
+        )
         info["vector_reward"] = vector_reward
         return observation, scalar, terminated, truncated, info

@@ -20,7 +20,7 @@ from gymnasium import spaces
 from p3bench.baselines.bc import train_bc
 from p3bench.baselines.common import TransitionTensors, deterministic_policy, model_objectives
 from p3bench.baselines.config import BCConfig, MOPOConfig, MOReLConfig, TD3BCConfig, baseline_config
-from p3bench.baselines.mopo import MixedReplayBuffer, train_mopo
+from p3bench.baselines.mopo import MixedReplayBuffer, model_vec_env, train_mopo
 from p3bench.baselines.morel import (
     dataset_max_disagreement,
     halting_threshold,
@@ -30,7 +30,7 @@ from p3bench.baselines.morel import (
 from p3bench.baselines.td3bc import train_td3bc
 from p3bench.cli import main
 from p3bench.data.dataset import OfflineDataset
-from p3bench.dynamics.ensemble import StepResult
+from p3bench.dynamics.ensemble import PREDICTION_BOUND, StepResult
 from p3bench.errors import P3BenchError
 from tests.conftest import write_d4rl_file
 
@@ -55,10 +55,12 @@ class AnalyticModel:
         uncertainty: ActionFunction = _zero,
         disagreement: ActionFunction = _zero,
         interrupt_after: int | None = None,
+        invalid: ActionFunction | None = None,
     ) -> None:
         self.observation_dim, self.action_dim, self.elites = observation_dim, action_dim, 2
         self.reward, self.uncertainty, self.disagreement = reward, uncertainty, disagreement
         self.interrupt_after, self.calls = interrupt_after, 0
+        self.invalid = invalid
 
     def step(
         self,
@@ -70,12 +72,19 @@ class AnalyticModel:
         self.calls += 1
         if self.interrupt_after is not None and self.calls > self.interrupt_after:
             raise KeyboardInterrupt
+        invalid = (
+            self.invalid(observations, actions).bool()
+            if self.invalid is not None
+            else torch.zeros(actions.shape[0], dtype=torch.bool)
+        )
+        bound = torch.full((actions.shape[0],), PREDICTION_BOUND)
+        # invalid rows as the ensemble reports them: reward 0, uncertainty and disagreement at the bound
         return StepResult(
             next_observations=observations.clone(),
-            rewards=self.reward(observations, actions),
-            uncertainty=self.uncertainty(observations, actions),
-            disagreement=self.disagreement(observations, actions),
-            invalid=torch.zeros(actions.shape[0], dtype=torch.bool),
+            rewards=torch.where(invalid, 0.0, self.reward(observations, actions)),
+            uncertainty=torch.where(invalid, bound, self.uncertainty(observations, actions)),
+            disagreement=torch.where(invalid, bound, self.disagreement(observations, actions)),
+            invalid=invalid,
         )
 
 
@@ -134,6 +143,28 @@ def test_mopo_buffer_mixes_real_and_model_transitions_exactly_per_batch():
     assert restored.real is None
     restored.attach_real(TransitionTensors.from_dataset(real))
     torch.testing.assert_close(restored.sample(200).rewards[-10:], buffer.sample(200).rewards[-10:])
+
+
+def test_mopo_terminates_an_invalid_prediction_with_reward_0_not_minus_lambda_times_the_bound():
+    # actions above 0.5 make the prediction invalid (u = 1e4 there): MOPO's r - lambda u would be -2e4
+    model = AnalyticModel(
+        2,
+        1,
+        lambda s, a: 1.0 + a[:, 0],
+        uncertainty=lambda s, a: torch.full((a.shape[0],), 0.1),
+        invalid=lambda s, a: a[:, 0] > 0.5,
+    )
+    config = MOPOConfig(rollout_envs=4, rollout_length=5)
+    env = model_vec_env(model, "halfcheetah", _dataset(), config, 2.0, "cpu")
+    env.seed(0)
+    env.reset()
+    actions = np.array([[0.0], [0.9], [-0.3], [0.7]], np.float32)
+    _, rewards, dones, infos = env.step(actions)
+    invalid = actions[:, 0] > 0.5
+    np.testing.assert_array_equal(dones, invalid)  # the invalid transitions end there ...
+    assert all(not infos[lane]["TimeLimit.truncated"] for lane in np.flatnonzero(invalid))  # ... terminated
+    np.testing.assert_allclose(rewards[invalid], 0.0)  # with the reward P3's rollouts give them, not -2e4
+    np.testing.assert_allclose(rewards[~invalid], 1.0 + actions[~invalid, 0] - 2.0 * 0.1, rtol=1e-6)
 
 
 def test_mopo_sac_improves_on_its_start_towards_the_known_penalized_optimum(tmp_path):
