@@ -152,6 +152,9 @@ class MOReLConfig:
     :param gamma: discount (0.99).
     :param behavior_cloning_steps: Adam steps of BC on the dataset before PPO (MSE of the mean action).
     :param behavior_cloning_batch_size: BC minibatch.
+    :param value_warmup_steps: Adam steps (minibatches of ``batch_size``) fitting PPO's value function to the
+        cloned policy's discounted returns over one ``horizon`` of ``envs`` lanes in the pessimistic MDP,
+        before the PPO updates (our choice, so that a cold critic does not wash out the cloned start); 0: off.
     :param disagreement_batch: rows per batch when computing the dataset's maximum disagreement.
     """
 
@@ -170,6 +173,7 @@ class MOReLConfig:
     gamma: float = 0.99
     behavior_cloning_steps: int = 5000
     behavior_cloning_batch_size: int = 256
+    value_warmup_steps: int = 2000
     disagreement_batch: int = 8192
     objective_episodes: int = 60
     objective_horizon: int = 1000
@@ -181,6 +185,7 @@ class MOReLConfig:
         for value in self.sweep_values:
             _check_positive("pessimism (--pessimism)", value)
         _check_positive("halt_penalty", self.halt_penalty, allow_zero=True)
+        _check_positive("value_warmup_steps", self.value_warmup_steps, allow_zero=True)
         if self.horizon < 1 or self.envs < 1 or self.steps_per_env < 1:
             raise P3BenchError("horizon, envs and steps_per_env must be >= 1.", "use positive integers.")
         _check_budget(self.updates, self.budget_minutes)
@@ -280,6 +285,7 @@ QUICK: dict[str, dict[str, Any]] = {
         "steps_per_env": 128,
         "epochs": 5,
         "behavior_cloning_steps": 500,
+        "value_warmup_steps": 300,
         "objective_episodes": 20,
         "checkpoint_every": 2,
     },

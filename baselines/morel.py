@@ -9,7 +9,10 @@
   ``HaltingRule(threshold, halt_penalty)``: a step whose disagreement exceeds the threshold ends the episode
   (terminated: no bootstrap) with reward ``-halt_penalty``; other steps get ``r_hat``.
 - The learner: SB3 PPO (on-policy, closest in SB3 to MOReL's NPG), whose actor mean is first fitted to the
-  dataset's actions (behaviour cloning, MSE); PPO then continues from it.
+  dataset's actions (behaviour cloning, MSE); then (``value_warmup_steps > 0``, default) its value function is
+  fitted to the cloned policy's discounted returns in the pessimistic MDP (:func:`warm_up_value_function`), so
+  that PPO's first advantages come from a critic of the cloned start rather than a cold one, whose errors
+  would wash the cloned start out; PPO then continues from both.
 - A sweep over pessimism {1, 3, 5} makes one pool.
 """
 
@@ -109,22 +112,121 @@ def behavior_clone_ppo_actor(
     the mean clipped into [-1, 1], and the dataset's actions lie there.
     """
     policy = agent.policy
+
+    def mean_action(observations: torch.Tensor) -> torch.Tensor:
+        features = policy.extract_features(observations, policy.pi_features_extractor)
+        return policy.action_net(policy.mlp_extractor.forward_actor(features))
+
     parameters = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
+    return _fit_mse(
+        policy,
+        parameters,
+        mean_action,
+        real.observations,
+        real.actions,
+        steps,
+        batch_size,
+        seed,
+        learning_rate,
+    )
+
+
+def _fit_mse(
+    policy: Any,
+    parameters: list[torch.nn.Parameter],
+    predict: Any,
+    inputs: torch.Tensor,
+    targets: torch.Tensor,
+    steps: int,
+    batch_size: int,
+    seed: int,
+    learning_rate: float,
+) -> float:
+    """``steps`` Adam steps of MSE between ``predict(inputs)`` and ``targets`` on seeded minibatches, moving only
+    ``parameters``; return the last minibatch loss (NaN for no steps)."""
     optimizer = torch.optim.Adam(parameters, lr=learning_rate)
     generator = torch.Generator().manual_seed(int(seed))
     loss_value = float("nan")
     policy.set_training_mode(True)
     for _ in range(int(steps)):
-        index = torch.randint(len(real), (batch_size,), generator=generator).to(real.observations.device)
-        features = policy.extract_features(real.observations[index], policy.pi_features_extractor)
-        mean = policy.action_net(policy.mlp_extractor.forward_actor(features))
-        loss = torch.mean((mean - real.actions[index]) ** 2)
+        index = torch.randint(len(inputs), (batch_size,), generator=generator).to(inputs.device)
+        loss = torch.mean((predict(inputs[index]) - targets[index]) ** 2)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         loss_value = float(loss.detach())
     policy.set_training_mode(False)
     return loss_value
+
+
+def discounted_returns(rewards: np.ndarray, dones: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Returns-to-go ``G_t = r_t + gamma (1 - done_t) G_{t+1}`` of ``(steps, lanes)`` rollouts, and which are
+    complete: those of an episode that ended (terminated, halted or truncated) inside the window.
+
+    An episode's return ends at its end, a truncation included (the return of MOReL's finite-horizon MDP).
+    """
+    returns = np.zeros(rewards.shape, np.float64)
+    complete = np.zeros(rewards.shape, bool)
+    following = np.zeros(rewards.shape[1], np.float64)
+    ended = np.zeros(rewards.shape[1], bool)
+    for step in range(rewards.shape[0] - 1, -1, -1):
+        following = rewards[step] + gamma * np.where(dones[step], 0.0, following)
+        ended |= dones[step]
+        returns[step], complete[step] = following, ended
+    return returns, complete
+
+
+def warm_up_value_function(
+    agent: Any,
+    env: SB3VecEnvAdapter,
+    rollout_steps: int,
+    steps: int,
+    batch_size: int,
+    seed: int,
+    learning_rate: float = 1e-3,
+) -> tuple[float, int]:
+    """Fit the PPO critic to the discounted returns of the agent's current (behaviour-cloned) policy in ``env``.
+
+    The policy acts as PPO will sample it (stochastic, ``log_std_init``) for ``rollout_steps`` steps of every
+    lane; each visited state of a complete episode (:func:`discounted_returns`, the agent's gamma) is a
+    regression target; ``steps`` Adam steps of MSE on minibatches move only the critic's layers
+    (``mlp_extractor.value_net`` and ``value_net``).
+
+    :return: the last minibatch loss and the model steps spent.
+    """
+    policy = agent.policy
+    env.seed(int(seed))
+    observations = env.reset()
+    visited, rewards, dones = [], [], []
+    with torch.no_grad():
+        for _ in range(int(rollout_steps)):
+            actions, _ = agent.predict(observations, deterministic=False)
+            visited.append(observations)
+            observations, reward, done, _ = env.step(actions)
+            rewards.append(reward)
+            dones.append(done)
+    returns, complete = discounted_returns(np.asarray(rewards), np.asarray(dones), float(agent.gamma))
+    if not complete.any():
+        raise P3BenchError(
+            f"No episode of the cloned policy ended within {rollout_steps} model steps: no value targets.",
+            "use a rollout window of at least the pessimistic MDP's horizon.",
+        )
+    device = policy.device
+    states = torch.as_tensor(np.asarray(visited)[complete], dtype=torch.float32, device=device)
+    targets = torch.as_tensor(returns[complete], dtype=torch.float32, device=device)
+    parameters = [*policy.mlp_extractor.value_net.parameters(), *policy.value_net.parameters()]
+    loss_value = _fit_mse(
+        policy,
+        parameters,
+        lambda observations: policy.predict_values(observations)[:, 0],
+        states,
+        targets,
+        steps,
+        batch_size,
+        seed,
+        learning_rate,
+    )
+    return loss_value, int(rollout_steps) * env.num_envs
 
 
 def train_morel(
@@ -140,9 +242,9 @@ def train_morel(
     """Train one BC-initialized PPO agent per pessimism coefficient of ``config.sweep_values``.
 
     :param checkpoint_path: the sweep's checkpoint (``checkpoint.pt``); agent files go beside it.
-    :return: the actors, per-member accounting (``pessimism``, ``threshold``, updates, model steps, wall
-        seconds, ``stopped_by``, ``behavior_cloning_loss``), the run's wall seconds and the dataset's maximum
-        disagreement.
+    :return: the actors, per-member accounting (``pessimism``, ``threshold``, updates, model steps (the value
+        warm-up's included), wall seconds, ``stopped_by``, ``behavior_cloning_loss``, ``value_warmup_loss``,
+        ``value_warmup_model_steps``), the run's wall seconds and the dataset's maximum disagreement.
     """
     from stable_baselines3 import PPO
 
@@ -152,6 +254,7 @@ def train_morel(
     )
     starts = dataset.initial_observations
     cloning_losses: dict[float, float] = {}
+    warmups: dict[float, tuple[float, int]] = {}
 
     def make_env(pessimism: float) -> SB3VecEnvAdapter:
         return pessimistic_vec_env(
@@ -178,6 +281,15 @@ def train_morel(
         cloning_losses[pessimism] = behavior_clone_ppo_actor(
             agent, real, config.behavior_cloning_steps, config.behavior_cloning_batch_size, seed
         )
+        if config.value_warmup_steps:
+            warmups[pessimism] = warm_up_value_function(
+                agent,
+                make_env(pessimism),
+                config.horizon,
+                config.value_warmup_steps,
+                config.batch_size,
+                seed,
+            )
         return agent
 
     def restore(pessimism: float, agent_file: Path, replay_file: Path | None) -> PPO:
@@ -209,4 +321,7 @@ def train_morel(
         item["threshold"] = halting_threshold(max_disagreement, item["pessimism"])
         if item["pessimism"] in cloning_losses:
             item["behavior_cloning_loss"] = cloning_losses[item["pessimism"]]
+        if item["pessimism"] in warmups:  # the warm-up's model steps count in the member's budget
+            item["value_warmup_loss"], item["value_warmup_model_steps"] = warmups[item["pessimism"]]
+            item["model_steps"] += item["value_warmup_model_steps"]
     return policies, members, clock.elapsed, {"max_disagreement": max_disagreement}

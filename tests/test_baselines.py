@@ -22,10 +22,13 @@ from p3bench.baselines.common import TransitionTensors, deterministic_policy, mo
 from p3bench.baselines.config import BCConfig, MOPOConfig, MOReLConfig, TD3BCConfig, baseline_config
 from p3bench.baselines.mopo import MixedReplayBuffer, model_vec_env, train_mopo
 from p3bench.baselines.morel import (
+    behavior_clone_ppo_actor,
     dataset_max_disagreement,
+    discounted_returns,
     halting_threshold,
     pessimistic_vec_env,
     train_morel,
+    warm_up_value_function,
 )
 from p3bench.baselines.td3bc import train_td3bc
 from p3bench.cli import main
@@ -262,6 +265,42 @@ def test_morel_threshold_is_the_dataset_maximum_and_halting_is_exact_with_the_pe
         halting_threshold(largest, 0.0)
 
 
+def test_discounted_returns_end_at_each_episode_and_mark_unfinished_ones():
+    rewards = np.array([[1.0, 1.0], [2.0, 1.0], [3.0, 1.0]])
+    dones = np.array([[False, False], [True, False], [False, True]])
+    returns, complete = discounted_returns(rewards, dones, 0.5)
+    np.testing.assert_allclose(returns, [[2.0, 1.75], [2.0, 1.5], [3.0, 1.0]])
+    np.testing.assert_array_equal(complete, [[True, True], [True, True], [False, True]])
+
+
+def test_morel_value_warmup_predicts_the_cloned_policys_returns_better_than_a_cold_critic():
+    from stable_baselines3 import PPO
+
+    # reward 1 + s_0 and the state stays put, horizon 3, gamma 0.5: from s the returns-to-go are
+    # (1 + s_0) (1.75, 1.5, 1), so the least-squares value of s (time is not observed) is (1 + s_0) 4.25 / 3
+    model = AnalyticModel(2, 1, lambda s, a: 1.0 + s[:, 0])
+    data = _dataset(length=400)
+    config = MOReLConfig(envs=16, horizon=3, hidden_sizes=(32, 32))
+    env = pessimistic_vec_env(model, "halfcheetah", data.initial_observations, config, 1.0, "cpu")
+    agent = PPO("MlpPolicy", env, gamma=0.5, policy_kwargs={"net_arch": [32, 32]}, seed=0, device="cpu")
+    behavior_clone_ppo_actor(agent, TransitionTensors.from_dataset(data), 100, 64, 0)
+    starts = torch.as_tensor(data.initial_observations)
+    truth = (1.0 + starts[:, 0]) * 4.25 / 3.0
+
+    def error() -> float:
+        with torch.no_grad():
+            return float(((agent.policy.predict_values(starts)[:, 0] - truth) ** 2).mean())
+
+    actor = [parameter.clone() for parameter in agent.policy.action_net.parameters()]
+    cold = error()
+    loss, model_steps = warm_up_value_function(agent, env, 30, 1500, 128, 0)
+    warmed = error()
+    assert warmed < 0.02 * cold and warmed < 0.01 * float(truth.var())
+    assert model_steps == 30 * 16 and np.isfinite(loss)  # (the targets' own spread within a state stays)
+    for before, after in zip(actor, agent.policy.action_net.parameters(), strict=True):
+        assert torch.equal(before, after)  # only the critic moved: the cloned actor is untouched
+
+
 def test_morel_ppo_improves_on_its_behaviour_cloned_start(tmp_path):
     # reward a, disagreement |a|: the data's actions lie in [-0.5, 0.5], so the threshold (pessimism 1) is
     # max |a| ~ 0.5; BC starts at the data's mean action 0 (reward 0); the best policy sits just below 0.5
@@ -289,6 +328,9 @@ def test_morel_ppo_improves_on_its_behaviour_cloned_start(tmp_path):
     threshold = members[0]["threshold"]
     assert threshold == pytest.approx(extra["max_disagreement"]) and threshold == pytest.approx(0.5, abs=0.01)
     assert members[0]["behavior_cloning_loss"] < 0.1  # the clone fits the data's mean action
+    # the critic was warmed on one horizon of every lane before PPO, and those model steps are counted
+    assert members[0]["value_warmup_model_steps"] == config.horizon * config.envs
+    assert members[0]["model_steps"] > members[0]["value_warmup_model_steps"]
     action = policies[0].deterministic_action(torch.as_tensor(data.observations))[:, 0].detach()
     per_step = torch.where(action.abs() > threshold, torch.full_like(action, -5.0), action)
     assert float(per_step.mean()) > 0.1  # the cloned start (mean action ~0) earns about 0 per step
