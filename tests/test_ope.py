@@ -176,3 +176,16 @@ def test_ope_check_refuses_bad_input_before_work(capsys, p3bench_home):
     assert main(["ope-check", "hopper", "--estimators", "lstdq;fqe-quick:gamma=0.9"]) == 1
     assert "different discounts" in capsys.readouterr().err
     assert not (p3bench_home / "ope-check").exists()
+
+
+def test_lstdq_values_stay_within_the_rewards_bounds():
+    dataset = _small_dataset(seed=5, length=200)
+    dataset.rewards = np.random.default_rng(5).uniform(0.0, 1.0, 200).astype(np.float32)
+    actor = random_actor(11, 3, count=6, seed=7, scale=3.0)  # actions far from the data's: extrapolation
+    loose = LSTDQConfig(features=128, transitions=None, ridge=1e-8, gamma=0.9, clip_to_reward_bounds=False)
+    unclipped = lstdq_values(dataset, actor, loose, progress=False)
+    bounded = lstdq_values(
+        dataset, actor, LSTDQConfig(features=128, transitions=None, ridge=1e-8, gamma=0.9), progress=False
+    )
+    assert ((bounded.values >= 0.0) & (bounded.values <= 10.0 + 1e-6)).all()
+    assert not ((unclipped.values >= 0.0) & (unclipped.values <= 10.0)).all()  # the unclipped fit leaves them

@@ -43,6 +43,9 @@ class LSTDQConfig:
     :param bandwidth: the kernel width in standardized input units, as a multiple of ``sqrt(input dim)`` (the
         typical distance between two standardized inputs grows with it): ``W ~ N(0, 1 / (bandwidth^2 dim))``.
     :param repeats: independent feature draws whose ``V_hat`` are averaged (less variance from the draw).
+    :param clip_to_reward_bounds: clip each ``Q_i(s0, pi_i(s0))`` into ``[min r, max r] / (1 - gamma)`` of the
+        data, where every policy's true value lies: a linear fit extrapolates without bound on actions the data
+        never took (the bench measured -861 for a true 171).
     :param ridge: ``lambda``, relative to the mean diagonal of ``Phi^T Phi / n`` (keeps ``A_i`` invertible
         where the data do not excite a feature).
     :param transitions: transitions used (a seeded subsample; ``None``: all).
@@ -54,6 +57,7 @@ class LSTDQConfig:
     features: int = 1024
     bandwidth: float = 2.0
     repeats: int = 1
+    clip_to_reward_bounds: bool = True
     ridge: float = 1e-3
     transitions: int | None = 200_000
     gamma: float = 0.99
@@ -192,6 +196,7 @@ def _lstdq_once(
             joined.mean(0), joined.std(0), config.features, config.bandwidth, seed * 1009 + repeat
         )
     n = observations.shape[0]
+    bounds = (float(rewards.min()) / (1 - config.gamma), float(rewards.max()) / (1 - config.gamma))
     phi = features(observations, actions)  # [n, d], shared by every policy
     d = phi.shape[1]
     # products in float32 (the GEMMs), sums and the solve in float64: A_i can be ill-conditioned
@@ -218,7 +223,10 @@ def _lstdq_once(
         weights = torch.linalg.solve(system, b.expand(m, -1).unsqueeze(-1)).squeeze(-1).float()  # [m, d]
         starts = initial.expand(m, -1, -1)
         start_features = features(starts, _act(actor, policies, starts))  # [m, S, d]
-        values[policies] = (start_features @ weights.unsqueeze(-1)).squeeze(-1).mean(1).double().cpu()
+        start_values = (start_features @ weights.unsqueeze(-1)).squeeze(-1)  # [m, S]: Q_i(s0, pi_i(s0))
+        if config.clip_to_reward_bounds:  # a fixed point lies in [min r, max r] / (1 - gamma)
+            start_values = start_values.clamp(bounds[0], bounds[1])
+        values[policies] = start_values.mean(1).double().cpu()
     return LSTDQResult(
         values=values.numpy(),
         config=config,
