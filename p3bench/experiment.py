@@ -13,69 +13,49 @@ model: they use the cached one, when it exists, only to give their pool model ob
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-import torch
-
-from p3bench.baselines import BASELINES, MODEL_BASED, BaselineResult, baseline_config, train_baseline
+from p3bench.baselines import BASELINES, baseline_config
 from p3bench.common.checks import check_device, check_seed
-from p3bench.data.registry import load_dataset
-from p3bench.dynamics.config import get_preset
-from p3bench.dynamics.training import METADATA_FILE, load_model, load_or_train, model_directory
 from p3bench.errors import P3BenchError
-from p3bench.p3.algorithm import ParetoPolicyPool, PoolResult
-from p3bench.p3.config import p3_config
-from p3bench.p3.diagnostics import guided_outcome, stage_shares
-from p3bench.p3.pool import save_pool
-from p3bench.pools import save_module_pool
-from p3bench.runs import (
-    RUN_RECORD,
-    failures_recorded,
-    finish_record,
-    read_record,
-    run_directory,
-    run_id,
-    start_record,
+from p3bench.pipeline import (
+    PRESET_DATASET_SIZE,
+    DataInput,
+    LearnerInput,
+    ModelInput,
+    RunOutcome,
+    data_stage,
+    learner_id,
+    learner_stage,
+    model_stage,
+    needs_model,
 )
+from p3bench.runs import RUN_RECORD, read_record, run_directory
 from p3bench.tasks import unknown_name_error
 
-#: Transitions of the locally built dataset that each preset uses (None: the dataset's default size).
-PRESET_DATASET_SIZE: dict[str, int | None] = {"paper": None, "quick": 50_000}
 ALGORITHMS = ("p3", "scalarized", *BASELINES)
 
-
-@dataclass(frozen=True)
-class RunOutcome:
-    """A finished run: its directory, the learner's result (P3's :class:`PoolResult` or a baseline's
-    :class:`~baselines.common.BaselineResult`) and the run record."""
-
-    directory: Path
-    result: PoolResult | BaselineResult
-    record: dict[str, Any]
+__all__ = ["ALGORITHMS", "PRESET_DATASET_SIZE", "RunOutcome", "check_learner", "run_learner"]
 
 
-def _dataset_record(dataset_name: str, dataset: Any) -> dict[str, Any]:
-    return {
-        "name": dataset_name,
-        "content_hash": dataset.content_hash(),
-        "size": len(dataset),
-        "source": dataset.metadata.get("source"),
-        "behavior_normalized_score": dataset.metadata.get("behavior_normalized_score"),
-        "generator_version": dataset.metadata.get("generator_version"),
-    }
-
-
-def _variant_suffix(overrides: dict[str, Any]) -> str:
-    """The part of a baseline's run id that names a non-default sweep choice: ``-sweep``, ``-lambda0.3``."""
-    if overrides.get("sweep") is not None:
-        return "-sweep"
-    for key, label in (("uncertainty_penalty", "lambda"), ("pessimism", "pessimism")):
-        if key in overrides:
-            return f"-{label}{overrides[key]:g}"
-    return ""
+def check_learner(
+    algorithm: str,
+    dataset_name: str,
+    preset: str,
+    seed: int,
+    device: str,
+    overrides: dict[str, Any],
+) -> None:
+    """Everything about a learner's settings that can be checked before any data is built or model trained:
+    the algorithm, preset, seed, device and a baseline's config."""
+    if algorithm not in ALGORITHMS:
+        raise unknown_name_error("algorithm", algorithm, list(ALGORITHMS))
+    if preset not in PRESET_DATASET_SIZE:
+        raise unknown_name_error("preset", preset, list(PRESET_DATASET_SIZE))
+    check_seed(seed)
+    check_device(str(device))
+    if algorithm in BASELINES:
+        baseline_config(algorithm, dataset_name, preset, **overrides)
 
 
 def run_learner(
@@ -91,6 +71,8 @@ def run_learner(
 ) -> RunOutcome:
     """Run a learner (P3, its scalarization ablation, or a baseline) on a dataset; return its directory and pool.
 
+    The data, model and learner stages of :mod:`p3bench.pipeline`, in order (the sweep calls the same).
+
     :param overrides: the learner's config fields to change (recorded in the run record): P3's
         (:class:`~p3bench.p3.config.P3Config`) or the baseline's (:mod:`baselines.config`, e.g.
         ``{"uncertainty_penalty": 0.3}``, ``{"sweep": (0.1, 0.3, 0.5)}``, ``{"updates": 5000}``,
@@ -98,19 +80,9 @@ def run_learner(
     :param model_overrides: ensemble config fields to change, e.g. ``{"max_minutes": 30}`` to cap training.
     :param dataset_size: size of the locally built dataset (default: the preset's).
     """
-    if algorithm not in ALGORITHMS:
-        raise unknown_name_error("algorithm", algorithm, list(ALGORITHMS))
-    if preset not in PRESET_DATASET_SIZE:
-        raise unknown_name_error("preset", preset, list(PRESET_DATASET_SIZE))
-    check_seed(seed)
-    check_device(str(device))
     overrides = dict(overrides or {})
-    baseline = algorithm in BASELINES
-    # a baseline's settings are checked before any data is built or model trained
-    config: Any = baseline_config(algorithm, dataset_name, preset, **overrides) if baseline else None
-    identifier = run_id(algorithm, dataset_name, preset, seed, dataset_size)
-    if baseline:
-        identifier += _variant_suffix(overrides)
+    check_learner(algorithm, dataset_name, preset, seed, device, overrides)
+    identifier = learner_id(algorithm, dataset_name, preset, seed, dataset_size, overrides)
     directory = run_directory(identifier)
     checkpoint = directory / "checkpoint.pt"
     status = read_record(directory).get("status") if (directory / RUN_RECORD).exists() else None
@@ -127,155 +99,12 @@ def run_learner(
             + ".",
             "pass --resume to continue it, or delete that directory to start afresh.",
         )
-    if dataset_size is None and "@" not in dataset_name:
-        dataset_size = PRESET_DATASET_SIZE[preset]
-    dataset = load_dataset(dataset_name, size=dataset_size, build_if_missing=True)
-    env = dataset.metadata.get("env") or dataset_name.split("-")[0]
-    start = time.perf_counter()
-    model_config = get_preset(preset, **(model_overrides or {}))
-    if baseline and algorithm not in MODEL_BASED:
-        # model-free: use the shared model only if it is already cached (for the pool's model objectives)
-        cached = model_directory(dataset, model_config, seed)
-        trained = load_model(cached, device, dataset) if (cached / METADATA_FILE).exists() else None
-    else:
-        trained = load_or_train(dataset, model_config, seed=seed, device=device)
-    model = trained.model if trained is not None else None
-    model_record = {"directory": str(trained.directory), **trained.metadata} if trained is not None else None
-    model_seconds = time.perf_counter() - start
-    if baseline:
-        return _run_baseline(
-            algorithm,
-            config,
-            dataset_name,
-            dataset,
-            env,
-            model,
-            model_record,
-            model_seconds,
-            preset,
-            seed,
-            device,
-            resume,
-            directory,
-            identifier,
+    data = data_stage(DataInput(dataset_name, preset, dataset_size))
+    model = model_stage(
+        ModelInput(
+            data, preset, seed, device, train=needs_model(algorithm), overrides=dict(model_overrides or {})
         )
-    config = p3_config(
-        env, preset, **overrides, **({"scalarization": True} if algorithm == "scalarized" else {})
     )
-    record = start_record(
-        directory,
-        _record_start(
-            identifier, algorithm, preset, seed, device, dataset_name, dataset, model_record, config
-        ),
+    return learner_stage(
+        LearnerInput(algorithm, data, model, preset, seed, device, resume, dataset_size, overrides)
     )
-    learner = ParetoPolicyPool(dataset, env, model, config, seed, device=device, checkpoint_path=checkpoint)
-    with failures_recorded(directory, record):
-        result = learner.run(resume=resume)
-        save_pool(directory, result)
-    record = finish_record(
-        directory,
-        record,
-        budget={
-            "updates_per_policy": config.updates_per_policy,
-            "total_updates": config.total_updates,
-            "model_steps": result.model_steps,
-            "model_tflop": model.step_flops(result.model_steps) / 1e12,
-            "real_steps": 0,
-            "learner_wall_seconds": result.wall_seconds,
-            "model_wall_seconds": model_seconds,
-        },
-        pool_size=len(result.entries),
-        stage_shares=stage_shares(result.history),
-        guided_outcome=guided_outcome(result.history, config.psi) if not config.scalarization else {},
-        behavior_cloning_loss=result.behavior_cloning_loss,
-    )
-    return RunOutcome(directory, result, record)
-
-
-def _record_start(
-    identifier: str,
-    algorithm: str,
-    preset: str,
-    seed: int,
-    device: str,
-    dataset_name: str,
-    dataset: Any,
-    model_record: dict[str, Any] | None,
-    config: Any,
-) -> dict[str, Any]:
-    """What every run records when it starts, whatever the learner."""
-    return {
-        "run_id": identifier,
-        "algorithm": algorithm,
-        "preset": preset,
-        "seed": seed,
-        "device": device,
-        "dataset": _dataset_record(dataset_name, dataset),
-        "model": model_record,
-        "config": config.as_dict(),
-        "torch_threads": torch.get_num_threads(),
-    }
-
-
-def _run_baseline(
-    algorithm: str,
-    config: Any,
-    dataset_name: str,
-    dataset: Any,
-    env: str,
-    model: Any,
-    model_record: dict[str, Any] | None,
-    model_seconds: float,
-    preset: str,
-    seed: int,
-    device: str,
-    resume: bool,
-    directory: Path,
-    identifier: str,
-) -> RunOutcome:
-    """The baseline half of :func:`run_learner`: the same record, a ``modules`` pool, the budget spent."""
-    directory.mkdir(parents=True, exist_ok=True)
-    record = start_record(
-        directory,
-        _record_start(
-            identifier, algorithm, preset, seed, device, dataset_name, dataset, model_record, config
-        ),
-    )
-    with failures_recorded(directory, record):
-        result = train_baseline(
-            algorithm, dataset, env, model, config, seed, device, directory / "checkpoint.pt", resume
-        )
-        save_module_pool(
-            directory,
-            result.policies,
-            result.entries,
-            algorithm=algorithm,
-            model_steps=result.model_steps,
-            **result.extra,
-        )
-    stopped_by = sorted({member["stopped_by"] for member in result.members})
-    record = finish_record(
-        directory,
-        record,
-        budget={
-            "unit": {
-                "mopo": "SAC gradient steps",
-                "morel": "PPO iterations",
-                "td3bc": "gradient steps",
-                "bc": "gradient steps",
-            }[algorithm],
-            "updates_per_policy": config.updates,
-            "budget_minutes": config.budget_minutes,
-            "total_updates": result.updates,
-            "updates_by_policy": [member["updates"] for member in result.members],
-            "model_steps": result.model_steps,
-            "real_steps": 0,
-            "learner_wall_seconds": result.wall_seconds,
-            "model_wall_seconds": model_seconds,
-            "stopped_by": stopped_by[0] if len(stopped_by) == 1 else stopped_by,
-            "stopped_by_policy": [member["stopped_by"] for member in result.members],
-        },
-        pool_size=len(result.entries),
-        **result.extra,
-    )
-    return RunOutcome(directory, result, record)

@@ -1,0 +1,542 @@
+"""The chain of one (dataset, seed) cell as five named stages: data, model, learner, evaluation, selection.
+
+Each stage is a function with one typed input and one typed output (frozen dataclasses) and its own resume
+rule, ``done(input)``: the stage's output files exist and are intact, so a rerun skips it. ``p3bench run``
+(:func:`p3bench.experiment.run_learner`) and ``p3bench sweep`` (:mod:`p3bench.sweep`, every executor) call the
+same functions; only the order and the skipping are theirs.
+
+- **data**: the dataset file in the cache (built when missing); done when the file is there and verifies.
+- **model**: the dynamics ensemble of (dataset, config, seed), trained or loaded; done when its
+  ``metadata.json`` and weights exist. Model-free learners ask for the cached model only (``train=False``).
+- **learner**: one learner's run directory (``run.json``, ``pool.json``, the pool's weights); done when the
+  record says ``complete`` and the pool files are there.
+- **evaluation**: ``evaluation.json`` beside the pool; done when it parses and matches the pool and settings.
+- **selection**: the offline choice (FQE) of every learner of a cell, with held-out and online beside it, in
+  one JSON file; done when it lists exactly the current evaluations (by their content hash).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from p3bench.baselines import BASELINES, MODEL_BASED, BaselineResult, baseline_config, train_baseline
+from p3bench.common.files import read_json, write_json
+from p3bench.data.build import build_dataset, is_built, plan_build
+from p3bench.data.dataset import OfflineDataset
+from p3bench.data.names import parse_dataset_name
+from p3bench.data.registry import dataset_path, load_dataset
+from p3bench.dynamics.config import get_preset
+from p3bench.dynamics.training import (
+    METADATA_FILE,
+    MODEL_FILE,
+    TrainedModel,
+    load_model,
+    load_or_train,
+    model_directory,
+)
+from p3bench.evaluation.fqe import fqe_config
+from p3bench.evaluation.run import EVALUATION_FILE, evaluate_run
+from p3bench.p3.algorithm import ParetoPolicyPool, PoolResult
+from p3bench.p3.config import p3_config
+from p3bench.p3.diagnostics import guided_outcome, stage_shares
+from p3bench.p3.pool import save_pool
+from p3bench.pools import MODULE_WEIGHTS, POOL_FILE, save_module_pool
+from p3bench.runs import RUN_RECORD, failures_recorded, finish_record, run_directory, run_id, start_record
+
+#: Transitions of the locally built dataset that each preset uses (None: the dataset's default size).
+PRESET_DATASET_SIZE: dict[str, int | None] = {"paper": None, "quick": 50_000}
+#: The pool weights of each pool kind (``pool.json``'s ``kind``).
+POOL_WEIGHTS = {"flat_mlp": "pool.pt", "modules": MODULE_WEIGHTS}
+SELECTION_RULES = ("fqe", "held_out", "online")
+#: The selection stage's file beside a single run (a sweep writes one per cell under its results).
+SELECTION_FILE = "selection.json"
+#: The budget unit each baseline records.
+BASELINE_UNITS = {
+    "mopo": "SAC gradient steps",
+    "morel": "PPO iterations",
+    "td3bc": "gradient steps",
+    "bc": "gradient steps",
+}
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """A finished run: its directory, the learner's result (P3's :class:`PoolResult` or a baseline's
+    :class:`~baselines.common.BaselineResult`) and the run record."""
+
+    directory: Path
+    result: PoolResult | BaselineResult
+    record: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A named stage: ``run(input) -> output`` and its resume rule ``done(input)``."""
+
+    name: str
+    run: Callable[[Any], Any]
+    done: Callable[[Any], bool]
+
+
+# --- data ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DataInput:
+    """The dataset of a chain.
+
+    :param name: ``hopper-random``, ``hopper-medium@d4rl``.
+    :param preset: the run preset, whose dataset size applies when ``size`` is ``None``.
+    :param size: transitions of the locally built dataset chosen by hand (part of the run id), or ``None``.
+    :param workers: collection processes of a build (default: the builder's; 1 inside a sweep's chain).
+    """
+
+    name: str
+    preset: str
+    size: int | None = None
+    workers: int | None = None
+
+    @property
+    def build_size(self) -> int | None:
+        """The size the cache is asked for: the chosen one, else the preset's (imports: their own)."""
+        if self.size is None and "@" not in self.name:
+            return PRESET_DATASET_SIZE[self.preset]
+        return self.size
+
+
+@dataclass(frozen=True)
+class DataOutput:
+    """The loaded dataset (verified against its content hash)."""
+
+    name: str
+    dataset: OfflineDataset
+
+    @property
+    def env(self) -> str:
+        return self.dataset.metadata.get("env") or self.name.split("-")[0]
+
+
+def data_done(spec: DataInput) -> bool:
+    """The dataset file is in the cache and intact (a built file is verified, an import must exist)."""
+    name = parse_dataset_name(spec.name)
+    if name.source is not None:
+        return dataset_path(name).exists()
+    return is_built(plan_build(name, spec.build_size))
+
+
+def data_stage(spec: DataInput) -> DataOutput:
+    """Build the dataset when it is missing (with ``spec.workers``), then load it."""
+    if parse_dataset_name(spec.name).source is None and not data_done(spec):
+        build_dataset(spec.name, spec.build_size, workers=spec.workers)
+    return DataOutput(spec.name, load_dataset(spec.name, size=spec.build_size, build_if_missing=True))
+
+
+# --- model -----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ModelInput:
+    """The dynamics ensemble of a chain.
+
+    :param train: train it when it is not cached; ``False`` (model-free learners): use it only if cached.
+    :param overrides: ensemble config fields to change (e.g. ``{"max_epochs": 16}``).
+    """
+
+    data: DataOutput
+    preset: str
+    seed: int
+    device: str = "cpu"
+    train: bool = True
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    progress: bool = True
+
+    @property
+    def directory(self) -> Path:
+        config = get_preset(self.preset, **dict(self.overrides))
+        return model_directory(self.data.dataset, config, self.seed)
+
+
+@dataclass(frozen=True)
+class ModelOutput:
+    """The model (``None`` when a model-free learner found none cached) and the seconds the stage took."""
+
+    trained: TrainedModel | None
+    seconds: float
+
+    @property
+    def model(self) -> Any:
+        return self.trained.model if self.trained is not None else None
+
+    @property
+    def record(self) -> dict[str, Any] | None:
+        """What a run record says about its model."""
+        if self.trained is None:
+            return None
+        return {"directory": str(self.trained.directory), **self.trained.metadata}
+
+
+def model_done(spec: ModelInput) -> bool:
+    """The model's weights and its ``metadata.json`` (written last) exist."""
+    return (spec.directory / METADATA_FILE).exists() and (spec.directory / MODEL_FILE).exists()
+
+
+def model_stage(spec: ModelInput) -> ModelOutput:
+    """Load the cached model, or train it (resuming an interrupted training) when ``spec.train``."""
+    start = time.perf_counter()
+    config = get_preset(spec.preset, **dict(spec.overrides))
+    if spec.train:
+        trained = load_or_train(
+            spec.data.dataset, config, seed=spec.seed, device=spec.device, progress=spec.progress
+        )
+    else:
+        trained = load_model(spec.directory, spec.device, spec.data.dataset) if model_done(spec) else None
+    return ModelOutput(trained, time.perf_counter() - start)
+
+
+# --- learner ---------------------------------------------------------------------------------------------
+
+
+def variant_suffix(overrides: Mapping[str, Any]) -> str:
+    """The part of a baseline's run id that names a non-default sweep choice: ``-sweep``, ``-lambda0.3``."""
+    if overrides.get("sweep") is not None:
+        return "-sweep"
+    for key, label in (("uncertainty_penalty", "lambda"), ("pessimism", "pessimism")):
+        if key in overrides:
+            return f"-{label}{overrides[key]:g}"
+    return ""
+
+
+def learner_id(
+    algorithm: str,
+    dataset_name: str,
+    preset: str,
+    seed: int,
+    dataset_size: int | None,
+    overrides: Mapping[str, Any],
+) -> str:
+    """The run id of a learner in a chain (a baseline's sweep choice is part of it)."""
+    identifier = run_id(algorithm, dataset_name, preset, seed, dataset_size)
+    return identifier + (variant_suffix(overrides) if algorithm in BASELINES else "")
+
+
+def needs_model(algorithm: str) -> bool:
+    """Whether the learner trains the model when it is missing (P3, scalarized, MOPO, MOReL)."""
+    return algorithm not in BASELINES or algorithm in MODEL_BASED
+
+
+@dataclass(frozen=True)
+class LearnerInput:
+    """One learner of a chain.
+
+    :param dataset_size: the hand-chosen size (part of the run id), as in :class:`DataInput`.
+    :param resume: continue from the run's checkpoint (a complete run is only re-saved).
+    :param overrides: the learner's config fields to change (P3's or the baseline's).
+    """
+
+    algorithm: str
+    data: DataOutput
+    model: ModelOutput
+    preset: str
+    seed: int
+    device: str = "cpu"
+    resume: bool = False
+    dataset_size: int | None = None
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def identifier(self) -> str:
+        return learner_id(
+            self.algorithm, self.data.name, self.preset, self.seed, self.dataset_size, self.overrides
+        )
+
+    @property
+    def directory(self) -> Path:
+        return run_directory(self.identifier)
+
+
+def pool_files(directory: Path) -> list[str]:
+    """The file names of a run's pool (``pool.json`` and its weights), or ``[]`` when ``pool.json`` is not
+    readable."""
+    try:
+        kind = read_json(directory / POOL_FILE).get("kind", "flat_mlp")
+    except (OSError, json.JSONDecodeError):
+        return []
+    return [POOL_FILE, POOL_WEIGHTS.get(kind, "pool.pt")]
+
+
+def learner_done(directory: Path) -> bool:
+    """The run's record says ``complete`` and its pool files (``pool.json``, weights) are there."""
+    try:
+        complete = read_json(directory / RUN_RECORD).get("status") == "complete"
+    except (OSError, json.JSONDecodeError):
+        return False
+    files = pool_files(directory)
+    return complete and bool(files) and all((directory / name).exists() for name in files)
+
+
+def learner_config(
+    algorithm: str, dataset_name: str, env: str, preset: str, overrides: Mapping[str, Any]
+) -> Any:
+    """The learner's config: a baseline's (:func:`~p3bench.baselines.config.baseline_config`) or P3's."""
+    if algorithm in BASELINES:
+        return baseline_config(algorithm, dataset_name, preset, **dict(overrides))
+    extra = {"scalarization": True} if algorithm == "scalarized" else {}
+    return p3_config(env, preset, **dict(overrides), **extra)
+
+
+def _dataset_record(data: DataOutput) -> dict[str, Any]:
+    dataset = data.dataset
+    return {
+        "name": data.name,
+        "content_hash": dataset.content_hash(),
+        "size": len(dataset),
+        "source": dataset.metadata.get("source"),
+        "behavior_normalized_score": dataset.metadata.get("behavior_normalized_score"),
+        "generator_version": dataset.metadata.get("generator_version"),
+    }
+
+
+def learner_stage(spec: LearnerInput) -> RunOutcome:
+    """Train the learner (or continue it), save its pool and write its run record."""
+    directory, identifier = spec.directory, spec.identifier
+    config = learner_config(spec.algorithm, spec.data.name, spec.data.env, spec.preset, spec.overrides)
+    directory.mkdir(parents=True, exist_ok=True)
+    record = start_record(
+        directory,
+        {
+            "run_id": identifier,
+            "algorithm": spec.algorithm,
+            "preset": spec.preset,
+            "seed": spec.seed,
+            "device": spec.device,
+            "dataset": _dataset_record(spec.data),
+            "model": spec.model.record,
+            "config": config.as_dict(),
+            "torch_threads": torch.get_num_threads(),
+        },
+    )
+    if spec.algorithm in BASELINES:
+        return _train_baseline(spec, config, directory, record)
+    model = spec.model.model
+    learner = ParetoPolicyPool(
+        spec.data.dataset,
+        spec.data.env,
+        model,
+        config,
+        spec.seed,
+        device=spec.device,
+        checkpoint_path=directory / "checkpoint.pt",
+    )
+    with failures_recorded(directory, record):
+        result = learner.run(resume=spec.resume)
+        save_pool(directory, result)
+    record = finish_record(
+        directory,
+        record,
+        budget={
+            "updates_per_policy": config.updates_per_policy,
+            "total_updates": config.total_updates,
+            "model_steps": result.model_steps,
+            "model_tflop": model.step_flops(result.model_steps) / 1e12,
+            "real_steps": 0,
+            "learner_wall_seconds": result.wall_seconds,
+            "model_wall_seconds": spec.model.seconds,
+        },
+        pool_size=len(result.entries),
+        stage_shares=stage_shares(result.history),
+        guided_outcome=guided_outcome(result.history, config.psi) if not config.scalarization else {},
+        behavior_cloning_loss=result.behavior_cloning_loss,
+    )
+    return RunOutcome(directory, result, record)
+
+
+def _train_baseline(spec: LearnerInput, config: Any, directory: Path, record: dict[str, Any]) -> RunOutcome:
+    """The baseline half of :func:`learner_stage`: a ``modules`` pool and the budget spent."""
+    with failures_recorded(directory, record):
+        result = train_baseline(
+            spec.algorithm,
+            spec.data.dataset,
+            spec.data.env,
+            spec.model.model,
+            config,
+            spec.seed,
+            spec.device,
+            directory / "checkpoint.pt",
+            spec.resume,
+        )
+        save_module_pool(
+            directory,
+            result.policies,
+            result.entries,
+            algorithm=spec.algorithm,
+            model_steps=result.model_steps,
+            **result.extra,
+        )
+    stopped_by = sorted({member["stopped_by"] for member in result.members})
+    record = finish_record(
+        directory,
+        record,
+        budget={
+            "unit": BASELINE_UNITS[spec.algorithm],
+            "updates_per_policy": config.updates,
+            "budget_minutes": config.budget_minutes,
+            "total_updates": result.updates,
+            "updates_by_policy": [member["updates"] for member in result.members],
+            "model_steps": result.model_steps,
+            "real_steps": 0,
+            "learner_wall_seconds": result.wall_seconds,
+            "model_wall_seconds": spec.model.seconds,
+            "stopped_by": stopped_by[0] if len(stopped_by) == 1 else stopped_by,
+            "stopped_by_policy": [member["stopped_by"] for member in result.members],
+        },
+        pool_size=len(result.entries),
+        **result.extra,
+    )
+    return RunOutcome(directory, result, record)
+
+
+# --- evaluation ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EvaluationInput:
+    """The evaluation of one run's pool (:func:`~p3bench.evaluation.run.evaluate_run`'s settings).
+
+    :param dataset: the run's dataset when already loaded (default: found from ``run.json``).
+    """
+
+    directory: Path
+    episodes: int = 10
+    selection_episodes: int = 3
+    fqe_preset: str = "paper"
+    device: str = "cpu"
+    seed: int = 0
+    workers: int | None = None
+    dataset: OfflineDataset | None = None
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class EvaluationOutput:
+    """``evaluation.json``'s path and content."""
+
+    path: Path
+    payload: dict[str, Any]
+
+
+def evaluation_done(spec: EvaluationInput) -> bool:
+    """``evaluation.json`` parses and belongs to this pool (its size) and these settings (E, K, seed, FQE)."""
+    try:
+        payload = read_json(spec.directory / EVALUATION_FILE)
+        entries = read_json(spec.directory / POOL_FILE).get("entries", [])
+    except (OSError, json.JSONDecodeError):
+        return False
+    wanted = json.loads(json.dumps(fqe_config(spec.fqe_preset).as_dict()))
+    return (
+        payload.get("run") == spec.directory.name
+        and payload.get("pool_size") == len(entries)
+        and payload.get("episodes") == spec.episodes
+        and payload.get("selection_episodes") == spec.selection_episodes
+        and payload.get("seed") == spec.seed
+        and (payload.get("fqe") or {}).get("config") == wanted
+    )
+
+
+def evaluation_stage(spec: EvaluationInput) -> EvaluationOutput:
+    """Score the pool in the real environment, run FQE and the selections; write ``evaluation.json``."""
+    payload = evaluate_run(
+        spec.directory,
+        spec.episodes,
+        spec.selection_episodes,
+        spec.fqe_preset,
+        spec.device,
+        spec.seed,
+        spec.workers,
+        dataset=spec.dataset,
+        progress=spec.progress,
+    )
+    return EvaluationOutput(spec.directory / EVALUATION_FILE, payload)
+
+
+# --- selection -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SelectionInput:
+    """The runs of a cell whose evaluations the selection summarizes, and the file it writes.
+
+    :param runs: run directories, each holding ``evaluation.json``.
+    """
+
+    runs: tuple[Path, ...]
+    path: Path
+
+
+@dataclass(frozen=True)
+class SelectionOutput:
+    """The selection file and its rows (one per run: the policy each rule picks and its reported score)."""
+
+    path: Path
+    rows: tuple[dict[str, Any], ...]
+
+
+def _file_hash(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def selection_done(spec: SelectionInput) -> bool:
+    """The selection file parses and lists exactly these runs' current ``evaluation.json`` (by hash)."""
+    try:
+        written = read_json(spec.path)
+        wanted = {run.name: _file_hash(run / EVALUATION_FILE) for run in spec.runs}
+    except (OSError, json.JSONDecodeError):
+        return False
+    return {row["run"]: row["evaluation_sha256"] for row in written.get("rows", [])} == wanted
+
+
+def selection_stage(spec: SelectionInput) -> SelectionOutput:
+    """For every run: the policy that offline selection (FQE) picks, with held-out and online beside it, the
+    pool's oracle best, and the real steps each rule spent choosing; written to ``spec.path``."""
+    rows = []
+    for run in spec.runs:
+        evaluation = read_json(run / EVALUATION_FILE)
+        record = read_json(run / RUN_RECORD)
+        selections = evaluation["selections"]
+        rows.append(
+            {
+                "run": run.name,
+                "algorithm": record.get("algorithm"),
+                "seed": record.get("seed"),
+                "dataset": (record.get("dataset") or {}).get("name"),
+                "pool_size": evaluation["pool_size"],
+                "oracle_score": evaluation["pool"]["score_best"],
+                **{
+                    rule: {
+                        key: selections[rule].get(key)
+                        for key in ("policy", "score_mean", "score_std", "selection_real_steps")
+                    }
+                    for rule in SELECTION_RULES
+                },
+                "evaluation_sha256": _file_hash(run / EVALUATION_FILE),
+            }
+        )
+    write_json(spec.path, {"rules": list(SELECTION_RULES), "rows": rows})
+    return SelectionOutput(spec.path, tuple(rows))
+
+
+#: The chain, in order.
+STAGES = (
+    Stage("data", data_stage, data_done),
+    Stage("model", model_stage, model_done),
+    Stage("learner", learner_stage, lambda spec: learner_done(spec.directory)),
+    Stage("evaluation", evaluation_stage, evaluation_done),
+    Stage("selection", selection_stage, selection_done),
+)
