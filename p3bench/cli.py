@@ -50,6 +50,49 @@ AMOUNT = _number_type(float, 0, False, "a number above 0")
 #: A pool index.
 INDEX = _number_type(int, 0, True, "a pool index (a whole number >= 0)")
 
+
+def _list_type(item: Callable[[str], object], wanted: str) -> Callable[[str], tuple]:
+    """An argparse ``type=`` for ``a,b,c``: each item parsed by ``item``, at least one, none twice."""
+
+    def parse(text: str) -> tuple:
+        parts = [part.strip() for part in text.split(",")]
+        if not all(parts):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {wanted} (an empty item)")
+        values = tuple(item(part) for part in parts)
+        if len(set(values)) != len(values):
+            raise argparse.ArgumentTypeError(f"{text!r} names an item twice")
+        return values
+
+    return parse
+
+
+def _known_name(kind: str, names: Sequence[str]) -> Callable[[str], str]:
+    """An argparse ``type=`` that accepts one of ``names`` (with the closest name suggested otherwise)."""
+
+    def parse(text: str) -> str:
+        if text not in names:
+            from p3bench.tasks import unknown_name_error
+
+            raise argparse.ArgumentTypeError(unknown_name_error(kind, text, list(names)).problem)
+        return text
+
+    return parse
+
+
+def _datasets(text: str) -> tuple:
+    from p3bench.sweep import datasets_argument
+
+    try:
+        return datasets_argument(text)
+    except P3BenchError as error:
+        raise argparse.ArgumentTypeError(error.problem) from None
+
+
+#: Seeds of a sweep: ``0,1``.
+SEEDS = _list_type(SEED, "a list of seeds")
+#: A number >= 0 (GPUs per task).
+SHARE = _number_type(float, 0, True, "a number >= 0")
+
 #: Subcommands announced but not built yet (name: what it will do); each answers with a clear error.
 NOT_BUILT: dict[str, str] = {}
 
@@ -354,18 +397,27 @@ def command_run(arguments: argparse.Namespace) -> None:
         **({"overrides": overrides} if overrides else {}),
     )
     evaluation = None
-    if arguments.eval:
-        from p3bench.evaluation.run import evaluate_run
-
-        evaluation = evaluate_run(
-            outcome.directory,
-            arguments.episodes,
-            arguments.selection_episodes,
-            arguments.fqe_preset or arguments.preset,
-            arguments.device,
-            arguments.seed,
-            arguments.workers,
+    if arguments.eval:  # the evaluation and selection stages, as in the sweep
+        from p3bench.pipeline import (
+            SELECTION_FILE,
+            EvaluationInput,
+            SelectionInput,
+            evaluation_stage,
+            selection_stage,
         )
+
+        evaluation = evaluation_stage(
+            EvaluationInput(
+                outcome.directory,
+                arguments.episodes,
+                arguments.selection_episodes,
+                arguments.fqe_preset or arguments.preset,
+                arguments.device,
+                arguments.seed,
+                arguments.workers,
+            )
+        ).payload
+        selection_stage(SelectionInput((outcome.directory,), outcome.directory / SELECTION_FILE))
     if arguments.record:
         _record(str(outcome.directory), arguments.record, None, 1000, None, arguments.device)
     if arguments.algo in BASELINES:
@@ -504,6 +556,66 @@ def command_fqe_tradeoff(arguments: argparse.Namespace) -> None:
         ["critic", "steps", "seconds", "TFLOP", "rho", "tau", "regret@1"],
     )
     print(f"{payload['policies']} policies; written to {directory / TRADEOFF_FILE}")
+
+
+def command_sweep(arguments: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from p3bench.experiment import check_learner
+    from p3bench.sweep import SweepConfig, default_results, run_sweep
+
+    for dataset in arguments.datasets:  # every setting of every chain, before any work
+        for algorithm in arguments.algos:
+            check_learner(algorithm, dataset, arguments.preset, 0, arguments.device, {})
+        if "@" not in dataset:
+            from p3bench.data.build import plan_build
+
+            plan_build(dataset, arguments.size)
+    results = Path(arguments.results) if arguments.results else default_results()
+    _check_writable_directory(results, "--results")
+    config = SweepConfig(
+        datasets=arguments.datasets,
+        seeds=arguments.seeds,
+        results=results,
+        algorithms=arguments.algos,
+        preset=arguments.preset,
+        size=arguments.size,
+        executor=arguments.executor,
+        address=arguments.address,
+        workers=arguments.workers,
+        gpus=arguments.gpus,
+        device=arguments.device,
+        episodes=arguments.episodes,
+        selection_episodes=arguments.selection_episodes,
+        fqe_preset=arguments.fqe_preset,
+        baseline_budget=arguments.baseline_budget,
+        model_overrides=_model_caps(arguments),
+        refresh_seconds=arguments.refresh,
+    )
+    outcome = run_sweep(config, plan_only=arguments.plan)
+    if outcome.failed:
+        raise P3BenchError(
+            f"{len(outcome.failed)} of {len(outcome.plans)} cell(s) failed: "
+            + "; ".join(f"{result.cell}: {result.error}" for result in outcome.failed),
+            "see each cell's log under " + str(results / "logs") + ", then rerun the same command "
+            "(finished stages are skipped).",
+        )
+
+
+def _check_writable_directory(directory: object, option: str) -> None:
+    """Create ``directory`` and prove it writable, before any work (one line otherwise)."""
+    import tempfile
+    from pathlib import Path
+
+    try:
+        Path(directory).mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".write-check-"):
+            pass
+    except OSError as error:
+        raise P3BenchError(
+            f"{option} {directory} is not a writable directory ({error.strerror or type(error).__name__}).",
+            f"pass a directory you can write to {option}.",
+        ) from None
 
 
 def command_report(arguments: argparse.Namespace) -> None:
@@ -737,6 +849,64 @@ def build_parser() -> argparse.ArgumentParser:
     tradeoff.add_argument("--seed", type=SEED, default=0)
     tradeoff.set_defaults(function=command_fqe_tradeoff, writes_home=True)
 
+    from p3bench.experiment import ALGORITHMS
+    from p3bench.sweep import BASELINE_BUDGETS, DEFAULT_ALGORITHMS, EXECUTORS
+
+    sweep = commands.add_parser(
+        "sweep", help="every (dataset, seed) chain of a comparison; resumable; local processes or Ray"
+    )
+    sweep.add_argument(
+        "--datasets", type=_datasets, required=True, help="'all' (the 15) or NAME,NAME,... e.g. hopper-random"
+    )
+    sweep.add_argument(
+        "--algos",
+        type=_list_type(_known_name("algorithm", ALGORITHMS), "a list of algorithms"),
+        default=DEFAULT_ALGORITHMS,
+        help=f"learners of every chain (default: {','.join(DEFAULT_ALGORITHMS)})",
+    )
+    sweep.add_argument("--seeds", type=SEEDS, default=(0,), help="seeds, e.g. 0,1 (default: 0)")
+    sweep.add_argument(
+        "--preset",
+        type=_known_name("preset", ("paper", "quick")),
+        default="paper",
+        help="paper (Tables 3, 4) or quick (a smoke run)",
+    )
+    sweep.add_argument("--size", type=COUNT, default=None, help="dataset size (default: the preset's)")
+    sweep.add_argument(
+        "--executor", type=_known_name("executor", EXECUTORS), default="local", help="local (default) or ray"
+    )
+    sweep.add_argument("--address", default=None, help="ray: the cluster's head, e.g. HEAD_IP:6379")
+    sweep.add_argument(
+        "--results", default=None, help="where results are written (default: $P3BENCH_HOME/results)"
+    )
+    sweep.add_argument(
+        "--workers", type=COUNT, default=None, help="chains at a time (local: default and cap the CPUs)"
+    )
+    sweep.add_argument("--gpus", type=SHARE, default=0.0, help="ray: GPUs each chain declares (default: 0)")
+    sweep.add_argument("--device", default="cpu")
+    sweep.add_argument("--episodes", type=COUNT, default=10, help="real episodes per policy (the paper: 10)")
+    sweep.add_argument(
+        "--selection-episodes", type=COUNT, default=3, help="episodes held-out selection chooses on"
+    )
+    sweep.add_argument(
+        "--fqe-preset",
+        type=_known_name("FQE preset", ("paper", "quick")),
+        default="quick",
+        help="paper or quick (default: quick, as the comparison runs)",
+    )
+    sweep.add_argument(
+        "--baseline-budget",
+        type=_known_name("baseline budget", BASELINE_BUDGETS),
+        default="p3",
+        help="p3: baselines get ceil(P3's learner minutes), as the comparison runs; preset: their own",
+    )
+    _add_model_caps(sweep)
+    sweep.add_argument(
+        "--refresh", type=AMOUNT, default=5.0, help="seconds between redraws of the live table (default: 5)"
+    )
+    sweep.add_argument("--plan", action="store_true", help="print the plan (cells, cache, estimate) and stop")
+    sweep.set_defaults(function=command_sweep, writes_home=True)
+
     report = commands.add_parser("report", help="Tables 1 and 2 and Figs. 1/4, 5, 6 from stored results")
     report.add_argument(
         "runs", nargs="*", help="run ids or directories (default: every run under --runs-dir)"
@@ -777,6 +947,10 @@ def _check_before_work(arguments: argparse.Namespace) -> None:
         check_episodes(arguments.episodes, arguments.selection_episodes)
     if getattr(arguments, "writes_home", False):
         check_writable_home()
+    if getattr(arguments, "executor", None) is not None:
+        from p3bench.sweep import check_executor
+
+        check_executor(arguments.executor, arguments.address)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,826 @@
+"""``p3bench sweep``: every (dataset, seed) chain of a comparison, resumable, on this machine or a Ray cluster.
+
+A *cell* is one (dataset, seed) chain of the stages of :mod:`p3bench.pipeline`: data -> model -> every learner
+-> its evaluation, then the cell's offline selection. The driver plans the cells (what is cached, the core-hours
+their stages cost at measured rates), hands the unfinished ones to an executor and writes what each returns
+under the results directory:
+
+- ``local`` (default): one chain per core, each in its own spawned process with 1 torch thread; a process that
+  dies (``kill -9``, the out-of-memory killer) fails its cell within :data:`POLL_SECONDS`, the others go on.
+- ``ray``: each chain a Ray task with declared CPUs (and GPUs); Ray is imported only here, in
+  :func:`_run_on_ray` (``pip install "p3bench[ray]"``).
+
+Either way a chain returns its *results* (run records, pool files, evaluations and its log, as bytes), never its
+caches (datasets, models, checkpoints stay in the node's ``$P3BENCH_HOME``), and the driver writes them under
+``--results``: nodes need no shared file system, and ``p3bench report --runs-dir RESULTS`` reads the directory
+as it is (one run directory per learner; ``cells/`` and ``logs/`` hold no ``run.json`` and are not runs).
+A rerun skips every learner whose results are already under ``--results``; inside a chain each stage is
+skipped when its own resume rule says it is done, and an interrupted learner resumes from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import multiprocessing
+import os
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, TextIO
+
+from p3bench import paths
+from p3bench.common.files import atomic_path, read_json
+from p3bench.common.workers import POLL_SECONDS, check_spawn_allowed, describe_exit, worker_count
+from p3bench.errors import P3BenchError
+from p3bench.evaluation.run import EVALUATION_FILE
+from p3bench.pipeline import (
+    DataInput,
+    EvaluationInput,
+    LearnerInput,
+    ModelInput,
+    SelectionInput,
+    data_done,
+    data_stage,
+    evaluation_done,
+    evaluation_stage,
+    learner_done,
+    learner_id,
+    learner_stage,
+    model_done,
+    model_stage,
+    needs_model,
+    pool_files,
+    selection_stage,
+)
+from p3bench.runs import RUN_RECORD, run_directory
+
+#: The learners a sweep runs by default, in chain order (P3 first: the baselines may take its wall clock).
+DEFAULT_ALGORITHMS = ("p3", "mopo", "morel", "td3bc", "bc")
+EXECUTORS = ("local", "ray")
+#: How the baselines' wall-clock budget is set: ``p3``: ceil(P3's learner minutes on the same data and seed),
+#: the rule of the comparison runs (reports/README.md); ``preset``: the preset's own budget.
+BASELINE_BUDGETS = ("p3", "preset")
+CELLS_DIRECTORY = "cells"
+LOGS_DIRECTORY = "logs"
+RAY_HINT = 'install it with: pip install "p3bench[ray]"'
+
+
+@dataclass(frozen=True)
+class ChainSpec:
+    """Everything one (dataset, seed) chain needs; picklable, so it travels to a process or a Ray node.
+
+    :param skip: run ids whose results the driver already holds (their learner and evaluation are skipped).
+    :param overrides: per algorithm, config fields to change (tests use tiny learners).
+    :param budget_minutes: the baselines' wall-clock budget when already known (P3's run is done).
+    """
+
+    dataset: str
+    seed: int
+    algorithms: tuple[str, ...]
+    preset: str = "quick"
+    size: int | None = None
+    device: str = "cpu"
+    episodes: int = 10
+    selection_episodes: int = 3
+    fqe_preset: str = "quick"
+    baseline_budget: str = "p3"
+    budget_minutes: float | None = None
+    overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    model_overrides: Mapping[str, Any] = field(default_factory=dict)
+    skip: tuple[str, ...] = ()
+
+    @property
+    def cell(self) -> str:
+        return f"{self.dataset}-s{self.seed}"
+
+    def learner_overrides(self, algorithm: str) -> dict[str, Any]:
+        return dict(self.overrides.get(algorithm, {}))
+
+    def run_ids(self) -> dict[str, str]:
+        """Each learner's run id, as ``p3bench run`` names it."""
+        return {
+            algorithm: learner_id(
+                algorithm,
+                self.dataset,
+                self.preset,
+                self.seed,
+                self.size,
+                self.learner_overrides(algorithm),
+            )
+            for algorithm in self.algorithms
+        }
+
+
+@dataclass(frozen=True)
+class ChainResult:
+    """What a chain hands back: its state, its error (one line), its result files and each stage's seconds.
+
+    :param files: ``"<run id>/<file>"`` or ``"logs/<cell>.log"`` -> content.
+    :param stages: ``(stage, seconds, skipped)`` in the order they ran.
+    """
+
+    cell: str
+    finished: bool
+    error: str | None
+    files: Mapping[str, bytes]
+    stages: tuple[tuple[str, float, bool], ...]
+    wall_seconds: float
+
+
+def _one_line(error: BaseException) -> str:
+    text = str(error) if isinstance(error, P3BenchError) else f"{type(error).__name__}: {error}"
+    return " ".join(text.split())
+
+
+def run_chain(spec: ChainSpec, report: Callable[[str], None] | None = None) -> ChainResult:
+    """Run one chain, skipping every stage that is done; never raises for a failed stage (the result says).
+
+    :param report: called with each stage's name as it starts (the live table's state).
+    """
+    started = time.perf_counter()
+    log_path = paths.home() / "sweep-logs" / f"{spec.cell}.log"
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    stages: list[tuple[str, float, bool]] = []
+    error: str | None = None
+    with open(log_path, "w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        try:
+            _run_stages(spec, stages, report or (lambda stage: None))
+        except Exception as failure:  # the cell fails; the sweep goes on
+            traceback.print_exc(file=log)
+            error = _one_line(failure)
+    files = _result_files(spec)
+    files[f"{LOGS_DIRECTORY}/{spec.cell}.log"] = log_path.read_bytes()
+    return ChainResult(spec.cell, error is None, error, files, tuple(stages), time.perf_counter() - started)
+
+
+def _timed(name: str, report: Callable[[str], None]) -> float:
+    """Say that stage ``name`` starts; return its start time."""
+    report(name)
+    return time.perf_counter()
+
+
+def _run_stages(
+    spec: ChainSpec, stages: list[tuple[str, float, bool]], report: Callable[[str], None]
+) -> None:
+    identifiers = spec.run_ids()
+    todo = [algorithm for algorithm in spec.algorithms if identifiers[algorithm] not in spec.skip]
+    if not todo:
+        return
+    data_input = DataInput(spec.dataset, spec.preset, spec.size, workers=1)
+    start = _timed("data", report)
+    cached = data_done(data_input)
+    data = data_stage(data_input)
+    stages.append(("data", time.perf_counter() - start, cached))
+    model_input = ModelInput(
+        data,
+        spec.preset,
+        spec.seed,
+        spec.device,
+        train=any(needs_model(algorithm) for algorithm in todo),
+        overrides=dict(spec.model_overrides),
+        progress=False,
+    )
+    start = _timed("model", report)
+    cached = model_done(model_input)
+    model = model_stage(model_input)
+    stages.append(("model", time.perf_counter() - start, cached))
+    budget = spec.budget_minutes
+    for algorithm in todo:
+        overrides = spec.learner_overrides(algorithm)
+        if algorithm in ("mopo", "morel", "td3bc", "bc") and spec.baseline_budget == "p3" and budget:
+            overrides.setdefault("budget_minutes", budget)
+        learner_input = LearnerInput(
+            algorithm, data, model, spec.preset, spec.seed, spec.device, False, spec.size, overrides
+        )
+        directory = learner_input.directory
+        start = _timed(f"{algorithm} learner", report)
+        cached = learner_done(directory)
+        if not cached:
+            resume = (directory / "checkpoint.pt").exists()
+            learner_stage(replace(learner_input, resume=resume))
+        stages.append((f"{algorithm} learner", time.perf_counter() - start, cached))
+        if algorithm == "p3" and spec.baseline_budget == "p3":
+            seconds = read_json(directory / RUN_RECORD)["budget"]["learner_wall_seconds"]
+            budget = float(math.ceil(seconds / 60))
+        evaluation_input = EvaluationInput(
+            directory,
+            spec.episodes,
+            spec.selection_episodes,
+            spec.fqe_preset,
+            spec.device,
+            spec.seed,
+            workers=1,
+            dataset=data.dataset,
+            progress=False,
+        )
+        start = _timed(f"{algorithm} evaluation", report)
+        cached = evaluation_done(evaluation_input)
+        if not cached:
+            evaluation_stage(evaluation_input)
+        stages.append((f"{algorithm} evaluation", time.perf_counter() - start, cached))
+
+
+def _result_files(spec: ChainSpec) -> dict[str, bytes]:
+    """The small result files of every finished learner of the chain that the driver does not hold yet."""
+    files: dict[str, bytes] = {}
+    for identifier in spec.run_ids().values():
+        directory = run_directory(identifier)
+        if identifier in spec.skip or not learner_done(directory):
+            continue
+        names = [*pool_files(directory), RUN_RECORD]
+        if (directory / EVALUATION_FILE).exists():
+            names.append(EVALUATION_FILE)
+        for name in names:
+            files[f"{identifier}/{name}"] = (directory / name).read_bytes()
+    return files
+
+
+def write_results(result: ChainResult, results: Path) -> None:
+    """Write a chain's files under ``results`` atomically, each run's ``evaluation.json`` last (its presence
+    marks the run's results complete)."""
+    ordered = sorted(result.files, key=lambda name: (name.endswith(EVALUATION_FILE), name))
+    for name in ordered:
+        with atomic_path(results / name) as temporary:
+            temporary.write_bytes(result.files[name])
+
+
+def results_done(results: Path, identifier: str) -> bool:
+    """The driver's resume rule for one learner: its run, pool and evaluation are under ``results``."""
+    directory = results / identifier
+    return learner_done(directory) and (directory / EVALUATION_FILE).exists()
+
+
+# --- the plan --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Seconds on one core for one stage, and where the number comes from (``None``: no measurement)."""
+
+    seconds: float | None
+    source: str
+
+
+@dataclass(frozen=True)
+class CellPlan:
+    """A cell of the sweep: its chain, which stages are cached, and the estimated cost of the rest."""
+
+    spec: ChainSpec
+    cached: Mapping[str, bool]
+    estimates: Mapping[str, Estimate]
+
+    @property
+    def done(self) -> bool:
+        return all(self.cached.get(f"{algorithm} evaluation") for algorithm in self.spec.algorithms)
+
+    @property
+    def seconds(self) -> float | None:
+        """The estimated seconds of the stages still to run, or ``None`` when one has no measurement."""
+        todo = [estimate for stage, estimate in self.estimates.items() if not self.cached.get(stage)]
+        if any(estimate.seconds is None for estimate in todo):
+            return None
+        return sum(estimate.seconds or 0.0 for estimate in todo)
+
+
+def _stored_records(directories: Sequence[Path]) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
+    """``(run.json, evaluation.json or None)`` of every complete run under the given directories."""
+    found = []
+    for root in directories:
+        for directory in sorted(root.iterdir()) if root.is_dir() else []:
+            try:
+                record = read_json(directory / RUN_RECORD)
+                evaluation = (
+                    read_json(directory / EVALUATION_FILE) if (directory / EVALUATION_FILE).exists() else None
+                )
+            except (OSError, ValueError):
+                continue
+            if record.get("status") == "complete":
+                found.append((record, evaluation))
+    return found
+
+
+def _mean(values: list[float]) -> float:
+    return sum(values) / len(values)
+
+
+class Rates:
+    """Measured seconds per stage, from stored run records (``reports/runs`` and the results directory).
+
+    A learner's or evaluation's cost is the mean over runs of the same algorithm and preset on the same dataset
+    and size when there are any, else on other datasets (said so); a model's is its training seconds per
+    transition, scaled to the dataset's size.
+    """
+
+    def __init__(self, directories: Sequence[Path]) -> None:
+        self.records = _stored_records(directories)
+
+    def _matching(self, algorithm: str, preset: str) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
+        return [
+            pair
+            for pair in self.records
+            if pair[0].get("algorithm") == algorithm and pair[0].get("preset") == preset
+        ]
+
+    def _per_dataset(
+        self, pairs: list[tuple[Any, Any]], dataset: str, size: int | None, value: Callable[[Any], Any]
+    ) -> Estimate:
+        same = [
+            value(pair)
+            for pair in pairs
+            if (pair[0].get("dataset") or {}).get("name") == dataset
+            and (size is None or (pair[0].get("dataset") or {}).get("size") == size)
+        ]
+        same = [number for number in same if number is not None]
+        if same:
+            return Estimate(_mean(same), f"measured on this dataset ({len(same)} run(s))")
+        other = [number for number in (value(pair) for pair in pairs) if number is not None]
+        if other:
+            return Estimate(_mean(other), f"measured on other datasets ({len(other)} run(s))")
+        return Estimate(None, "no measurement")
+
+    def learner(self, algorithm: str, preset: str, dataset: str, size: int | None) -> Estimate:
+        return self._per_dataset(
+            self._matching(algorithm, preset),
+            dataset,
+            size,
+            lambda pair: (pair[0].get("budget") or {}).get("learner_wall_seconds"),
+        )
+
+    def evaluation(self, algorithm: str, preset: str, dataset: str, size: int | None) -> Estimate:
+        return self._per_dataset(
+            self._matching(algorithm, preset),
+            dataset,
+            size,
+            lambda pair: (pair[1] or {}).get("wall_seconds", {}).get("total"),
+        )
+
+    def model(self, preset: str, size: int | None) -> Estimate:
+        rates = {}
+        for record, _ in self.records:
+            model = record.get("model") or {}
+            transitions = (record.get("dataset") or {}).get("size")
+            if record.get("preset") == preset and model.get("wall_time_s") and transitions:
+                rates[model.get("directory")] = model["wall_time_s"] / transitions
+        if not rates or size is None:
+            return Estimate(None, "no measurement")
+        return Estimate(
+            _mean(list(rates.values())) * size, f"scaled by size from {len(rates)} trained model(s)"
+        )
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """A sweep: the cells (datasets x seeds), the learners and settings of every chain, and where it runs.
+
+    :param results: where the results are written (``p3bench report --runs-dir`` reads it).
+    :param workers: chains at a time (local: capped at the CPUs; ray: the local cluster's CPUs when none runs).
+    :param gpus: GPUs each Ray task declares.
+    :param rates_from: directories of stored runs whose measured rates make the estimate (and ``results``).
+    """
+
+    datasets: tuple[str, ...]
+    seeds: tuple[int, ...]
+    results: Path
+    algorithms: tuple[str, ...] = DEFAULT_ALGORITHMS
+    preset: str = "quick"
+    size: int | None = None
+    executor: str = "local"
+    address: str | None = None
+    workers: int | None = None
+    gpus: float = 0.0
+    device: str = "cpu"
+    episodes: int = 10
+    selection_episodes: int = 3
+    fqe_preset: str | None = None
+    baseline_budget: str = "p3"
+    overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    model_overrides: Mapping[str, Any] = field(default_factory=dict)
+    rates_from: tuple[Path, ...] = (Path("reports") / "runs",)
+    refresh_seconds: float = 5.0
+
+
+def _budget_known(results: Path, spec: ChainSpec) -> float | None:
+    """P3's learner minutes (rounded up) when its results are already held."""
+    identifier = spec.run_ids().get("p3")
+    if identifier and results_done(results, identifier):
+        seconds = read_json(results / identifier / RUN_RECORD)["budget"]["learner_wall_seconds"]
+        return float(math.ceil(seconds / 60))
+    return None
+
+
+def plan_sweep(config: SweepConfig) -> list[CellPlan]:
+    """Every cell, what is already done (results held, data and model cached here) and the estimated cost."""
+    from p3bench.data.build import plan_build
+
+    rates = Rates([*config.rates_from, config.results])
+    plans = []
+    for dataset in config.datasets:
+        for seed in config.seeds:
+            spec = ChainSpec(
+                dataset,
+                seed,
+                tuple(config.algorithms),
+                config.preset,
+                config.size,
+                config.device,
+                config.episodes,
+                config.selection_episodes,
+                config.fqe_preset or config.preset,
+                config.baseline_budget,
+                overrides=config.overrides,
+                model_overrides=config.model_overrides,
+            )
+            identifiers = spec.run_ids()
+            held = tuple(
+                identifier for identifier in identifiers.values() if results_done(config.results, identifier)
+            )
+            spec = replace(spec, skip=held, budget_minutes=_budget_known(config.results, spec))
+            data_input = DataInput(dataset, config.preset, config.size)
+            size = data_input.build_size or ("@" not in dataset and plan_build(dataset).size) or None
+            cached: dict[str, bool] = {}
+            estimates: dict[str, Estimate] = {}
+            all_held = len(held) == len(identifiers)
+            cached["data"] = all_held or data_done(data_input)
+            estimates["data"] = Estimate(None, "no measurement (a data build keeps no record)")
+            cached["model"] = all_held or _model_cached(data_input, config, seed)
+            estimates["model"] = (
+                rates.model(config.preset, size)
+                if any(needs_model(algorithm) for algorithm in config.algorithms)
+                else Estimate(0.0, "no model-based learner")
+            )
+            for algorithm in config.algorithms:
+                done = identifiers[algorithm] in held
+                cached[f"{algorithm} learner"] = cached[f"{algorithm} evaluation"] = done
+                estimates[f"{algorithm} learner"] = rates.learner(algorithm, config.preset, dataset, size)
+                estimates[f"{algorithm} evaluation"] = rates.evaluation(
+                    algorithm, config.preset, dataset, size
+                )
+            plans.append(CellPlan(spec, cached, estimates))
+    return plans
+
+
+def _model_cached(data_input: DataInput, config: SweepConfig, seed: int) -> bool:
+    if not data_done(data_input):
+        return False
+    data = data_stage(data_input)
+    return model_done(ModelInput(data, config.preset, seed, overrides=dict(config.model_overrides)))
+
+
+def _table(rows: list[list[str]]) -> str:
+    widths = [max(len(row[index]) for row in rows) for index in range(len(rows[0]))]
+    return "\n".join(
+        "  ".join(value.ljust(width) for value, width in zip(row, widths, strict=True)).rstrip()
+        for row in rows
+    )
+
+
+def print_plan(plans: Sequence[CellPlan], config: SweepConfig, stream: TextIO) -> None:
+    """The plan: one row per cell (what is cached, what is left, its measured core-hours and the stages that
+    have no measurement), the total, and where each rate comes from."""
+    print(
+        f"sweep: {len(plans)} cell(s) ({len(config.datasets)} dataset(s) x {len(config.seeds)} seed(s)), "
+        f"learners {','.join(config.algorithms)}, preset {config.preset}, executor {config.executor}; "
+        f"results under {config.results}",
+        file=stream,
+    )
+    rows = [["cell", "state", "cached", "core-h", "not measured (not in core-h)"]]
+    total = 0.0
+    sources: dict[str, dict[str, list[str]]] = {}
+    for plan in plans:
+        todo = [stage for stage, value in plan.cached.items() if not value]
+        measured = [plan.estimates[stage] for stage in todo if plan.estimates[stage].seconds is not None]
+        seconds = sum(estimate.seconds or 0.0 for estimate in measured)
+        total += seconds
+        for stage in todo:
+            source = plan.estimates[stage].source
+            sources.setdefault(stage, {}).setdefault(source, []).append(plan.spec.cell)
+        cached = [stage for stage, value in plan.cached.items() if value]
+        rows.append(
+            [
+                plan.spec.cell,
+                "done" if plan.done else f"{len(todo)} stage(s) to run",
+                "everything" if not todo else ", ".join(cached) or "nothing",
+                f"{seconds / 3600:.2f}",
+                ", ".join(stage for stage in todo if plan.estimates[stage].seconds is None),
+            ]
+        )
+    print(_table(rows), file=stream)
+    print(
+        f"estimate: {total / 3600:.2f} core-hours for the measured stages (1 torch thread per chain)",
+        file=stream,
+    )
+    for stage, by_source in sources.items():
+        described = "; ".join(
+            f"{source}" + ("" if len(cells) == len(plans) else f" for {len(cells)} cell(s)")
+            for source, cells in by_source.items()
+        )
+        print(f"  {stage}: {described}", file=stream)
+
+
+# --- the live table --------------------------------------------------------------------------------------
+
+
+class LiveTable:
+    """The cells' state and ETA, redrawn to ``stream`` every ``refresh`` seconds (in place on a terminal; in
+    a log file a new block is written only when a state changed, so the log stays readable)."""
+
+    def __init__(self, plans: Sequence[CellPlan], stream: TextIO, refresh: float) -> None:
+        self.stream, self.refresh = stream, refresh
+        self.estimates = {plan.spec.cell: plan.seconds for plan in plans}
+        self.states = {plan.spec.cell: "done (results held)" if plan.done else "queued" for plan in plans}
+        self.started: dict[str, float] = {}
+        self.finished: dict[str, float] = {}
+        self.errors: dict[str, str] = {}
+        self.last_draw, self.drawn_lines, self.last_text = 0.0, 0, ""
+        self.terminal = stream.isatty()
+
+    def update(self, cell: str, state: str) -> None:
+        if cell not in self.started and state not in ("queued", "finished", "failed"):
+            self.started[cell] = time.monotonic()
+        if state in ("finished", "failed"):
+            self.finished[cell] = time.monotonic()
+        self.states[cell] = state
+
+    def fail(self, cell: str, error: str) -> None:
+        self.update(cell, "failed")
+        self.errors[cell] = error
+
+    def _eta(self, cell: str) -> str:
+        estimate = self.estimates[cell]
+        state = self.states[cell]
+        if state.startswith(("done", "finished", "failed")):
+            return ""
+        if estimate is None:
+            return "?"
+        elapsed = time.monotonic() - self.started[cell] if cell in self.started else 0.0
+        return f"{max(estimate - elapsed, 0.0) / 60:.0f} min"
+
+    def text(self) -> str:
+        rows = [["cell", "state", "elapsed", "ETA"]]
+        for cell, state in self.states.items():
+            end = self.finished.get(cell, time.monotonic())
+            elapsed = f"{(end - self.started[cell]) / 60:.1f} min" if cell in self.started else ""
+            rows.append([cell, state, elapsed, self._eta(cell)])
+        return _table(rows)
+
+    def draw(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self.last_draw < self.refresh:
+            return
+        text = self.text()
+        if self.terminal:
+            if self.drawn_lines:
+                self.stream.write(f"\x1b[{self.drawn_lines}F\x1b[J")
+            self.stream.write(text + "\n")
+            self.drawn_lines = text.count("\n") + 1
+        elif force or _states_of(text) != _states_of(self.last_text):
+            self.stream.write(f"[{time.strftime('%H:%M:%S')}]\n{text}\n")
+        self.stream.flush()
+        self.last_draw, self.last_text = now, text
+
+
+def _states_of(text: str) -> list[str]:
+    """The table without its clock columns (a log gets a new block only when a state changes)."""
+    return [" ".join(line.split()[:2]) for line in text.splitlines()]
+
+
+# --- executors -------------------------------------------------------------------------------------------
+
+
+def _chain_process(spec: ChainSpec, connection: Any) -> None:
+    """A local chain process: 1 torch thread, Ctrl-C left to the parent; stage names, then the result."""
+    import torch
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(1)
+    result = run_chain(spec, report=lambda stage: connection.send(("stage", stage)))
+    connection.send(("result", result))
+    connection.close()
+
+
+def _run_locally(
+    specs: Sequence[ChainSpec], workers: int, table: LiveTable, collect: Callable[[ChainResult], None]
+) -> None:
+    """One spawned process per chain, at most ``workers`` at a time; a dead process fails its cell."""
+    check_spawn_allowed("p3bench sweep")
+    context = multiprocessing.get_context("spawn")
+    pending = list(specs)
+    running: dict[str, tuple[Any, Any]] = {}
+    os.environ["OMP_NUM_THREADS"] = "1"  # read by the spawned processes' torch before it starts
+    try:
+        while pending or running:
+            while pending and len(running) < workers:
+                spec = pending.pop(0)
+                receiver, sender = context.Pipe(duplex=False)
+                process = context.Process(
+                    target=_chain_process, args=(spec, sender), name=f"p3bench-sweep-{spec.cell}", daemon=True
+                )
+                process.start()
+                sender.close()  # the child holds the only sending end: its death is an EOF here
+                running[spec.cell] = (process, receiver)
+                table.update(spec.cell, "starting")
+            for cell, (process, receiver) in list(running.items()):
+                result = None
+                try:
+                    while receiver.poll():
+                        kind, payload = receiver.recv()
+                        if kind == "stage":
+                            table.update(cell, payload)
+                        else:
+                            result = payload
+                except EOFError:
+                    pass
+                if result is not None:
+                    process.join(timeout=30)
+                    collect(result)
+                elif not process.is_alive():
+                    process.join()
+                    log = paths.home() / "sweep-logs" / f"{cell}.log"
+                    collect(
+                        ChainResult(
+                            cell,
+                            False,
+                            f"its chain process (pid {process.pid}) {describe_exit(process.exitcode)}; "
+                            f"log: {log}",
+                            {},
+                            (),
+                            0.0,
+                        )
+                    )
+                else:
+                    continue
+                receiver.close()
+                del running[cell]
+            table.draw()
+            time.sleep(POLL_SECONDS)
+    finally:
+        for process, _ in running.values():
+            if process.is_alive():
+                process.terminate()
+            process.join(timeout=5)
+            if process.is_alive():
+                process.kill()
+
+
+def _ray_chain(spec: ChainSpec) -> ChainResult:
+    """A Ray task: the chain with 1 torch thread on the node's own ``$P3BENCH_HOME``."""
+    import torch
+
+    torch.set_num_threads(1)
+    return run_chain(spec)
+
+
+def _run_on_ray(
+    specs: Sequence[ChainSpec],
+    config: SweepConfig,
+    table: LiveTable,
+    collect: Callable[[ChainResult], None],
+) -> None:
+    """Each chain a Ray task (1 CPU, ``config.gpus`` GPUs); results come back to the driver as values."""
+    try:
+        import ray
+    except ImportError:
+        raise P3BenchError("--executor ray needs Ray, which is not installed.", RAY_HINT + ".") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        options: dict[str, Any] = {"log_to_driver": False, "include_dashboard": False}
+        if config.address:
+            ray.init(address=config.address, **options)
+        else:
+            ray.init(num_cpus=config.workers or os.cpu_count() or 1, **options)
+    task = ray.remote(num_cpus=1, num_gpus=config.gpus, max_retries=0)(_ray_chain)
+    try:
+        waiting = {task.remote(spec): spec.cell for spec in specs}
+        for cell in waiting.values():
+            table.update(cell, "submitted")
+        while waiting:
+            done, _ = ray.wait(list(waiting), num_returns=1, timeout=POLL_SECONDS)
+            for reference in done:
+                cell = waiting.pop(reference)
+                try:
+                    collect(ray.get(reference))
+                except ray.exceptions.RayError as error:
+                    message = " ".join(str(error).split())[:300]
+                    collect(ChainResult(cell, False, f"its Ray task failed: {message}", {}, (), 0.0))
+            table.draw()
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+@dataclass(frozen=True)
+class SweepOutcome:
+    """Every cell's result (cells whose results were already held are not run and not listed)."""
+
+    plans: tuple[CellPlan, ...]
+    results: tuple[ChainResult, ...]
+
+    @property
+    def failed(self) -> list[ChainResult]:
+        return [result for result in self.results if not result.finished]
+
+
+def check_executor(executor: str, address: str | None) -> None:
+    """The executor exists, ``--address`` goes with ``ray`` only, and Ray is installed when asked for
+    (checked before any work; Ray is not imported here)."""
+    import importlib.util
+
+    from p3bench.tasks import unknown_name_error
+
+    if executor not in EXECUTORS:
+        raise unknown_name_error("executor", executor, list(EXECUTORS))
+    if address and executor != "ray":
+        raise P3BenchError(
+            "--address applies to --executor ray only.", "add --executor ray, or drop --address."
+        )
+    if executor == "ray" and importlib.util.find_spec("ray") is None:
+        raise P3BenchError("--executor ray needs Ray, which is not installed.", RAY_HINT + ".")
+
+
+def run_sweep(config: SweepConfig, stream: TextIO | None = None, plan_only: bool = False) -> SweepOutcome:
+    """Plan the sweep, print the plan, run every unfinished cell on the executor and write its results; then
+    the selection stage of every cell with results. A failed cell does not stop the others.
+
+    :param stream: where the plan and the live table go (default: stderr).
+    :param plan_only: print the plan and stop.
+    """
+    stream = stream or sys.stderr
+    check_executor(config.executor, config.address)
+    plans = plan_sweep(config)
+    print_plan(plans, config, stream)
+    if plan_only:
+        return SweepOutcome(tuple(plans), ())
+    todo = [plan.spec for plan in plans if not plan.done]
+    table = LiveTable(plans, stream, config.refresh_seconds)
+    results: list[ChainResult] = []
+
+    def collect(result: ChainResult) -> None:
+        write_results(result, config.results)
+        results.append(result)
+        if result.finished:
+            table.update(result.cell, "finished")
+        else:
+            table.fail(result.cell, result.error or "failed")
+        table.draw(force=True)
+
+    if todo:
+        table.draw(force=True)
+        if config.executor == "ray":
+            _run_on_ray(todo, config, table, collect)
+        else:
+            _run_locally(todo, worker_count(config.workers, len(todo)), table, collect)
+    for plan in plans:
+        select_cell(plan.spec, config.results)
+    for result in results:
+        if not result.finished:
+            print(f"p3bench sweep: cell {result.cell} failed: {result.error}", file=stream)
+    finished = len(plans) - sum(not result.finished for result in results)
+    print(f"sweep: {finished} of {len(plans)} cell(s) finished; results under {config.results}", file=stream)
+    return SweepOutcome(tuple(plans), tuple(results))
+
+
+def select_cell(spec: ChainSpec, results: Path) -> None:
+    """The selection stage of a cell, over the learners whose results are held (skipped when done)."""
+    from p3bench.pipeline import selection_done
+
+    runs = tuple(
+        results / identifier for identifier in spec.run_ids().values() if results_done(results, identifier)
+    )
+    if not runs:
+        return
+    selection = SelectionInput(runs, results / CELLS_DIRECTORY / f"{spec.cell}-{spec.preset}.json")
+    if not selection_done(selection):
+        selection_stage(selection)
+
+
+def default_results() -> Path:
+    """``$P3BENCH_HOME/results``: where a sweep writes unless ``--results`` says otherwise."""
+    return paths.home() / "results"
+
+
+def datasets_argument(text: str) -> tuple[str, ...]:
+    """``all`` (the 15 names) or a comma-separated list of dataset names, each checked."""
+    from p3bench.data.names import ALL_NAMES, parse_dataset_name
+
+    if text.strip() == "all":
+        return tuple(ALL_NAMES)
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    for name in names:
+        parse_dataset_name(name)
+    return names
+
+
+__all__ = [
+    "ChainResult",
+    "ChainSpec",
+    "SweepConfig",
+    "SweepOutcome",
+    "plan_sweep",
+    "run_chain",
+    "run_sweep",
+]

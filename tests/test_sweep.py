@@ -1,0 +1,391 @@
+"""``p3bench sweep`` and the stages it shares with ``p3bench run``, on tiny chains (2k transitions, tiny learners).
+
+The local executor's results are made once per module and are the reference: a rerun skips every finished cell,
+``p3bench report`` reads the results directory as it is, a chain killed with SIGKILL fails its cell within
+seconds (the other cell goes on) and its rerun reaches the same results, and Ray (a cluster started in the test,
+and a head plus a worker node started with ``ray start``) returns results equal to the local executor's.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import io
+import json
+import math
+import multiprocessing
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from p3bench.cli import main
+from p3bench.common.files import read_json
+from p3bench.pipeline import (
+    DataInput,
+    EvaluationInput,
+    LearnerInput,
+    ModelInput,
+    SelectionInput,
+    data_done,
+    data_stage,
+    evaluation_done,
+    evaluation_stage,
+    learner_done,
+    learner_stage,
+    model_done,
+    model_stage,
+    selection_done,
+    selection_stage,
+)
+from p3bench.sweep import SweepConfig, run_sweep
+from tests.test_run import TINY
+
+ROOT = Path(__file__).resolve().parents[1]
+BASELINE_TINY = {"hidden_sizes": (8, 8), "objective_episodes": 3, "objective_horizon": 5}
+OVERRIDES = {"p3": TINY, "td3bc": {**BASELINE_TINY, "updates": 30}, "bc": {**BASELINE_TINY, "updates": 20}}
+CELLS = ("hopper-random-s0", "hopper-random-s1")
+requires_ray = pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None,
+    reason="Ray is not installed (pip install -e '.[ray]'; CI installs it, as the README's set-up line says)",
+)
+
+
+def tiny_config(results: Path, **changes: object) -> SweepConfig:
+    """Two cells (hopper-random, seeds 0 and 1) of P3, TD3+BC and BC on 2000 transitions."""
+    settings = dict(
+        datasets=("hopper-random",),
+        seeds=(0, 1),
+        results=results,
+        algorithms=("p3", "td3bc", "bc"),
+        preset="quick",
+        size=2000,
+        episodes=2,
+        selection_episodes=1,
+        overrides=OVERRIDES,
+        model_overrides={"max_epochs": 2},
+        workers=2,
+        rates_from=(),
+        refresh_seconds=1.0,
+    )
+    settings.update(changes)
+    return SweepConfig(**settings)
+
+
+def comparable(results: Path) -> dict[str, dict]:
+    """Per run: pool weights, pool entries (less their wall clock), real returns, FQE values, selections."""
+    runs = {}
+    for directory in sorted(path for path in results.iterdir() if (path / "run.json").exists()):
+        weights = directory / ("pool.pt" if (directory / "pool.pt").exists() else "policies.pt")
+        entries = read_json(directory / "pool.json")["entries"]
+        evaluation = read_json(directory / "evaluation.json")
+        runs[directory.name] = {
+            "weights": torch.load(weights, weights_only=True),
+            "entries": [{k: v for k, v in entry.items() if k != "wall_seconds"} for entry in entries],
+            "returns": [policy["returns"] for policy in evaluation["policies"]],
+            "fqe": evaluation["fqe"]["values"],
+            "selections": evaluation["selections"],
+        }
+    return runs
+
+
+def same(left: object, right: object) -> bool:
+    """Equal, tensors exactly, inside any nesting of dicts and lists."""
+    if isinstance(left, torch.Tensor):
+        return isinstance(right, torch.Tensor) and torch.equal(left, right)
+    if isinstance(left, dict):
+        return (
+            isinstance(right, dict)
+            and left.keys() == right.keys()
+            and all(same(left[k], right[k]) for k in left)
+        )
+    if isinstance(left, list | tuple):
+        return len(left) == len(right) and all(same(a, b) for a, b in zip(left, right, strict=True))
+    return left == right
+
+
+def assert_same_results(results: Path, reference: Path) -> None:
+    ours, theirs = comparable(results), comparable(reference)
+    assert sorted(ours) == sorted(theirs) and len(ours) == 6
+    for name, run in ours.items():
+        assert same(run, theirs[name]), name
+
+
+class StampedStream(io.StringIO):
+    """stderr for a sweep that remembers when each text first appeared."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.first_seen: dict[str, float] = {}
+
+    def write(self, text: str) -> int:
+        count = super().write(text)
+        for line in text.splitlines():
+            self.first_seen.setdefault(" ".join(line.split()), time.monotonic())
+        return count
+
+    def isatty(self) -> bool:
+        return False
+
+
+@pytest.fixture(scope="module")
+def local_results(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The local executor's results of the two tiny cells: the reference every other test compares with."""
+    base = tmp_path_factory.mktemp("local")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("P3BENCH_HOME", str(base / "home"))
+        stream = StampedStream()
+        outcome = run_sweep(tiny_config(base / "results"), stream)
+    assert [result.finished for result in outcome.results] == [True, True], stream.getvalue()
+    return base / "results"
+
+
+# --- the stages --------------------------------------------------------------------------------------------
+
+
+def test_each_stage_is_skipped_when_its_files_are_intact_and_redone_when_not(tmp_path):
+    data_input = DataInput("hopper-random", "quick", 600, workers=1)
+    assert not data_done(data_input)
+    data = data_stage(data_input)
+    assert data_done(data_input) and len(data.dataset) == 600
+    model_input = ModelInput(data, "quick", 0, overrides={"max_epochs": 1}, progress=False)
+    assert not model_done(model_input)
+    model = model_stage(model_input)
+    assert model_done(model_input) and model.trained.metadata["epochs"] == 1
+    learner_input = LearnerInput("p3", data, model, "quick", 0, dataset_size=600, overrides=TINY)
+    assert not learner_done(learner_input.directory)
+    outcome = learner_stage(learner_input)
+    assert learner_done(outcome.directory) and outcome.record["status"] == "complete"
+    (outcome.directory / "pool.pt").rename(tmp_path / "pool.pt")  # weights gone: not done
+    assert not learner_done(outcome.directory)
+    (tmp_path / "pool.pt").rename(outcome.directory / "pool.pt")
+    evaluation_input = EvaluationInput(outcome.directory, 2, 1, "quick", workers=1, progress=False)
+    assert not evaluation_done(evaluation_input)
+    evaluation_stage(evaluation_input)
+    assert evaluation_done(evaluation_input)
+    other_settings = EvaluationInput(outcome.directory, 3, 1, "quick", workers=1, progress=False)
+    assert not evaluation_done(other_settings)  # the file is another evaluation's
+    selection_input = SelectionInput((outcome.directory,), tmp_path / "selection.json")
+    assert not selection_done(selection_input)
+    rows = selection_stage(selection_input).rows
+    evaluation = read_json(outcome.directory / "evaluation.json")
+    assert rows[0]["fqe"]["policy"] == evaluation["selections"]["fqe"]["policy"]
+    assert rows[0]["fqe"]["selection_real_steps"] == 0 and rows[0]["pool_size"] == 4
+    assert selection_done(selection_input)
+    evaluation_stage(other_settings)  # a new evaluation: the selection over the old one is stale
+    assert not selection_done(selection_input)
+    # a truncated dataset file is not intact: the data stage is not done (and rebuilds it)
+    path = next((Path(os.environ["P3BENCH_HOME"]) / "datasets").rglob("*.hdf5"))
+    path.write_bytes(path.read_bytes()[:1000])
+    assert not data_done(data_input)
+    assert data_stage(data_input).dataset.content_hash() == data.dataset.content_hash()
+
+
+# --- the local executor ------------------------------------------------------------------------------------
+
+
+def test_a_local_sweep_writes_every_cell_a_rerun_skips_them_and_report_reads_the_results(
+    local_results, tmp_path, monkeypatch, capsys
+):
+    runs = sorted(path.name for path in local_results.iterdir() if (path / "run.json").exists())
+    assert runs == sorted(
+        f"{algorithm}-hopper-random-quick-s{seed}-n2000"
+        for algorithm in ("p3", "td3bc", "bc")
+        for seed in (0, 1)
+    )
+    for run in runs:
+        assert read_json(local_results / run / "run.json")["status"] == "complete"
+        assert read_json(local_results / run / "run.json")["torch_threads"] == 1
+        assert not (local_results / run / "checkpoint.pt").exists()  # results, not caches
+    p3 = read_json(local_results / "p3-hopper-random-quick-s0-n2000" / "run.json")
+    td3bc = read_json(local_results / "td3bc-hopper-random-quick-s0-n2000" / "run.json")
+    assert td3bc["config"]["budget_minutes"] == math.ceil(p3["budget"]["learner_wall_seconds"] / 60)
+    for cell in CELLS:
+        assert "Traceback" not in (local_results / "logs" / f"{cell}.log").read_text()
+        rows = read_json(local_results / "cells" / f"{cell}-quick.json")["rows"]
+        assert sorted(row["algorithm"] for row in rows) == ["bc", "p3", "td3bc"]
+    # a rerun, even from an empty cache, finds every cell done and runs nothing
+    monkeypatch.setenv("P3BENCH_HOME", str(tmp_path / "fresh"))
+    stream = StampedStream()
+    outcome = run_sweep(tiny_config(local_results), stream)
+    assert outcome.results == () and all(plan.done for plan in outcome.plans)
+    assert not (tmp_path / "fresh" / "datasets").exists()
+    assert "2 of 2 cell(s) finished" in stream.getvalue()
+    # p3bench report reads the results directory as it is
+    assert main(["report", "--runs-dir", str(local_results), "-o", str(tmp_path / "report")]) == 0
+    printed = capsys.readouterr().out
+    assert "6 runs" in printed and "TD3+BC" in printed and "BC" in printed
+    table = (tmp_path / "report" / "table1.md").read_text()
+    assert "hopper-random" in table and "P3" in table
+
+
+def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_to_the_same_results(
+    local_results, tmp_path, monkeypatch
+):
+    monkeypatch.setenv("P3BENCH_HOME", str(tmp_path / "home"))
+    config = tiny_config(tmp_path / "results")
+    stream, outcome = StampedStream(), {}
+    sweep = threading.Thread(target=lambda: outcome.setdefault("first", run_sweep(config, stream)))
+    sweep.start()
+    killed_at = None
+    deadline = time.monotonic() + 120
+    while sweep.is_alive() and killed_at is None and time.monotonic() < deadline:
+        if any(
+            line.startswith(("hopper-random-s0 model", "hopper-random-s0 p3")) for line in stream.first_seen
+        ):
+            victim = next(
+                child
+                for child in multiprocessing.active_children()
+                if child.name.endswith("hopper-random-s0")
+            )
+            os.kill(victim.pid, signal.SIGKILL)
+            killed_at = time.monotonic()
+        time.sleep(0.05)
+    sweep.join(timeout=300)
+    assert killed_at is not None, stream.getvalue()
+    first = outcome["first"]
+    failed = {result.cell: result for result in first.results if not result.finished}
+    assert list(failed) == ["hopper-random-s0"] and "SIGKILL" in failed["hopper-random-s0"].error
+    noticed = next(
+        time for line, time in stream.first_seen.items() if line.startswith("hopper-random-s0 failed")
+    )
+    assert noticed - killed_at < 5.0  # an error within seconds, not a hang
+    assert [result.finished for result in first.results if result.cell == "hopper-random-s1"] == [True]
+    # exit status: the CLI says 1 when a cell failed (here, the rerun finishes it: 0)
+    second = run_sweep(config, StampedStream())
+    assert [(result.cell, result.finished) for result in second.results] == [("hopper-random-s0", True)]
+    assert_same_results(tmp_path / "results", local_results)
+
+
+# --- the command line --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        (["--datasets", "hoper-random"], "Did you mean 'hopper-random'?"),
+        (["--datasets", "hopper-random", "--seeds", "0,-1"], "-1 is not a seed"),
+        (["--datasets", "hopper-random", "--seeds", "0,0"], "names an item twice"),
+        (["--datasets", "hopper-random", "--algos", "p3,mopp"], "Did you mean 'mopo'?"),
+        (["--datasets", "hopper-random", "--executor", "dask"], "Unknown executor 'dask'"),
+        (["--datasets", "hopper-random", "--workers", "0"], "not a whole number >= 1"),
+        (
+            ["--datasets", "hopper-random", "--address", "10.0.0.1:6379"],
+            "--address applies to --executor ray",
+        ),
+        (["--datasets", "hopper-random", "--episodes", "2", "--selection-episodes", "2"], "1 <= K < E"),
+    ],
+)
+def test_bad_sweep_options_are_one_line_errors_before_any_work(arguments, message, capsys, p3bench_home):
+    try:
+        status = main(["sweep", *arguments])
+    except SystemExit as stop:  # argparse's own errors (exit status 2)
+        status = stop.code
+    assert status in (1, 2)
+    error = capsys.readouterr().err
+    assert message in error and error.count("\n") == 1
+    assert not (p3bench_home / "datasets").exists() and not (p3bench_home / "results").exists()
+
+
+def test_ray_missing_is_a_one_line_error_naming_the_extra(monkeypatch, capsys, p3bench_home):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed
+    assert main(["sweep", "--datasets", "hopper-random", "--executor", "ray"]) == 1
+    error = capsys.readouterr().err
+    assert 'pip install "p3bench[ray]"' in error and error.count("\n") == 1
+
+
+def test_the_plan_shows_cells_cache_and_core_hours_from_stored_records(monkeypatch, capsys, tmp_path):
+    monkeypatch.chdir(ROOT)  # the rates come from the committed reports/runs
+    command = ["sweep", "--datasets", "hopper-random,walker2d-medium", "--seeds", "0,1", "--plan"]
+    assert main([*command, "--results", str(tmp_path / "results")]) == 0
+    plan = capsys.readouterr().err
+    for cell in ("hopper-random-s0", "hopper-random-s1", "walker2d-medium-s0", "walker2d-medium-s1"):
+        assert cell in plan
+    total = float(plan.split("estimate: ")[1].split()[0])
+    assert total > 1.0  # the paper-preset learners of the stored runs take tens of minutes each
+    assert "p3 learner: measured on this dataset (2 run(s)) for 2 cell(s)" in plan  # hopper-random's
+    assert "measured on other datasets" in plan  # walker2d-medium has no stored baseline run
+    assert "bc learner: no measurement" in plan and "data: no measurement" in plan
+    assert not (tmp_path / "results" / "logs").exists()  # a plan runs nothing
+
+
+# --- Ray ---------------------------------------------------------------------------------------------------
+
+
+@requires_ray
+def test_ray_tasks_in_a_cluster_started_by_the_test_give_the_local_results(
+    local_results, tmp_path, monkeypatch
+):
+    import ray
+
+    monkeypatch.setenv(
+        "P3BENCH_HOME", str(tmp_path / "ray-home")
+    )  # the workers' own cache, not the local one
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        outcome = run_sweep(tiny_config(tmp_path / "results", executor="ray"), StampedStream())
+    finally:
+        ray.shutdown()
+    assert [result.finished for result in outcome.results] == [True, True]
+    assert (tmp_path / "ray-home" / "datasets").exists()  # the chains ran on the cluster's cache
+    assert_same_results(tmp_path / "results", local_results)
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@requires_ray
+def test_ray_start_head_and_worker_nodes_give_the_local_results(local_results, tmp_path, monkeypatch):
+    ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or "ray"
+    port = _free_port()
+    temp = Path(tempfile.mkdtemp(prefix="p3ray", dir="/tmp"))  # Ray's socket paths must stay short
+    homes = [tmp_path / "head-home", tmp_path / "worker-home"]
+    base = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "OMP_NUM_THREADS": "1"}
+    common = ["--num-cpus", "1", "--node-ip-address", "127.0.0.1", "--disable-usage-stats"]
+    head = [
+        ray_cli,
+        "start",
+        "--head",
+        "--port",
+        str(port),
+        "--include-dashboard",
+        "false",
+        "--temp-dir",
+        str(temp),
+    ]
+    try:
+        subprocess.run(
+            [*head, *common], env={**base, "P3BENCH_HOME": str(homes[0])}, check=True, capture_output=True
+        )
+        address = f"127.0.0.1:{port}"
+        subprocess.run(
+            [ray_cli, "start", "--address", address, *common],
+            env={**base, "P3BENCH_HOME": str(homes[1])},
+            check=True,
+            capture_output=True,
+        )
+        monkeypatch.setenv("P3BENCH_HOME", str(tmp_path / "driver-home"))
+        outcome = run_sweep(
+            tiny_config(tmp_path / "results", executor="ray", address=address), StampedStream()
+        )
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], env=base, capture_output=True, timeout=120)
+        shutil.rmtree(temp, ignore_errors=True)
+    assert [result.finished for result in outcome.results] == [True, True]
+    # one chain on each node, each with its own cache: no shared file system; the driver built nothing
+    assert [len(list((home / "sweep-logs").glob("*.log"))) for home in homes] == [1, 1]
+    assert not (tmp_path / "driver-home" / "datasets").exists()
+    assert_same_results(tmp_path / "results", local_results)
+    assert json.loads((tmp_path / "results" / "cells" / "hopper-random-s1-quick.json").read_text())["rows"]
