@@ -950,7 +950,7 @@ def _check_before_work(arguments: argparse.Namespace) -> None:
     if getattr(arguments, "executor", None) is not None:
         from p3bench.sweep import check_executor
 
-        check_executor(arguments.executor, arguments.address)
+        check_executor(arguments.executor, arguments.address, arguments.gpus)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

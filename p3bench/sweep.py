@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from p3bench import paths
+from p3bench.baselines import BASELINES
 from p3bench.common.files import atomic_path, read_json
 from p3bench.common.workers import POLL_SECONDS, check_spawn_allowed, describe_exit, worker_count
 from p3bench.errors import P3BenchError
@@ -192,7 +193,7 @@ def _run_stages(
     budget = spec.budget_minutes
     for algorithm in todo:
         overrides = spec.learner_overrides(algorithm)
-        if algorithm in ("mopo", "morel", "td3bc", "bc") and spec.baseline_budget == "p3" and budget:
+        if algorithm in BASELINES and spec.baseline_budget == "p3" and budget:
             overrides.setdefault("budget_minutes", budget)
         learner_input = LearnerInput(
             algorithm, data, model, spec.preset, spec.seed, spec.device, False, spec.size, overrides
@@ -420,6 +421,8 @@ def plan_sweep(config: SweepConfig) -> list[CellPlan]:
     rates = Rates([*config.rates_from, config.results])
     plans = []
     for dataset in config.datasets:
+        data_input = DataInput(dataset, config.preset, config.size)
+        data = data_stage(data_input) if data_done(data_input) else None  # loaded once for every seed
         for seed in config.seeds:
             spec = ChainSpec(
                 dataset,
@@ -440,14 +443,16 @@ def plan_sweep(config: SweepConfig) -> list[CellPlan]:
                 identifier for identifier in identifiers.values() if results_done(config.results, identifier)
             )
             spec = replace(spec, skip=held, budget_minutes=_budget_known(config.results, spec))
-            data_input = DataInput(dataset, config.preset, config.size)
             size = data_input.build_size or ("@" not in dataset and plan_build(dataset).size) or None
             cached: dict[str, bool] = {}
             estimates: dict[str, Estimate] = {}
             all_held = len(held) == len(identifiers)
-            cached["data"] = all_held or data_done(data_input)
+            cached["data"] = all_held or data is not None
             estimates["data"] = Estimate(None, "no measurement (a data build keeps no record)")
-            cached["model"] = all_held or _model_cached(data_input, config, seed)
+            cached["model"] = all_held or (
+                data is not None
+                and model_done(ModelInput(data, config.preset, seed, overrides=dict(config.model_overrides)))
+            )
             estimates["model"] = (
                 rates.model(config.preset, size)
                 if any(needs_model(algorithm) for algorithm in config.algorithms)
@@ -462,13 +467,6 @@ def plan_sweep(config: SweepConfig) -> list[CellPlan]:
                 )
             plans.append(CellPlan(spec, cached, estimates))
     return plans
-
-
-def _model_cached(data_input: DataInput, config: SweepConfig, seed: int) -> bool:
-    if not data_done(data_input):
-        return False
-    data = data_stage(data_input)
-    return model_done(ModelInput(data, config.preset, seed, overrides=dict(config.model_overrides)))
 
 
 def _table(rows: list[list[str]]) -> str:
@@ -611,6 +609,7 @@ def _run_locally(
     context = multiprocessing.get_context("spawn")
     pending = list(specs)
     running: dict[str, tuple[Any, Any]] = {}
+    threads = os.environ.get("OMP_NUM_THREADS")
     os.environ["OMP_NUM_THREADS"] = "1"  # read by the spawned processes' torch before it starts
     try:
         while pending or running:
@@ -659,6 +658,10 @@ def _run_locally(
             table.draw()
             time.sleep(POLL_SECONDS)
     finally:
+        if threads is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = threads
         for process, _ in running.values():
             if process.is_alive():
                 process.terminate()
@@ -725,9 +728,9 @@ class SweepOutcome:
         return [result for result in self.results if not result.finished]
 
 
-def check_executor(executor: str, address: str | None) -> None:
-    """The executor exists, ``--address`` goes with ``ray`` only, and Ray is installed when asked for
-    (checked before any work; Ray is not imported here)."""
+def check_executor(executor: str, address: str | None, gpus: float = 0.0) -> None:
+    """The executor exists, ``--address`` and ``--gpus`` go with ``ray`` only, and Ray is installed when asked
+    for (checked before any work; Ray is not imported here)."""
     import importlib.util
 
     from p3bench.tasks import unknown_name_error
@@ -737,6 +740,11 @@ def check_executor(executor: str, address: str | None) -> None:
     if address and executor != "ray":
         raise P3BenchError(
             "--address applies to --executor ray only.", "add --executor ray, or drop --address."
+        )
+    if gpus and executor != "ray":
+        raise P3BenchError(
+            "--gpus applies to --executor ray only (a local chain uses --device).",
+            "add --executor ray, or drop --gpus.",
         )
     if executor == "ray" and importlib.util.find_spec("ray") is None:
         raise P3BenchError("--executor ray needs Ray, which is not installed.", RAY_HINT + ".")
@@ -750,7 +758,7 @@ def run_sweep(config: SweepConfig, stream: TextIO | None = None, plan_only: bool
     :param plan_only: print the plan and stop.
     """
     stream = stream or sys.stderr
-    check_executor(config.executor, config.address)
+    check_executor(config.executor, config.address, config.gpus)
     plans = plan_sweep(config)
     print_plan(plans, config, stream)
     if plan_only:

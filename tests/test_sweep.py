@@ -281,12 +281,13 @@ def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_t
             ["--datasets", "hopper-random", "--address", "10.0.0.1:6379"],
             "--address applies to --executor ray",
         ),
+        (["--datasets", "hopper-random", "--gpus", "1"], "--gpus applies to --executor ray"),
         (["--datasets", "hopper-random", "--episodes", "2", "--selection-episodes", "2"], "1 <= K < E"),
     ],
 )
 def test_bad_sweep_options_are_one_line_errors_before_any_work(arguments, message, capsys, p3bench_home):
     try:
-        status = main(["sweep", *arguments])
+        status = main(["sweep", *arguments, "--plan"])  # --plan: a check that is missing runs nothing
     except SystemExit as stop:  # argparse's own errors (exit status 2)
         status = stop.code
     assert status in (1, 2)
