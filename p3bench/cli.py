@@ -202,6 +202,27 @@ def command_data_import(arguments: argparse.Namespace) -> None:
     print(f"imported to {path} (use it as '{path.stem}')")
 
 
+def command_data_export(arguments: argparse.Namespace) -> None:
+    import time
+
+    from p3bench.data.minari_export import export_minari, minari_root, plan_exports
+
+    exports = plan_exports(
+        arguments.minari, arguments.id, arguments.size, arguments.seed, arguments.force
+    )  # every error before any work
+    start_all = time.perf_counter()
+    for export in exports:
+        start = time.perf_counter()
+        path = export_minari(export)
+        print(
+            f"exported {export.name} as Minari '{export.dataset_id}' in {time.perf_counter() - start:.1f} s: {path}"
+        )
+    if len(exports) > 1:
+        print(
+            f"{len(exports)} datasets exported to {minari_root()} in {time.perf_counter() - start_all:.1f} s"
+        )
+
+
 def command_behavior_train(arguments: argparse.Namespace) -> None:
     from p3bench.data.behavior import BEHAVIOR_PRESETS, DEFAULT_PRESET, train_behavior
     from p3bench.tasks import get_task
@@ -235,7 +256,13 @@ def _print_manifest(manifest: dict) -> None:
     ]
     _print_table(rows, ["step", "return", "score", "det. score", "minutes", "level"])
     for level, entry in levels.items():
-        print(f"{level}: step {entry['step']} ({entry['rule']})")
+        rescored = (
+            f"; {entry['rescored_score']:.1f} over {entry['rescored_episodes']} fresh episodes, "
+            f"{entry['choosing_score']:.1f} at the evaluation that made it a candidate"
+            if "rescored_score" in entry
+            else ""
+        )
+        print(f"{level}: step {entry['step']} ({entry['rule']}{rescored})")
 
 
 def command_behavior_info(arguments: argparse.Namespace) -> None:
@@ -247,9 +274,28 @@ def command_behavior_info(arguments: argparse.Namespace) -> None:
 
 
 def command_behavior_ship(arguments: argparse.Namespace) -> None:
-    from p3bench.data.behavior import ship_behavior
+    from pathlib import Path
 
-    print(f"shipped to {ship_behavior(arguments.env)}")
+    from p3bench.common.files import read_json
+    from p3bench.data.behavior import MANIFEST, ship_behavior
+    from p3bench.tasks import get_task
+
+    get_task(arguments.env)
+    source = Path(arguments.source) if arguments.source else paths.behavior_dir() / arguments.env
+    if not (source / MANIFEST).is_file():
+        raise P3BenchError(
+            f"{source} holds no behaviour training ({MANIFEST} is missing).",
+            f"train with 'p3bench behavior train {arguments.env}' or pass --source DIR.",
+        )
+    destination = ship_behavior(arguments.env, source)
+    manifest = read_json(destination / MANIFEST)
+    for level, entry in manifest["levels"].items():
+        print(
+            f"{level}: step {entry['step']}, {entry['rescored_score']:.1f} over {entry['rescored_episodes']} "
+            f"fresh episodes ({entry['choosing_score']:.1f} at its training evaluation)"
+        )
+    print(f"re-scoring: {manifest['level_choice']['rescore_seconds']:.1f} s of evaluation")
+    print(f"shipped to {destination}")
 
 
 def command_model_train(arguments: argparse.Namespace) -> None:
@@ -344,6 +390,24 @@ def _baseline_overrides(arguments: argparse.Namespace) -> dict:
     return overrides
 
 
+def _p3_overrides(arguments: argparse.Namespace) -> dict:
+    """The P3 config fields set by ``--ablation`` (Table 2's switches) and ``--step-rule``; both are refused for
+    the baselines, which have neither."""
+    from p3bench.p3.config import ABLATIONS
+
+    overrides: dict = {}
+    for flag, value in (("--ablation", arguments.ablation), ("--step-rule", arguments.step_rule)):
+        if value is not None and arguments.algo not in ("p3", "scalarized"):
+            raise P3BenchError(
+                f"{flag} does not apply to --algo {arguments.algo}.", "use it with --algo p3 or scalarized."
+            )
+    if arguments.ablation is not None:
+        overrides.update(ABLATIONS[arguments.ablation])
+    if arguments.step_rule is not None:
+        overrides["step_rule"] = arguments.step_rule
+    return overrides
+
+
 def _print_baseline_run(outcome: object, evaluation: dict | None) -> None:
     entries, record = outcome.result.entries, outcome.record
     scored = evaluation["policies"] if evaluation else [{}] * len(entries)
@@ -384,7 +448,7 @@ def command_run(arguments: argparse.Namespace) -> None:
     from p3bench.baselines import BASELINES
     from p3bench.experiment import run_learner
 
-    overrides = _baseline_overrides(arguments)
+    overrides = {**_baseline_overrides(arguments), **_p3_overrides(arguments)}
     outcome = run_learner(
         arguments.algo,
         arguments.dataset,
@@ -415,6 +479,7 @@ def command_run(arguments: argparse.Namespace) -> None:
                 arguments.device,
                 arguments.seed,
                 arguments.workers,
+                estimators=tuple(filter(None, arguments.estimators.split(";"))),
             )
         ).payload
         selection_stage(SelectionInput((outcome.directory,), outcome.directory / SELECTION_FILE))
@@ -468,7 +533,8 @@ def command_run(arguments: argparse.Namespace) -> None:
 
 def _print_evaluation(payload: dict) -> None:
     rows = []
-    for method in ("online", "held_out", "fqe"):
+    offline = [key for key in payload["selections"] if key.startswith("offline:")]
+    for method in ("online", "held_out", "fqe", *offline):
         selection = payload["selections"][method]
         rows.append(
             [
@@ -492,6 +558,13 @@ def _print_evaluation(payload: dict) -> None:
         f"FQE vs real: Spearman rho {shown(metrics['spearman_rho'])}, Kendall tau {shown(metrics['kendall_tau'])}, "
         f"regret@1 {shown(metrics['regret_at_1'])}"
     )
+    for spec, entry in (payload.get("offline") or {}).items():
+        ranks = entry["agreement"]
+        print(
+            f"{spec} vs real: Spearman rho {shown(ranks['undiscounted']['spearman_rho'])} (discounted "
+            f"{shown(ranks['discounted']['spearman_rho'])}), regret@1 {shown(ranks['undiscounted']['regret_at_1'])}"
+            f" (range-normalized), {entry['wall_seconds']:.0f} s"
+        )
     print(
         "hypervolume: "
         + ", ".join(
@@ -520,6 +593,7 @@ def command_eval(arguments: argparse.Namespace) -> None:
         arguments.device,
         arguments.seed,
         arguments.workers,
+        estimators=tuple(filter(None, arguments.estimators.split(";"))),
     )
     _print_evaluation(payload)
     print(f"written to {directory / 'evaluation.json'}")
@@ -589,6 +663,7 @@ def command_sweep(arguments: argparse.Namespace) -> None:
         selection_episodes=arguments.selection_episodes,
         fqe_preset=arguments.fqe_preset,
         baseline_budget=arguments.baseline_budget,
+        estimators=tuple(filter(None, arguments.estimators.split(";"))),
         model_overrides=_model_caps(arguments),
         refresh_seconds=arguments.refresh,
     )
@@ -616,6 +691,88 @@ def _check_writable_directory(directory: object, option: str) -> None:
             f"{option} {directory} is not a writable directory ({error.strerror or type(error).__name__}).",
             f"pass a directory you can write to {option}.",
         ) from None
+
+
+def command_ope_check(arguments: argparse.Namespace) -> None:
+    import shutil
+
+    from p3bench.evaluation.ope_check import bench_path, ope_check
+
+    payload = ope_check(
+        arguments.env,
+        arguments.dataset,
+        arguments.size,
+        tuple(filter(None, arguments.estimators.split(";"))),
+        arguments.policies,
+        arguments.episodes,
+        arguments.seed,
+        arguments.device,
+        arguments.workers,
+    )
+    truth, rows = payload["truth"], payload["estimators"]
+    print(
+        f"{len(payload['policies'])} {payload['env']} checkpoints, {truth['episodes']} real episodes each "
+        f"(gamma {truth['gamma']}); estimators fitted on {payload['dataset']['name']} "
+        f"({payload['dataset']['size']:,} transitions, generator {payload['dataset']['generator_version']})"
+    )
+    _print_table(
+        [
+            [
+                str(policy["step"]),
+                f"{score:.1f}",
+                f"{value:.1f} +- {sem:.1f}",
+                *(f"{row['values'][index]:.1f}" for row in rows),
+            ]
+            for index, (policy, score, value, sem) in enumerate(
+                zip(
+                    payload["policies"],
+                    payload["truth_scores"],
+                    truth["discounted_mean"],
+                    truth["discounted_sem"],
+                    strict=True,
+                )
+            )
+        ],
+        ["step", "score", "V (real, disc.)", *(row["estimator"] for row in rows)],
+    )
+
+    def shown(value: float | None) -> str:
+        return "n/a" if value is None else f"{value:.2f}"
+
+    _print_table(
+        [
+            [
+                row["estimator"],
+                shown(row["discounted"]["spearman_rho"]),
+                shown(row["discounted"]["kendall_tau"]),
+                shown(row["discounted"]["regret_at_1"]),
+                shown(row["undiscounted"]["spearman_rho"]),
+                shown(row["undiscounted"]["regret_at_1"]),
+                f"{row['absolute_error']:.1f}",
+                f"{row['relative_error']:.2f}",
+                f"{row['wall_seconds']:.0f}",
+                f"{row['gflop_per_second']:.0f}",
+            ]
+            for row in rows
+        ],
+        [
+            "estimator",
+            "rho",
+            "tau",
+            "regret@1",
+            "rho (undisc.)",
+            "regret (undisc.)",
+            "|error|",
+            "rel. error",
+            "s",
+            "GFLOP/s",
+        ],
+    )
+    path = bench_path(payload["env"], payload["dataset"]["name"], truth["gamma"])
+    print(f"written to {path}")
+    if arguments.output:
+        shutil.copyfile(path, arguments.output)
+        print(f"copied to {arguments.output}")
 
 
 def command_report(arguments: argparse.Namespace) -> None:
@@ -688,6 +845,12 @@ def _add_evaluation_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--fqe-preset", default=None, help="paper or quick (default: the run's preset)")
     parser.add_argument("--workers", type=COUNT, default=None, help="MuJoCo worker processes (default: 2)")
+    parser.add_argument(
+        "--estimators",
+        default="",
+        help="';'-separated further offline estimators, each with its own 0-real-step pick (e.g. 'lstdq'; "
+        "see 'p3bench ope-check')",
+    )
 
 
 def _not_built(name: str) -> Callable[[argparse.Namespace], None]:
@@ -707,6 +870,8 @@ def _add_model_caps(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from p3bench.p3.config import ABLATIONS, STEP_RULES
+
     parser = _Parser(prog="p3bench", description="Model-based offline RL benchmark around P3.")
     parser.add_argument("--version", action="version", version=f"p3bench {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -741,6 +906,19 @@ def build_parser() -> argparse.ArgumentParser:
     importer.add_argument("--minari", metavar="ID", help="a local Minari dataset id")
     importer.add_argument("--name", help="the p3bench name to import as, e.g. hopper-medium")
     importer.set_defaults(function=command_data_import, writes_home=True)
+    exporter = data.add_parser("export", help="write a built dataset as a Minari dataset (needs [minari])")
+    exporter.add_argument(
+        "--minari", metavar="NAME", required=True, help="<env>-<type> (a local build), or 'all' for the 15"
+    )
+    exporter.add_argument("--id", default=None, help="Minari id (default: p3bench/<env>/<type>-v<generator>)")
+    exporter.add_argument(
+        "--size", type=COUNT, default=None, help="the build's transitions (default: D4RL's)"
+    )
+    exporter.add_argument("--seed", type=SEED, default=0, help="the build's seed")
+    exporter.add_argument(
+        "--force", action="store_true", help="replace an existing Minari dataset of that id"
+    )
+    exporter.set_defaults(function=command_data_export)
 
     behavior = commands.add_parser("behavior", help="train and inspect behaviour policies").add_subparsers(
         dest="behavior_command", required=True
@@ -757,10 +935,17 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(function=command_behavior_train, writes_home=True)
     for verb, function, help_text in (
         ("info", command_behavior_info, "checkpoints, scores and the medium / expert choice"),
-        ("ship", command_behavior_ship, "copy the trained series into the package (developers)"),
+        ("ship", command_behavior_ship, "re-score, choose, copy the series into the package (developers)"),
     ):
         sub = behavior.add_parser(verb, help=help_text)
         sub.add_argument("env")
+        if verb == "ship":
+            sub.add_argument(
+                "--source",
+                default=None,
+                help="training directory (default: $P3BENCH_HOME/behavior/ENV); the package's own "
+                "p3bench/behavior_policies/ENV re-chooses among the shipped checkpoints in place",
+            )
         sub.set_defaults(function=function)
 
     model = commands.add_parser("model", help="train and list dynamics ensembles").add_subparsers(
@@ -812,6 +997,18 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="baselines: wall-clock limit of the whole run (all policies)",
+    )
+    run.add_argument(
+        "--ablation",
+        choices=list(ABLATIONS),
+        default=None,
+        help="p3, scalarized: one of Table 2's ablations (part of the run id)",
+    )
+    run.add_argument(
+        "--step-rule",
+        choices=list(STEP_RULES),
+        default=None,
+        help="p3, scalarized: the ES step, Eq. 21 as it reads (paper, default) or ARS's update (ars)",
     )
     _add_model_caps(run)
     run.add_argument(
@@ -900,12 +1097,43 @@ def build_parser() -> argparse.ArgumentParser:
         default="p3",
         help="p3: baselines get ceil(P3's learner minutes), as the comparison runs; preset: their own",
     )
+    sweep.add_argument(
+        "--estimators",
+        default="",
+        help="';'-separated further offline estimators in every evaluation (e.g. 'lstdq'; see 'p3bench ope-check')",
+    )
     _add_model_caps(sweep)
     sweep.add_argument(
         "--refresh", type=AMOUNT, default=5.0, help="seconds between redraws of the live table (default: 5)"
     )
     sweep.add_argument("--plan", action="store_true", help="print the plan (cells, cache, estimate) and stop")
     sweep.set_defaults(function=command_sweep, writes_home=True)
+
+    bench = commands.add_parser(
+        "ope-check", help="off-policy estimators against Monte Carlo truth on checkpoints of known value"
+    )
+    bench.add_argument("env", help="halfcheetah, hopper or walker2d")
+    bench.add_argument(
+        "--dataset",
+        default=None,
+        help="the data the estimators fit (default: ENV-medium-replay; 'A+B' joins datasets)",
+    )
+    bench.add_argument(
+        "--estimators",
+        default="lstdq;fqe-quick",
+        help="';'-separated specs: fqe-paper, fqe-quick, lstdq, lstdq-quick, each with optional "
+        "':field=value,...' (default: 'lstdq;fqe-quick')",
+    )
+    bench.add_argument("--size", type=COUNT, default=None, help="dataset size (default: the dataset's)")
+    bench.add_argument("--policies", type=COUNT, default=12, help="checkpoints, spread over their scores")
+    bench.add_argument("--episodes", type=COUNT, default=20, help="real episodes per checkpoint (the truth)")
+    bench.add_argument("--seed", type=SEED, default=0)
+    bench.add_argument("--device", default="cpu")
+    bench.add_argument("--workers", type=COUNT, default=None, help="MuJoCo worker processes (default: 2)")
+    bench.add_argument(
+        "-o", "--output", default=None, help="also copy the stored JSON here (e.g. reports/ope/)"
+    )
+    bench.set_defaults(function=command_ope_check, writes_home=True)
 
     report = commands.add_parser("report", help="Tables 1 and 2 and Figs. 1/4, 5, 6 from stored results")
     report.add_argument(
@@ -945,6 +1173,9 @@ def _check_before_work(arguments: argparse.Namespace) -> None:
         from p3bench.evaluation.run import check_episodes
 
         check_episodes(arguments.episodes, arguments.selection_episodes)
+        from p3bench.evaluation.estimators import check_estimators
+
+        check_estimators(list(filter(None, arguments.estimators.split(";"))))
     if getattr(arguments, "writes_home", False):
         check_writable_home()
     if getattr(arguments, "executor", None) is not None:

@@ -46,6 +46,7 @@ from p3bench.evaluation.fqe import fqe_config
 from p3bench.evaluation.run import EVALUATION_FILE, evaluate_run
 from p3bench.p3.algorithm import ParetoPolicyPool, PoolResult
 from p3bench.p3.config import p3_config
+from p3bench.p3.config import variant_suffix as p3_variant_suffix
 from p3bench.p3.diagnostics import guided_outcome, stage_shares
 from p3bench.p3.pool import save_pool
 from p3bench.pools import MODULE_WEIGHTS, POOL_FILE, save_module_pool
@@ -222,9 +223,11 @@ def learner_id(
     dataset_size: int | None,
     overrides: Mapping[str, Any],
 ) -> str:
-    """The run id of a learner in a chain (a baseline's sweep choice is part of it)."""
+    """The run id of a learner in a chain (a baseline's sweep choice, P3's ablation or step rule is part of it)."""
     identifier = run_id(algorithm, dataset_name, preset, seed, dataset_size)
-    return identifier + (variant_suffix(overrides) if algorithm in BASELINES else "")
+    return identifier + (
+        variant_suffix(overrides) if algorithm in BASELINES else p3_variant_suffix(overrides)
+    )
 
 
 def needs_model(algorithm: str) -> bool:
@@ -411,6 +414,7 @@ class EvaluationInput:
     """The evaluation of one run's pool (:func:`~p3bench.evaluation.run.evaluate_run`'s settings).
 
     :param dataset: the run's dataset when already loaded (default: found from ``run.json``).
+    :param estimators: further off-policy estimator specs (``lstdq``), each with its own offline pick.
     """
 
     directory: Path
@@ -422,6 +426,7 @@ class EvaluationInput:
     workers: int | None = None
     dataset: OfflineDataset | None = None
     progress: bool = True
+    estimators: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -433,7 +438,8 @@ class EvaluationOutput:
 
 
 def evaluation_done(spec: EvaluationInput) -> bool:
-    """``evaluation.json`` parses and belongs to this pool (its size) and these settings (E, K, seed, FQE)."""
+    """``evaluation.json`` parses and belongs to this pool (its size) and these settings (E, K, seed, FQE, the
+    further estimators)."""
     try:
         payload = read_json(spec.directory / EVALUATION_FILE)
         entries = read_json(spec.directory / POOL_FILE).get("entries", [])
@@ -447,6 +453,7 @@ def evaluation_done(spec: EvaluationInput) -> bool:
         and payload.get("selection_episodes") == spec.selection_episodes
         and payload.get("seed") == spec.seed
         and (payload.get("fqe") or {}).get("config") == wanted
+        and sorted(payload.get("offline") or {}) == sorted(spec.estimators)
     )
 
 
@@ -462,6 +469,7 @@ def evaluation_stage(spec: EvaluationInput) -> EvaluationOutput:
         spec.workers,
         dataset=spec.dataset,
         progress=spec.progress,
+        estimators=spec.estimators,
     )
     return EvaluationOutput(spec.directory / EVALUATION_FILE, payload)
 

@@ -91,6 +91,7 @@ class ChainSpec:
     fqe_preset: str = "quick"
     baseline_budget: str = "p3"
     budget_minutes: float | None = None
+    estimators: tuple[str, ...] = ()
     overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     model_overrides: Mapping[str, Any] = field(default_factory=dict)
     skip: tuple[str, ...] = ()
@@ -218,6 +219,7 @@ def _run_stages(
             workers=1,
             dataset=data.dataset,
             progress=False,
+            estimators=spec.estimators,
         )
         start = _timed(f"{algorithm} evaluation", report)
         cached = evaluation_done(evaluation_input)
@@ -399,6 +401,7 @@ class SweepConfig:
     selection_episodes: int = 3
     fqe_preset: str | None = None
     baseline_budget: str = "p3"
+    estimators: tuple[str, ...] = ()
     overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     model_overrides: Mapping[str, Any] = field(default_factory=dict)
     rates_from: tuple[Path, ...] = (Path("reports") / "runs",)
@@ -435,6 +438,7 @@ def plan_sweep(config: SweepConfig) -> list[CellPlan]:
                 config.selection_episodes,
                 config.fqe_preset or config.preset,
                 config.baseline_budget,
+                estimators=tuple(config.estimators),
                 overrides=config.overrides,
                 model_overrides=config.model_overrides,
             )

@@ -1,16 +1,25 @@
-"""The learned-model environments: Gymnasium's checker, single/vector agreement, rewards, bad input, SB3."""
+"""The learned-model environments: Gymnasium's checker, single/vector agreement, rewards, bad input, SB3,
+autoreset modes with Gymnasium's and MO-Gymnasium's episode statistics, rendering."""
+
+import warnings
 
 import gymnasium
 import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode
+from gymnasium.wrappers.vector import RecordEpisodeStatistics
+from mo_gymnasium.wrappers.vector import MORecordEpisodeStatistics
 
 from p3bench.dynamics.config import EnsembleConfig
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.envs.model_env import HaltingRule, ModelEnv, ModelVectorEnv
 from p3bench.envs.sb3 import SB3VecEnvAdapter
 from p3bench.envs.wrappers import SingleWeightedSumReward, WeightedSumReward
+
+#: ``gymnasium.make`` kwargs of a dataset small enough to build and train on in a test.
+TINY_DATASET = {"dataset": "hopper-random", "dataset_size": 2000}
 
 
 def _model(seed: int = 0) -> ProbabilisticEnsemble:
@@ -149,21 +158,180 @@ def test_unmodified_sb3_sac_trains_inside_the_model_environment():
     assert actions.shape == (4, 3)
 
 
-def test_gymnasium_make_trains_and_caches_the_shared_model():
-    env = gymnasium.make("p3bench/Model-v0", dataset="hopper-random", dataset_size=2000, horizon=20)
+def test_gymnasium_make_trains_and_caches_the_shared_model(capfd: pytest.CaptureFixture):
+    env = gymnasium.make("p3bench/Model-v0", horizon=20, **TINY_DATASET)
+    # the long work is announced before it starts (the README's call builds 1M transitions)
+    announced = capfd.readouterr().err
+    assert "dataset 'hopper-random' is not in the cache: building it now (2,000 transitions" in announced
+    assert "no cached 'quick' dynamics model for 'hopper-random'" in announced
+    assert announced.index("building it now") < announced.index("no cached 'quick'")
     observation, _ = env.reset(seed=0)
     assert observation.shape == (11,)
     _, reward, *_ = env.step(env.action_space.sample())
     assert reward.shape == (2,)
+    # the cached dataset and model are loaded without a word
+    gymnasium.make("p3bench/Model-v0", **TINY_DATASET)
+    assert "p3bench:" not in capfd.readouterr().err
     vector = gymnasium.make_vec(
-        "p3bench/Model-v0",
-        num_envs=8,
-        vectorization_mode="vector_entry_point",
-        dataset="hopper-random",
-        dataset_size=2000,
+        "p3bench/Model-v0", 8, vectorization_mode="vector_entry_point", **TINY_DATASET
     )
     assert vector.reset(seed=0)[0].shape == (8, 11)
     # one cached model per (dataset, preset, seed): the vector env loaded the one the single env trained
     from p3bench.dynamics.training import list_models
 
     assert len(list_models()) == 1
+
+
+def test_registered_env_takes_render_mode_and_skips_the_float_reward_check():
+    env = gymnasium.make("p3bench/Model-v0", render_mode="rgb_array", width=32, height=24, **TINY_DATASET)
+    assert env.spec.disable_env_checker and env.unwrapped.reward_space.shape == (2,)  # as mo_gymnasium.make
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the checker warned "reward ... must be a float" on the first step
+        env.reset(seed=0)
+        _, reward, *_ = env.step(env.action_space.sample())
+    assert reward.shape == (2,)
+    assert env.render().shape == (24, 32, 3)
+    vector = gymnasium.make_vec(
+        "p3bench/Model-v0",
+        3,
+        vectorization_mode="vector_entry_point",
+        autoreset_mode="NextStep",
+        **TINY_DATASET,
+    )
+    assert vector.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
+    with pytest.raises(ValueError, match="render_mode='human' is not supported"):
+        ModelEnv(_model(), "hopper", _starts(), render_mode="human")
+
+
+def test_rgb_array_draws_the_model_state_in_mujoco():
+    env = ModelEnv(_model(), "hopper", _starts(), horizon=50, render_mode="rgb_array", width=64, height=48)
+    observation, _ = env.reset(seed=0)
+    first = env.render()
+    assert first.shape == (48, 64, 3) and first.dtype == np.uint8
+    # the MuJoCo state written from the model's observation gives back that observation
+    np.testing.assert_allclose(env.set_mujoco_state(observation)._get_obs(), observation, atol=1e-6)
+    tilted = observation.copy()
+    tilted[1] = 0.6  # torso angle (rad)
+    env.set_mujoco_state(tilted)
+    assert (env.unwrapped._mujoco.render() != first).any()
+    assert env.metadata["render_fps"] == 125  # Hopper-v5's
+    with pytest.warns(UserWarning, match="without a render_mode"):
+        assert ModelEnv(_model(), "hopper", _starts()).render() is None  # as Gymnasium's MuJoCo envs do
+
+
+def _policy(observations: np.ndarray) -> np.ndarray:
+    """A deterministic policy of the observation, so both autoreset modes take the same actions."""
+    return np.tanh(3.0 * observations[:, 2:5]).astype(np.float32)
+
+
+def _true_episodes(steps: int) -> list[list[tuple[int, np.ndarray]]]:
+    """Per lane, the ``(length, vector return)`` of each episode, accumulated by hand in SAME_STEP mode."""
+    env = ModelVectorEnv(_model(), "hopper", _starts(), num_envs=4, horizon=3)
+    observations, _ = env.reset(seed=5)
+    lengths, returns = np.zeros(4, int), np.zeros((4, 2))
+    episodes: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(4)]
+    for _ in range(steps):
+        observations, reward, terminated, truncated, _ = env.step(_policy(observations))
+        lengths += 1
+        returns += reward
+        for lane in np.flatnonzero(terminated | truncated):
+            episodes[lane].append((int(lengths[lane]), returns[lane].copy()))
+            lengths[lane], returns[lane] = 0, 0.0
+    return episodes
+
+
+def _recorded_episodes(env: gymnasium.vector.VectorEnv, steps: int) -> list[list[tuple[int, np.ndarray]]]:
+    """Per lane, the ``(length, return)`` that an episode-statistics wrapper reports in ``info["episode"]``."""
+    observations, _ = env.reset(seed=5)
+    episodes: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(env.num_envs)]
+    for _ in range(steps):
+        observations, *_, info = env.step(_policy(observations))
+        for lane in np.flatnonzero(info.get("_episode", [])):
+            episodes[lane].append((int(info["episode"]["l"][lane]), np.asarray(info["episode"]["r"][lane])))
+    return episodes
+
+
+def _assert_same_episodes(recorded, truth, weights=None) -> None:
+    for lane_recorded, lane_truth in zip(recorded, truth, strict=True):
+        assert len(lane_recorded) >= len(lane_truth)
+        for (length, episode_return), (true_length, true_return) in zip(
+            lane_recorded, lane_truth, strict=False
+        ):
+            assert length == true_length
+            expected = true_return if weights is None else true_return @ weights
+            np.testing.assert_allclose(episode_return, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_both_autoreset_modes_give_true_episode_statistics_in_gymnasium_and_mo_gymnasium():
+    truth = _true_episodes(30)
+    lengths = {length for lane in truth for length, _ in lane}
+    assert len(lengths) > 1 and 3 in lengths  # terminated episodes of several lengths and truncated ones
+    # NEXT_STEP spends one step per episode on the reset: 60 steps cover the 30 of the truth
+    next_step = ModelVectorEnv(
+        _model(), "hopper", _starts(), num_envs=4, horizon=3, autoreset_mode=AutoresetMode.NEXT_STEP
+    )
+    assert next_step.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
+    _assert_same_episodes(_recorded_episodes(MORecordEpisodeStatistics(next_step), 60), truth)
+    weights = np.array([1.0, 0.5])
+    for mode in ("SameStep", "NextStep"):
+        scalar = WeightedSumReward(
+            ModelVectorEnv(_model(), "hopper", _starts(), num_envs=4, horizon=3, autoreset_mode=mode), weights
+        )
+        _assert_same_episodes(_recorded_episodes(RecordEpisodeStatistics(scalar), 60), truth, weights)
+
+
+def test_next_step_returns_the_last_observation_then_resets_with_zero_reward():
+    same = ModelVectorEnv(_model(), "hopper", _starts(), num_envs=3, horizon=1)  # every episode is one step
+    nxt = ModelVectorEnv(_model(), "hopper", _starts(), num_envs=3, horizon=1, autoreset_mode="NextStep")
+    same.reset(seed=1)
+    nxt.reset(seed=1)
+    still = np.zeros((3, 3), np.float32)
+    new_starts, _, _, _, same_info = same.step(still)
+    last, _, terminated, truncated, info = nxt.step(still)
+    assert (terminated | truncated).all() and "final_obs" not in info
+    np.testing.assert_allclose(last, np.stack(list(same_info["final_obs"])), rtol=1e-5, atol=1e-6)
+    # the reset step ignores the actions and gives the start state SAME_STEP drew, with a zero reward
+    first, reward, terminated, truncated, info = nxt.step(np.full((3, 3), 9.0, np.float32))
+    assert not (terminated | truncated).any() and (reward == 0).all() and (info["uncertainty"] == 0).all()
+    np.testing.assert_array_equal(first, new_starts)
+
+
+def test_unsupported_autoreset_mode_and_sb3_adapter_on_next_step_are_refused():
+    with pytest.raises(ValueError, match="autoreset_mode='Disabled' is not supported"):
+        ModelVectorEnv(_model(), "hopper", _starts(), autoreset_mode="Disabled")
+    next_step = ModelVectorEnv(
+        _model(), "hopper", _starts(), num_envs=2, autoreset_mode=AutoresetMode.NEXT_STEP
+    )
+    with pytest.raises(ValueError, match="needs autoreset_mode=AutoresetMode.SAME_STEP"):
+        SB3VecEnvAdapter(WeightedSumReward(next_step))
+
+
+def test_sb3_make_vec_env_trains_ppo_on_the_registered_scalar_model_env():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    kwargs = {**TINY_DATASET, "horizon": 20, "uncertainty_penalty": 1.0}
+    vector = make_vec_env("p3bench/ModelScalar-v0", n_envs=8, env_kwargs=kwargs, seed=0)
+    agent = PPO(
+        "MlpPolicy", vector, n_steps=32, batch_size=64, n_epochs=2, policy_kwargs={"net_arch": [16]}, seed=0
+    )
+    agent.learn(512)
+    assert agent.num_timesteps >= 512
+    assert agent.ep_info_buffer and all(1 <= episode["l"] <= 20 for episode in agent.ep_info_buffer)
+    # the scalar reward SB3 sees is MOPO's r_hat - lambda * u
+    vector.reset()
+    _, rewards, _, infos = vector.step(np.zeros((8, 3), np.float32))
+    expected = [info["reward"] - 1.0 * info["uncertainty"] for info in infos]
+    np.testing.assert_allclose(rewards, expected, rtol=1e-5)
+
+
+def test_scalarizing_wrappers_as_sb3_wrapper_class_fail_in_one_clear_line():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    def single() -> ModelEnv:
+        return ModelEnv(_model(), "hopper", _starts(), horizon=10)
+
+    with pytest.raises(TypeError, match="for SB3's make_vec_env the id 'p3bench/ModelScalar-v0'"):
+        make_vec_env(single, n_envs=2, wrapper_class=WeightedSumReward)
+    with pytest.raises(TypeError, match="must sit inside SB3's Monitor"):
+        make_vec_env(single, n_envs=2, wrapper_class=SingleWeightedSumReward)
