@@ -16,7 +16,6 @@ import multiprocessing
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -319,72 +318,102 @@ def test_the_plan_shows_cells_cache_and_core_hours_from_stored_records(monkeypat
 
 
 # --- Ray ---------------------------------------------------------------------------------------------------
+# Ray addresses its nodes by the machine's interface address, whatever --node-ip-address says. Our machines may
+# send test traffic to loopback only, so every Ray test runs in a network namespace of its own that holds
+# nothing but loopback (``unshare -n``, as root): there Ray's only address is 127.0.0.1.
+
+
+def _loopback_namespace_available() -> bool:
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return False
+    probe = subprocess.run(["unshare", "-n", "ip", "link", "set", "lo", "up"], capture_output=True)
+    return probe.returncode == 0
+
+
+requires_loopback_namespace = pytest.mark.skipif(
+    not _loopback_namespace_available(),
+    reason="needs `unshare -n` (root): the Ray tests run in a loopback-only network namespace",
+)
+
+_RAY_DRIVER = """
+import json, sys
+from pathlib import Path
+import ray
+from p3bench.sweep import run_sweep
+from tests.test_sweep import StampedStream, tiny_config
+address = sys.argv[2] if len(sys.argv) > 2 else None
+if address is None:
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+outcome = run_sweep(tiny_config(Path(sys.argv[1]), executor="ray", address=address), StampedStream())
+nodes = sorted({node["NodeManagerAddress"] for node in ray.nodes()}) if ray.is_initialized() else []
+print(json.dumps({"finished": [result.finished for result in outcome.results], "nodes": nodes}))
+"""
+
+
+def _in_loopback_namespace(script: str, env: dict[str, str], timeout: float = 600) -> dict:
+    """Run ``script`` (bash) in a fresh network namespace whose only interface is loopback; return the JSON
+    line the Ray driver printed last."""
+    result = subprocess.run(
+        ["unshare", "-n", "bash", "-c", f"ip link set lo up && {script}"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def _ray_env(home: Path) -> dict[str, str]:
+    return {
+        **os.environ,
+        "P3BENCH_HOME": str(home),
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "RAY_AUTH_MODE": "disabled",  # a throwaway cluster in a loopback-only namespace: no token to share
+        "OMP_NUM_THREADS": "1",
+        "PYTHONPATH": str(ROOT),
+    }
 
 
 @requires_ray
-def test_ray_tasks_in_a_cluster_started_by_the_test_give_the_local_results(
-    local_results, tmp_path, monkeypatch
-):
-    import ray
-
-    monkeypatch.setenv(
-        "P3BENCH_HOME", str(tmp_path / "ray-home")
-    )  # the workers' own cache, not the local one
-    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    try:
-        outcome = run_sweep(tiny_config(tmp_path / "results", executor="ray"), StampedStream())
-    finally:
-        ray.shutdown()
-    assert [result.finished for result in outcome.results] == [True, True]
+@requires_loopback_namespace
+def test_ray_tasks_in_a_cluster_started_by_the_test_give_the_local_results(local_results, tmp_path):
+    driver = tmp_path / "driver.py"
+    driver.write_text(_RAY_DRIVER)
+    # ray.init(num_cpus=2) in the driver: a local cluster, its workers with their own cache (ray-home)
+    outcome = _in_loopback_namespace(
+        f"exec {sys.executable} {driver} {tmp_path / 'results'}", _ray_env(tmp_path / "ray-home")
+    )
+    assert outcome["finished"] == [True, True] and outcome["nodes"] == ["127.0.0.1"]
     assert (tmp_path / "ray-home" / "datasets").exists()  # the chains ran on the cluster's cache
     assert_same_results(tmp_path / "results", local_results)
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 @requires_ray
-def test_ray_start_head_and_worker_nodes_give_the_local_results(local_results, tmp_path, monkeypatch):
+@requires_loopback_namespace
+def test_ray_start_head_and_worker_nodes_give_the_local_results(local_results, tmp_path):
     ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or "ray"
-    port = _free_port()
     temp = Path(tempfile.mkdtemp(prefix="p3ray", dir="/tmp"))  # Ray's socket paths must stay short
     homes = [tmp_path / "head-home", tmp_path / "worker-home"]
-    base = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "OMP_NUM_THREADS": "1"}
-    common = ["--num-cpus", "1", "--node-ip-address", "127.0.0.1", "--disable-usage-stats"]
-    head = [
-        ray_cli,
-        "start",
-        "--head",
-        "--port",
-        str(port),
-        "--include-dashboard",
-        "false",
-        "--temp-dir",
-        str(temp),
-    ]
+    driver = tmp_path / "driver.py"
+    driver.write_text(_RAY_DRIVER)
+    port = 6391
+    common = "--num-cpus 1 --disable-usage-stats"
+    script = " && ".join(
+        [
+            f"P3BENCH_HOME={homes[0]} {ray_cli} start --head --port {port} --include-dashboard false "
+            f"--temp-dir {temp} {common} > /dev/null",
+            f"P3BENCH_HOME={homes[1]} {ray_cli} start --address 127.0.0.1:{port} {common} > /dev/null",
+            f"({sys.executable} {driver} {tmp_path / 'results'} 127.0.0.1:{port}; status=$?; "
+            f"{ray_cli} stop --force > /dev/null 2>&1; exit $status)",
+        ]
+    )
     try:
-        subprocess.run(
-            [*head, *common], env={**base, "P3BENCH_HOME": str(homes[0])}, check=True, capture_output=True
-        )
-        address = f"127.0.0.1:{port}"
-        subprocess.run(
-            [ray_cli, "start", "--address", address, *common],
-            env={**base, "P3BENCH_HOME": str(homes[1])},
-            check=True,
-            capture_output=True,
-        )
-        monkeypatch.setenv("P3BENCH_HOME", str(tmp_path / "driver-home"))
-        outcome = run_sweep(
-            tiny_config(tmp_path / "results", executor="ray", address=address), StampedStream()
-        )
+        outcome = _in_loopback_namespace(script, _ray_env(tmp_path / "driver-home"))
     finally:
-        subprocess.run([ray_cli, "stop", "--force"], env=base, capture_output=True, timeout=120)
         shutil.rmtree(temp, ignore_errors=True)
-    assert [result.finished for result in outcome.results] == [True, True]
+    assert outcome["finished"] == [True, True]
     # one chain on each node, each with its own cache: no shared file system; the driver built nothing
     assert [len(list((home / "sweep-logs").glob("*.log"))) for home in homes] == [1, 1]
     assert not (tmp_path / "driver-home" / "datasets").exists()
