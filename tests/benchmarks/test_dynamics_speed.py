@@ -10,6 +10,9 @@ Run: ``python -m pytest tests/benchmarks/test_dynamics_speed.py -q --benchmark-o
 (b) terminated trajectories cost nothing: a step of B/4 live rows against one of B.
 (c) training: one Adam step at batch 256 x 7 members, extrapolated to one epoch over 1M transitions
     (target <= 150 s).
+(d) training throughput: one training step (forward, Gaussian NLL, backward, Adam) of the paper preset's 7 x 256
+    minibatch, as the ratio of its counted FLOP/s (:func:`training_step_flops`) to the same-run GEMM, interleaved
+    as in (a). Target: >= 0.6.
 """
 
 from __future__ import annotations
@@ -26,6 +29,20 @@ from tests.benchmarks.timing import best_time
 OBSERVATION_DIM, ACTION_DIM = 11, 3  # Hopper
 ROWS = 300
 GEMM_SIZE = 1024
+
+
+def training_step_flops(model: ProbabilisticEnsemble, batch: int) -> int:
+    """FLOPs of one training step's layer products on ``batch`` rows per member (element-wise work not counted).
+
+    Per layer of ``in x out`` and member: the forward product (``2 batch in out``), the weight gradient
+    ``z^T dh`` (the same) and, except for the first layer (the data need no gradient), the input gradient
+    ``dh W^T`` (the same again).
+    """
+    total = 0
+    for layer, weight in enumerate(model.weights):
+        products = 2 if layer == 0 else 3
+        total += products * 2 * batch * weight.shape[1] * weight.shape[2]
+    return model.members * total
 
 
 def paper_model() -> ProbabilisticEnsemble:
@@ -112,6 +129,42 @@ def test_training_epoch_on_a_million_transitions(benchmark, threads):
     print(
         f"\n(c) training step 7 x 256: {seconds * 1e3:.1f} ms; one epoch over 1M transitions "
         f"({steps} steps): {seconds * steps:.0f} s (target 150 s)"
+    )
+    benchmark.pedantic(
+        training_step, args=(model, optimizer, inputs, targets), rounds=10, iterations=1, warmup_rounds=1
+    )
+
+
+def test_training_step_reaches_gemm_throughput(benchmark, threads):
+    config = PRESETS["paper"]
+    model = ProbabilisticEnsemble(
+        OBSERVATION_DIM, ACTION_DIM, config, generator=torch.Generator().manual_seed(0)
+    )
+    optimizer = make_optimizer(model, config)
+    generator = torch.Generator().manual_seed(3)
+    inputs = torch.randn(config.members, config.batch_size, OBSERVATION_DIM + ACTION_DIM, generator=generator)
+    targets = torch.randn(config.members, config.batch_size, OBSERVATION_DIM + 1, generator=generator)
+    left, right = torch.randn(GEMM_SIZE, GEMM_SIZE), torch.randn(GEMM_SIZE, GEMM_SIZE)
+    product = torch.empty(GEMM_SIZE, GEMM_SIZE)
+    gemm_times, step_times = [], []
+    for _ in range(6):  # interleaved: both see the same load from other processes
+        gemm_times.append(best_time(lambda: torch.matmul(left, right, out=product), 10, rounds=2))
+        step_times.append(best_time(lambda: training_step(model, optimizer, inputs, targets), 10, rounds=2))
+    gemm_rate = 2 * GEMM_SIZE**3 / min(gemm_times)
+    step_rate = training_step_flops(model, config.batch_size) / min(step_times)
+    ratio = step_rate / gemm_rate
+    benchmark.extra_info.update(
+        threads=threads,
+        gemm_gflops=gemm_rate / 1e9,
+        step_gflops=step_rate / 1e9,
+        step_ms=min(step_times) * 1e3,
+        ratio_to_gemm=ratio,
+        target=0.6,
+    )
+    print(
+        f"\n(d) training step {config.members} x {config.batch_size}, 4x200, {threads} threads: "
+        f"{min(step_times) * 1e3:.2f} ms, {step_rate / 1e9:.1f} GFLOP/s vs GEMM {gemm_rate / 1e9:.1f} GFLOP/s: "
+        f"ratio {ratio:.3f} (target 0.6)"
     )
     benchmark.pedantic(
         training_step, args=(model, optimizer, inputs, targets), rounds=10, iterations=1, warmup_rounds=1
