@@ -138,6 +138,75 @@ def test_members_are_independent_in_value_and_gradient():
         assert parameter.grad[2].abs().max() > 0
 
 
+def reference_loss(model, inputs, targets):
+    """The training loss written plainly, per member, for autograd: the Gaussian NLL of each member's rows
+    (mean over rows and dimensions), summed over members, plus the log-variance bound term."""
+    target = (targets - model.target_mean) / model.target_std
+    loss = model.config.logvar_bound_coefficient * (model.max_logvar.sum() - model.min_logvar.sum())
+    for member in range(model.members):
+        mean, logvar = reference_member(model, member, inputs[member])
+        loss = loss + ((mean - target[member]) ** 2 * torch.exp(-logvar) + logvar).mean()
+    return loss
+
+
+def training_batch(model, rows=37, seed=4):
+    generator = torch.Generator().manual_seed(seed)
+    inputs = torch.randn(model.members, rows, OBS + ACT, generator=generator)
+    targets = 2.0 * torch.randn(model.members, rows, OBS + 1, generator=generator)
+    return inputs, targets
+
+
+def bounded_model():
+    """A random model whose log-variance bounds are tight, so that both soft clamps carry gradient."""
+    model = random_model()
+    with torch.no_grad():
+        model.max_logvar.uniform_(-0.5, 0.5)
+        model.min_logvar.uniform_(-1.5, -0.5)
+        model.weights[-1].mul_(8.0)
+    return model
+
+
+def test_explicit_gradients_equal_autograd_on_the_plain_loss():
+    model = bounded_model()
+    inputs, targets = training_batch(model)
+    parameters = [*model.weights, *model.biases, model.max_logvar, model.min_logvar]
+    expected = reference_loss(model, inputs, targets)
+    expected_gradients = torch.autograd.grad(expected, parameters)
+    loss = model.loss_and_gradients(inputs, targets)
+    assert loss == pytest.approx(float(expected.detach()), rel=1e-5)
+    for parameter, gradient in zip(parameters, expected_gradients, strict=True):
+        assert gradient.abs().max() > 0
+        torch.testing.assert_close(parameter.grad, gradient, rtol=1e-4, atol=1e-6)
+    # overwritten, not accumulated: a second call on the same batch gives the same gradients
+    model.loss_and_gradients(inputs, targets)
+    for parameter, gradient in zip(parameters, expected_gradients, strict=True):
+        torch.testing.assert_close(parameter.grad, gradient, rtol=1e-4, atol=1e-6)
+
+
+def test_training_steps_equal_plain_autograd_and_adam():
+    config = replace(TINY, weight_decay=1e-3)
+    model, reference = bounded_model(), bounded_model()
+    reference.load_state_dict(model.state_dict())
+    optimizer = training.make_optimizer(model, config)
+    groups = [
+        {"params": [weight], "weight_decay": decay}
+        for weight, decay in zip(reference.weights, config.layer_weight_decay(), strict=True)
+    ]
+    groups.append({"params": [*reference.biases, reference.max_logvar, reference.min_logvar]})
+    plain = torch.optim.Adam(groups, lr=config.learning_rate, foreach=False)
+    for step in range(5):
+        inputs, targets = training_batch(model, rows=29 + step, seed=10 + step)
+        loss = training.training_step(model, optimizer, inputs, targets)
+        plain.zero_grad()
+        expected = reference_loss(reference, inputs, targets)
+        expected.backward()
+        plain.step()
+        assert loss == pytest.approx(float(expected.detach()), rel=1e-5)
+    for name, value in reference.state_dict().items():
+        torch.testing.assert_close(model.state_dict()[name], value, rtol=1e-4, atol=1e-6)
+    assert not torch.equal(model.weights[0], bounded_model().weights[0])
+
+
 def test_step_matches_predict_and_uses_the_callers_noise():
     model = random_model()
     observations, actions = batch(40)

@@ -132,6 +132,8 @@ class ProbabilisticEnsemble(nn.Module):
         self._folded: tuple[torch.Tensor, torch.Tensor] | None = None
         self._workspace: list[torch.Tensor] = []
         self._workspace_rows = 0
+        self._training_key: tuple[int, int, str] | None = None
+        self._training_buffers: tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor] | None = None
 
     @property
     def device(self) -> torch.device:
@@ -199,6 +201,99 @@ class ProbabilisticEnsemble(nn.Module):
         output = self._network(standardized, list(self.weights), list(self.biases))
         mean, logvar = output.split(self.target_dim, dim=-1)
         return mean, self._bounded_logvar(logvar, slice(None))
+
+    def _training_workspace(self, batch: int) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
+        """Preallocated ``(pre-activations, activations, output)`` of a training step on ``batch`` rows per
+        member, reused across steps (fresh activations every step cost page faults and cache misses)."""
+        key = (self.members, batch, str(self.device))
+        if self._training_key != key:
+            shapes = [(self.members, batch, width) for width in self.config.hidden_sizes]
+            self._training_buffers = (
+                [torch.empty(shape, device=self.device) for shape in shapes],
+                [torch.empty(shape, device=self.device) for shape in shapes],
+                torch.empty(self.members, batch, 2 * self.target_dim, device=self.device),
+            )
+            self._training_key = key
+        assert self._training_buffers is not None
+        return self._training_buffers
+
+    def loss_and_gradients(self, inputs: torch.Tensor, targets: torch.Tensor) -> float:
+        """The training loss of one minibatch per member, with its exact gradient written into every parameter's
+        ``.grad`` (overwritten, not accumulated), by an explicit backward pass instead of autograd.
+
+        The loss (Section 4.1, MBPO / MOPO) is, with ``mu_m`` and ``v_m`` member ``m``'s standardized mean and
+        soft-clamped log-variance on its ``B`` rows of ``T`` target dimensions and ``c`` the bound coefficient,
+
+            L = sum_m 1 / (B T) sum_{b,t} [(mu_m - y)^2 exp(-v_m) + v_m] + c (sum max_logvar - sum min_logvar),
+
+        with ``v = lo + softplus(u - lo)``, ``u = hi - softplus(hi - raw)``. Its gradients, by the chain rule
+        (``softplus' = sigmoid``): ``dL/dmu = 2 (mu - y) exp(-v) / (B T)``, ``dL/dv = (1 - (mu - y)^2 exp(-v))
+        / (B T)``, ``dL/du = dL/dv sigmoid(u - lo)``, ``dL/draw = dL/du sigmoid(hi - raw)``, ``dL/dlo = sum_b
+        dL/dv (1 - sigmoid(u - lo)) - c`` and ``dL/dhi = sum_b dL/du (1 - sigmoid(hi - raw)) + c``; then, layer by
+        layer from the output, ``dW = z^T dh``, ``db = sum_b dh``, ``dz = dh W^T`` and ``dh = dz silu'(h)``. Every
+        product is one batched ``bmm`` over the members into preallocated buffers, and each activation buffer is
+        overwritten by its own gradient once it is no longer needed.
+
+        :param inputs: raw ``[members, batch, in]``.
+        :param targets: raw ``[members, batch, obs_dim + 1]``.
+        :return: the loss ``L`` (a float).
+        """
+        members, batch, _ = inputs.shape
+        target_dim = self.target_dim
+        pre, post, output = self._training_workspace(batch)
+        weights, biases = list(self.weights), list(self.biases)
+        for parameter in (*weights, *biases, self.max_logvar, self.min_logvar):
+            if parameter.grad is None or parameter.grad.shape != parameter.shape:
+                parameter.grad = torch.empty_like(parameter)
+        with torch.no_grad():
+            standardized = (inputs - self.input_mean) / self.input_std
+            # forward, keeping each hidden layer's pre-activation h and activation z = silu(h)
+            hidden = standardized
+            for layer, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
+                if layer < len(pre):
+                    torch.baddbmm(bias, hidden, weight, out=pre[layer])
+                    torch.ops.aten.silu.out(pre[layer], out=post[layer])
+                    hidden = post[layer]
+                else:
+                    torch.baddbmm(bias, hidden, weight, out=output)
+            # the head works on contiguous copies: strided transcendental ops are many times slower
+            mean, raw = output[..., :target_dim], output[..., target_dim:].contiguous()
+            high, low = self.max_logvar, self.min_logvar
+            upper_gap = high - raw
+            upper = high - F.softplus(upper_gap)
+            lower_gap = upper - low
+            logvar = low + F.softplus(lower_gap)
+            precision = torch.exp(-logvar)
+            error = mean - self.standardize_targets(targets)
+            weighted = error.square().mul_(precision)
+            scale = 1.0 / (batch * target_dim)
+            coefficient = self.config.logvar_bound_coefficient
+            loss = (weighted + logvar).sum() * scale + coefficient * (high.sum() - low.sum())
+            # the output layer's gradient: d/dmu, then d/draw through both soft clamps
+            grad_logvar = weighted.neg_().add_(1.0).mul_(scale)
+            lower_slope = torch.sigmoid(lower_gap)
+            upper_slope = torch.sigmoid(upper_gap)
+            grad_upper = grad_logvar * lower_slope
+            torch.sum(grad_logvar.sub_(grad_upper), dim=1, keepdim=True, out=low.grad)
+            low.grad.sub_(coefficient)
+            grad_raw = grad_upper * upper_slope
+            torch.sum(grad_upper.sub_(grad_raw), dim=1, keepdim=True, out=high.grad)
+            high.grad.add_(coefficient)
+            torch.mul(error.mul_(precision), 2.0 * scale, out=mean)
+            output[..., target_dim:] = grad_raw
+            # backward through the layers; output now holds dL/d(output pre-activation)
+            grad = output
+            for layer in range(len(weights) - 1, -1, -1):
+                below = post[layer - 1] if layer > 0 else standardized
+                torch.bmm(below.transpose(1, 2), grad, out=weights[layer].grad)
+                torch.sum(grad, dim=1, keepdim=True, out=biases[layer].grad)
+                if layer > 0:
+                    torch.bmm(grad, weights[layer].transpose(1, 2), out=post[layer - 1])
+                    torch.ops.aten.silu_backward.grad_input(
+                        post[layer - 1], pre[layer - 1], grad_input=pre[layer - 1]
+                    )
+                    grad = pre[layer - 1]
+        return float(loss)
 
     def standardize_targets(self, targets: torch.Tensor) -> torch.Tensor:
         """Raw targets ``[s' - s, r]`` to the units of :meth:`forward`."""

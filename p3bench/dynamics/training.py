@@ -141,7 +141,8 @@ def make_optimizer(model: ProbabilisticEnsemble, config: EnsembleConfig) -> torc
     groups.append(
         {"params": [*model.biases, model.max_logvar, model.min_logvar], "weight_decay": 0.0},
     )
-    return torch.optim.Adam(groups, lr=config.learning_rate)
+    # fused: one kernel per parameter group instead of about ten passes per tensor (the same update)
+    return torch.optim.Adam(groups, lr=config.learning_rate, fused=True)
 
 
 def _member_parameters(model: ProbabilisticEnsemble) -> list[torch.Tensor]:
@@ -194,19 +195,16 @@ def training_step(
 ) -> float:
     """One Adam step on one minibatch per member; returns the loss.
 
+    The loss is the Gaussian negative log-likelihood (up to a constant) averaged over each member's rows and
+    summed over members, so that each member trains as if alone, plus the log-variance bound term; its gradient
+    comes from :meth:`ProbabilisticEnsemble.loss_and_gradients` (an explicit backward pass).
+
     :param inputs: raw ``[members, batch, in]``.
     :param targets: raw ``[members, batch, obs_dim + 1]``.
     """
-    mean, logvar = model(inputs)
-    target = model.standardize_targets(targets)
-    # Gaussian NLL up to a constant; summed over members so that each member trains as if alone
-    nll = ((mean - target).square() * torch.exp(-logvar) + logvar).mean(dim=(1, 2)).sum()
-    bounds = model.config.logvar_bound_coefficient * (model.max_logvar.sum() - model.min_logvar.sum())
-    loss = nll + bounds
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
+    loss = model.loss_and_gradients(inputs, targets)
     optimizer.step()
-    return float(loss.detach())
+    return loss
 
 
 def _save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
