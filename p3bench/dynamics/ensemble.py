@@ -204,14 +204,15 @@ class ProbabilisticEnsemble(nn.Module):
 
     def _training_workspace(self, batch: int) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
         """Preallocated ``(pre-activations, activations, output)`` of a training step on ``batch`` rows per
-        member, reused across steps (fresh activations every step cost page faults and cache misses)."""
+        member, feature-major (``[members, width, batch]``), reused across steps (fresh activations every step
+        cost page faults and cache misses)."""
         key = (self.members, batch, str(self.device))
         if self._training_key != key:
-            shapes = [(self.members, batch, width) for width in self.config.hidden_sizes]
+            shapes = [(self.members, width, batch) for width in self.config.hidden_sizes]
             self._training_buffers = (
                 [torch.empty(shape, device=self.device) for shape in shapes],
                 [torch.empty(shape, device=self.device) for shape in shapes],
-                torch.empty(self.members, batch, 2 * self.target_dim, device=self.device),
+                torch.empty(self.members, 2 * self.target_dim, batch, device=self.device),
             )
             self._training_key = key
         assert self._training_buffers is not None
@@ -230,9 +231,13 @@ class ProbabilisticEnsemble(nn.Module):
         (``softplus' = sigmoid``): ``dL/dmu = 2 (mu - y) exp(-v) / (B T)``, ``dL/dv = (1 - (mu - y)^2 exp(-v))
         / (B T)``, ``dL/du = dL/dv sigmoid(u - lo)``, ``dL/draw = dL/du sigmoid(hi - raw)``, ``dL/dlo = sum_b
         dL/dv (1 - sigmoid(u - lo)) - c`` and ``dL/dhi = sum_b dL/du (1 - sigmoid(hi - raw)) + c``; then, layer by
-        layer from the output, ``dW = z^T dh``, ``db = sum_b dh``, ``dz = dh W^T`` and ``dh = dz silu'(h)``. Every
-        product is one batched ``bmm`` over the members into preallocated buffers, and each activation buffer is
-        overwritten by its own gradient once it is no longer needed.
+        layer from the output, with ``h = z W + b`` and ``z' = silu(h)``: ``dW = z^T dh``, ``db = sum_b dh``,
+        ``dz = dh W^T`` and ``dh = dz silu'(h)``.
+
+        Every product is one batched ``bmm`` over the members into preallocated buffers, computed feature-major
+        (``h^T = W^T z^T``: the batch is the GEMM's contiguous dimension, which suits the vector kernels better
+        than a width of 200), and each activation buffer is overwritten by its own gradient once it is no longer
+        needed.
 
         :param inputs: raw ``[members, batch, in]``.
         :param targets: raw ``[members, batch, obs_dim + 1]``.
@@ -246,25 +251,27 @@ class ProbabilisticEnsemble(nn.Module):
             if parameter.grad is None or parameter.grad.shape != parameter.shape:
                 parameter.grad = torch.empty_like(parameter)
         with torch.no_grad():
-            standardized = (inputs - self.input_mean) / self.input_std
+            # (x - m) / s as one pass: x * (1 / s) + (-m / s); then read feature-major as a transposed view
+            scale_in = self.input_std.reciprocal()
+            standardized = torch.addcmul(-self.input_mean * scale_in, inputs, scale_in).transpose(1, 2)
             # forward, keeping each hidden layer's pre-activation h and activation z = silu(h)
             hidden = standardized
             for layer, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
+                result = pre[layer] if layer < len(pre) else output
+                torch.baddbmm(bias.transpose(1, 2), weight.transpose(1, 2), hidden, out=result)
                 if layer < len(pre):
-                    torch.baddbmm(bias, hidden, weight, out=pre[layer])
-                    torch.ops.aten.silu.out(pre[layer], out=post[layer])
+                    torch.ops.aten.silu.out(result, out=post[layer])
                     hidden = post[layer]
-                else:
-                    torch.baddbmm(bias, hidden, weight, out=output)
-            # the head works on contiguous copies: strided transcendental ops are many times slower
-            mean, raw = output[..., :target_dim], output[..., target_dim:].contiguous()
-            high, low = self.max_logvar, self.min_logvar
+            # the head, [members, T, batch]: each member's block is contiguous
+            mean, raw = output[:, :target_dim], output[:, target_dim:]
+            high, low = self.max_logvar.transpose(1, 2), self.min_logvar.transpose(1, 2)
+            target = self.standardize_targets(targets).transpose(1, 2).contiguous()
             upper_gap = high - raw
             upper = high - F.softplus(upper_gap)
             lower_gap = upper - low
             logvar = low + F.softplus(lower_gap)
             precision = torch.exp(-logvar)
-            error = mean - self.standardize_targets(targets)
+            error = mean - target
             weighted = error.square().mul_(precision)
             scale = 1.0 / (batch * target_dim)
             coefficient = self.config.logvar_bound_coefficient
@@ -274,21 +281,21 @@ class ProbabilisticEnsemble(nn.Module):
             lower_slope = torch.sigmoid(lower_gap)
             upper_slope = torch.sigmoid(upper_gap)
             grad_upper = grad_logvar * lower_slope
-            torch.sum(grad_logvar.sub_(grad_upper), dim=1, keepdim=True, out=low.grad)
-            low.grad.sub_(coefficient)
-            grad_raw = grad_upper * upper_slope
-            torch.sum(grad_upper.sub_(grad_raw), dim=1, keepdim=True, out=high.grad)
-            high.grad.add_(coefficient)
+            bound_shape = (members, target_dim)
+            torch.sum(grad_logvar.sub_(grad_upper), dim=2, out=self.min_logvar.grad.view(bound_shape))
+            self.min_logvar.grad.sub_(coefficient)
+            torch.mul(grad_upper, upper_slope, out=raw)
+            torch.sum(grad_upper.sub_(raw), dim=2, out=self.max_logvar.grad.view(bound_shape))
+            self.max_logvar.grad.add_(coefficient)
             torch.mul(error.mul_(precision), 2.0 * scale, out=mean)
-            output[..., target_dim:] = grad_raw
-            # backward through the layers; output now holds dL/d(output pre-activation)
+            # backward through the layers; output now holds dL/dh of the output layer, feature-major
             grad = output
             for layer in range(len(weights) - 1, -1, -1):
                 below = post[layer - 1] if layer > 0 else standardized
-                torch.bmm(below.transpose(1, 2), grad, out=weights[layer].grad)
-                torch.sum(grad, dim=1, keepdim=True, out=biases[layer].grad)
+                torch.bmm(below, grad.transpose(1, 2), out=weights[layer].grad)
+                torch.sum(grad, dim=2, out=biases[layer].grad.view(members, -1))
                 if layer > 0:
-                    torch.bmm(grad, weights[layer].transpose(1, 2), out=post[layer - 1])
+                    torch.bmm(weights[layer], grad, out=post[layer - 1])
                     torch.ops.aten.silu_backward.grad_input(
                         post[layer - 1], pre[layer - 1], grad_input=pre[layer - 1]
                     )

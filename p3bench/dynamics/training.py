@@ -133,15 +133,21 @@ def _bootstrap(train_size: int, config: EnsembleConfig, seed: int) -> np.ndarray
 
 
 def make_optimizer(model: ProbabilisticEnsemble, config: EnsembleConfig) -> torch.optim.Adam:
-    """Adam (Table 3) with each layer's weight decay on its weight matrix; biases and logvar bounds undecayed."""
+    """Adam (Table 3) with each layer's weight decay on its weight matrix; biases and logvar bounds undecayed.
+
+    Weight matrices that share a decay share a parameter group (Adam treats every tensor alike, so the grouping
+    only saves per-group overhead), and the update is fused: one kernel per group instead of about ten passes
+    per tensor (the same update, up to floating-point rounding).
+    """
+    by_decay: dict[float, list[torch.Tensor]] = {}
+    for weight, decay in zip(model.weights, config.layer_weight_decay(), strict=True):
+        by_decay.setdefault(float(decay), []).append(weight)
     groups: list[dict[str, Any]] = [
-        {"params": [weight], "weight_decay": decay}
-        for weight, decay in zip(model.weights, config.layer_weight_decay(), strict=True)
+        {"params": weights, "weight_decay": decay} for decay, weights in by_decay.items()
     ]
     groups.append(
         {"params": [*model.biases, model.max_logvar, model.min_logvar], "weight_decay": 0.0},
     )
-    # fused: one kernel per parameter group instead of about ten passes per tensor (the same update)
     return torch.optim.Adam(groups, lr=config.learning_rate, fused=True)
 
 
