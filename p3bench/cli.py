@@ -347,6 +347,33 @@ def command_model_info(arguments: argparse.Namespace) -> None:
         rows,
         ["model", "dataset", "state", "elite MSE", "epochs", "stopped by", "seconds", "Spearman(u, err)"],
     )
+    for entry in list_models():
+        if entry.state == "trained":
+            print(f"\n{entry.directory.name}:")
+            print("\n".join(f"  {line}" for line in _model_card_lines(entry.metadata)))
+
+
+def _model_card_lines(meta: dict) -> list[str]:
+    """The model card of :mod:`p3bench.dynamics.card` as text (models trained before it have none)."""
+    card = meta.get("card")
+    if card is None:
+        return ["no model card (trained before the card was recorded)"]
+    observation_dim = int(meta["observation_dim"])
+    names = [f"ds{index}" for index in range(observation_dim)] + ["r"]
+    per_dimension = ", ".join(
+        f"{name} {value:.4f}" for name, value in zip(names, card["holdout_mse_per_dimension"], strict=True)
+    )
+    open_loop = card["open_loop"]
+    errors = ", ".join(
+        f"h={horizon} {'n/a' if value is None else f'{value:.4g}'}"
+        for horizon, value in zip(open_loop["horizons"], open_loop["normalized_mse"], strict=True)
+    )
+    return [
+        f"holdout MSE per output dimension (standardized; ds = s' - s): {per_dimension}",
+        f"Spearman(u, error) {meta['uncertainty_error_spearman']:.3f}",
+        f"open-loop MSE / Var(s) along the data ({open_loop['starts']} starts, {open_loop['diverged']} diverged): "
+        f"{errors}",
+    ]
 
 
 def _baseline_overrides(arguments: argparse.Namespace) -> dict:

@@ -43,6 +43,7 @@ from p3bench.common.checks import check_seed
 from p3bench.common.files import atomic_path, read_json, write_json
 from p3bench.common.provenance import package_versions
 from p3bench.data.dataset import OfflineDataset
+from p3bench.dynamics.card import model_card
 from p3bench.dynamics.config import EnsembleConfig
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.errors import P3BenchError
@@ -243,7 +244,9 @@ def train_ensemble(
     :return: the trained model (elites first) and its metadata: ``holdout_mse`` per member, ``elites``,
         ``member_order`` (original index of each sorted member), ``epochs``, ``stopped_by`` (``early_stopping``,
         ``max_epochs`` or ``max_minutes``), ``wall_time_s``, ``dataset_hash``, ``uncertainty_error_spearman``,
-        ``history`` (mean holdout MSE and training loss per epoch), ``package_versions`` and more.
+        ``history`` (mean holdout MSE and training loss per epoch), ``card`` (the model card of
+        :mod:`p3bench.dynamics.card`: holdout MSE per output dimension, open-loop error at h = 1, 5, 25, 100),
+        ``package_versions`` and more.
     """
     config = config or EnsembleConfig()
     device = torch.device(device)
@@ -364,6 +367,7 @@ def train_ensemble(
         "wall_time_s": elapsed,
         "resumed_from_epoch": resumed_from,
         "uncertainty_error_spearman": uncertainty_error_correlation(model, holdout_inputs, holdout_targets),
+        "card": model_card(model, dataset, holdout_rows, holdout_inputs, holdout_targets, seed),
         "history": history,
         "device": str(device),
         "package_versions": package_versions(),
