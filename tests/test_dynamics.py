@@ -156,9 +156,9 @@ def training_batch(model, rows=37, seed=4):
     return inputs, targets
 
 
-def bounded_model():
+def bounded_model(config=TINY):
     """A random model whose log-variance bounds are tight, so that both soft clamps carry gradient."""
-    model = random_model()
+    model = random_model(config)
     with torch.no_grad():
         model.max_logvar.uniform_(-0.5, 0.5)
         model.min_logvar.uniform_(-1.5, -0.5)
@@ -167,11 +167,14 @@ def bounded_model():
 
 
 def test_explicit_gradients_equal_autograd_on_the_plain_loss():
-    model = bounded_model()
+    """The loss's gradient, plus each layer's L2 weight decay on its weight matrix (Adam's ``weight_decay``)."""
+    model = bounded_model(replace(TINY, weight_decay=(1e-2, 0.0, 3e-2)))
     inputs, targets = training_batch(model)
     parameters = [*model.weights, *model.biases, model.max_logvar, model.min_logvar]
     expected = reference_loss(model, inputs, targets)
-    expected_gradients = torch.autograd.grad(expected, parameters)
+    expected_gradients = list(torch.autograd.grad(expected, parameters))
+    for layer, decay in enumerate((1e-2, 0.0, 3e-2)):
+        expected_gradients[layer] = expected_gradients[layer] + decay * model.weights[layer].detach()
     loss = model.loss_and_gradients(inputs, targets)
     assert loss == pytest.approx(float(expected.detach()), rel=1e-5)
     for parameter, gradient in zip(parameters, expected_gradients, strict=True):
@@ -184,8 +187,8 @@ def test_explicit_gradients_equal_autograd_on_the_plain_loss():
 
 
 def test_training_steps_equal_plain_autograd_and_adam():
-    config = replace(TINY, weight_decay=1e-3)
-    model, reference = bounded_model(), bounded_model()
+    config = replace(TINY, weight_decay=(1e-3, 0.0, 2e-3))
+    model, reference = bounded_model(config), bounded_model(config)
     reference.load_state_dict(model.state_dict())
     optimizer = training.make_optimizer(model, config)
     groups = [
@@ -204,7 +207,7 @@ def test_training_steps_equal_plain_autograd_and_adam():
         assert loss == pytest.approx(float(expected.detach()), rel=1e-5)
     for name, value in reference.state_dict().items():
         torch.testing.assert_close(model.state_dict()[name], value, rtol=1e-4, atol=1e-6)
-    assert not torch.equal(model.weights[0], bounded_model().weights[0])
+    assert not torch.equal(model.weights[0], bounded_model(config).weights[0])
 
 
 def test_step_matches_predict_and_uses_the_callers_noise():
@@ -379,6 +382,26 @@ def test_interrupted_training_resumes_to_the_same_model(monkeypatch: pytest.Monk
     for key, value in uninterrupted.model.state_dict().items():
         torch.testing.assert_close(resumed.model.state_dict()[key], value, rtol=1e-5, atol=1e-6)
     assert [entry.state for entry in list_models()] == ["trained"]
+
+
+def test_a_checkpoint_with_one_optimizer_group_per_layer_still_resumes():
+    """Checkpoints written when each layer's weight had its own Adam group load into the single group."""
+    model = bounded_model()
+    groups = [{"params": [weight], "weight_decay": 1e-5} for weight in model.weights]
+    groups.append({"params": [*model.biases, model.max_logvar, model.min_logvar], "weight_decay": 0.0})
+    old = torch.optim.Adam(groups, lr=1e-3)
+    for seed in range(2):
+        model.loss_and_gradients(*training_batch(model, seed=seed))
+        old.step()
+    optimizer = training.make_optimizer(model, TINY)
+    optimizer.load_state_dict(training._regrouped(old.state_dict(), optimizer))
+    for parameter in training._member_parameters(model):
+        for name in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(optimizer.state[parameter][name], old.state[parameter][name])
+        assert float(optimizer.state[parameter]["step"]) == 2.0
+    smaller = torch.optim.Adam(list(model.weights), lr=1e-3)
+    with pytest.raises(ValueError, match="parameters"):
+        training._regrouped(smaller.state_dict(), optimizer)
 
 
 def test_cache_hit_and_metadata(monkeypatch: pytest.MonkeyPatch, p3bench_home: Path):

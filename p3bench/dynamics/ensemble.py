@@ -232,7 +232,9 @@ class ProbabilisticEnsemble(nn.Module):
         / (B T)``, ``dL/du = dL/dv sigmoid(u - lo)``, ``dL/draw = dL/du sigmoid(hi - raw)``, ``dL/dlo = sum_b
         dL/dv (1 - sigmoid(u - lo)) - c`` and ``dL/dhi = sum_b dL/du (1 - sigmoid(hi - raw)) + c``; then, layer by
         layer from the output, with ``h = z W + b`` and ``z' = silu(h)``: ``dW = z^T dh``, ``db = sum_b dh``,
-        ``dz = dh W^T`` and ``dh = dz silu'(h)``.
+        ``dz = dh W^T`` and ``dh = dz silu'(h)``. Each weight gradient then gets the L2 weight decay of its layer
+        (Table 3), ``dW += decay * W``: the gradient of ``decay / 2 ||W||^2``, as Adam's ``weight_decay`` adds it
+        (the returned ``L`` leaves that penalty out).
 
         Every product is one batched ``bmm`` over the members into preallocated buffers, computed feature-major
         (``h^T = W^T z^T``: the batch is the GEMM's contiguous dimension, which suits the vector kernels better
@@ -247,6 +249,7 @@ class ProbabilisticEnsemble(nn.Module):
         target_dim = self.target_dim
         pre, post, output = self._training_workspace(batch)
         weights, biases = list(self.weights), list(self.biases)
+        decays = self.config.layer_weight_decay()
         for parameter in (*weights, *biases, self.max_logvar, self.min_logvar):
             if parameter.grad is None or parameter.grad.shape != parameter.shape:
                 parameter.grad = torch.empty_like(parameter)
@@ -293,6 +296,8 @@ class ProbabilisticEnsemble(nn.Module):
             for layer in range(len(weights) - 1, -1, -1):
                 below = post[layer - 1] if layer > 0 else standardized
                 torch.bmm(below, grad.transpose(1, 2), out=weights[layer].grad)
+                if decays[layer]:
+                    weights[layer].grad.add_(weights[layer], alpha=decays[layer])
                 torch.sum(grad, dim=2, out=biases[layer].grad.view(members, -1))
                 if layer > 0:
                     torch.bmm(weights[layer], grad, out=post[layer - 1])

@@ -134,22 +134,32 @@ def _bootstrap(train_size: int, config: EnsembleConfig, seed: int) -> np.ndarray
 
 
 def make_optimizer(model: ProbabilisticEnsemble, config: EnsembleConfig) -> torch.optim.Adam:
-    """Adam (Table 3) with each layer's weight decay on its weight matrix; biases and logvar bounds undecayed.
+    """Adam (Table 3) over every parameter, in one group and fused (one kernel instead of about ten passes per
+    tensor: the same update up to floating-point rounding).
 
-    Weight matrices that share a decay share a parameter group (Adam treats every tensor alike, so the grouping
-    only saves per-group overhead), and the update is fused: one kernel per group instead of about ten passes
-    per tensor (the same update, up to floating-point rounding).
+    The L2 weight decay of each layer's weight matrix (biases and logvar bounds undecayed) is not the optimizer's:
+    :meth:`ProbabilisticEnsemble.loss_and_gradients` adds ``decay * W`` to ``W``'s gradient, which is what Adam's
+    ``weight_decay`` does, so one group serves every layer's decay and the per-group overhead is paid once (the
+    decay is the model's ``config``'s, which :func:`train_ensemble` builds from the same config).
     """
-    by_decay: dict[float, list[torch.Tensor]] = {}
-    for weight, decay in zip(model.weights, config.layer_weight_decay(), strict=True):
-        by_decay.setdefault(float(decay), []).append(weight)
-    groups: list[dict[str, Any]] = [
-        {"params": weights, "weight_decay": decay} for decay, weights in by_decay.items()
-    ]
-    groups.append(
-        {"params": [*model.biases, model.max_logvar, model.min_logvar], "weight_decay": 0.0},
-    )
-    return torch.optim.Adam(groups, lr=config.learning_rate, fused=True)
+    return torch.optim.Adam(_member_parameters(model), lr=config.learning_rate, fused=True)
+
+
+def _regrouped(saved: dict[str, Any], optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+    """A saved optimizer state laid out in ``optimizer``'s parameter groups.
+
+    Checkpoints written before :func:`make_optimizer` used one group held one group per layer, over the same
+    parameters in the same order; the per-parameter state (keyed by that order) carries over unchanged.
+    """
+    flat = [index for group in saved["param_groups"] for index in group["params"]]
+    groups, start = [], 0
+    for group in optimizer.state_dict()["param_groups"]:
+        count = len(group["params"])
+        groups.append({**group, "params": flat[start : start + count]})
+        start += count
+    if start != len(flat):
+        raise ValueError(f"the checkpoint's optimizer holds {len(flat)} parameters, this one {start}")
+    return {"state": saved["state"], "param_groups": groups}
 
 
 def _member_parameters(model: ProbabilisticEnsemble) -> list[torch.Tensor]:
@@ -278,7 +288,7 @@ def train_ensemble(
             saved = ProbabilisticEnsemble.from_checkpoint(state["model"], device)
             _check_dimensions(saved, dataset, checkpoint_path)
             model.load_state_dict(saved.state_dict())
-            optimizer.load_state_dict(state["optimizer"])
+            optimizer.load_state_dict(_regrouped(state["optimizer"], optimizer))
             snapshot = [tensor.to(device) for tensor in state["snapshot"]]
             best = state["best"]
             shuffle.bit_generator.state = state["shuffle_state"]
