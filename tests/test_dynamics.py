@@ -138,6 +138,78 @@ def test_members_are_independent_in_value_and_gradient():
         assert parameter.grad[2].abs().max() > 0
 
 
+def reference_loss(model, inputs, targets):
+    """The training loss written plainly, per member, for autograd: the Gaussian NLL of each member's rows
+    (mean over rows and dimensions), summed over members, plus the log-variance bound term."""
+    target = (targets - model.target_mean) / model.target_std
+    loss = model.config.logvar_bound_coefficient * (model.max_logvar.sum() - model.min_logvar.sum())
+    for member in range(model.members):
+        mean, logvar = reference_member(model, member, inputs[member])
+        loss = loss + ((mean - target[member]) ** 2 * torch.exp(-logvar) + logvar).mean()
+    return loss
+
+
+def training_batch(model, rows=37, seed=4):
+    generator = torch.Generator().manual_seed(seed)
+    inputs = torch.randn(model.members, rows, OBS + ACT, generator=generator)
+    targets = 2.0 * torch.randn(model.members, rows, OBS + 1, generator=generator)
+    return inputs, targets
+
+
+def bounded_model(config=TINY):
+    """A random model whose log-variance bounds are tight, so that both soft clamps carry gradient."""
+    model = random_model(config)
+    with torch.no_grad():
+        model.max_logvar.uniform_(-0.5, 0.5)
+        model.min_logvar.uniform_(-1.5, -0.5)
+        model.weights[-1].mul_(8.0)
+    return model
+
+
+def test_explicit_gradients_equal_autograd_on_the_plain_loss():
+    """The loss's gradient, plus each layer's L2 weight decay on its weight matrix (Adam's ``weight_decay``)."""
+    model = bounded_model(replace(TINY, weight_decay=(1e-2, 0.0, 3e-2)))
+    inputs, targets = training_batch(model)
+    parameters = [*model.weights, *model.biases, model.max_logvar, model.min_logvar]
+    expected = reference_loss(model, inputs, targets)
+    expected_gradients = list(torch.autograd.grad(expected, parameters))
+    for layer, decay in enumerate((1e-2, 0.0, 3e-2)):
+        expected_gradients[layer] = expected_gradients[layer] + decay * model.weights[layer].detach()
+    loss = model.loss_and_gradients(inputs, targets)
+    assert loss == pytest.approx(float(expected.detach()), rel=1e-5)
+    for parameter, gradient in zip(parameters, expected_gradients, strict=True):
+        assert gradient.abs().max() > 0
+        torch.testing.assert_close(parameter.grad, gradient, rtol=1e-4, atol=1e-6)
+    # overwritten, not accumulated: a second call on the same batch gives the same gradients
+    model.loss_and_gradients(inputs, targets)
+    for parameter, gradient in zip(parameters, expected_gradients, strict=True):
+        torch.testing.assert_close(parameter.grad, gradient, rtol=1e-4, atol=1e-6)
+
+
+def test_training_steps_equal_plain_autograd_and_adam():
+    config = replace(TINY, weight_decay=(1e-3, 0.0, 2e-3))
+    model, reference = bounded_model(config), bounded_model(config)
+    reference.load_state_dict(model.state_dict())
+    optimizer = training.make_optimizer(model, config)
+    groups = [
+        {"params": [weight], "weight_decay": decay}
+        for weight, decay in zip(reference.weights, config.layer_weight_decay(), strict=True)
+    ]
+    groups.append({"params": [*reference.biases, reference.max_logvar, reference.min_logvar]})
+    plain = torch.optim.Adam(groups, lr=config.learning_rate, foreach=False)
+    for step in range(5):
+        inputs, targets = training_batch(model, rows=29 + step, seed=10 + step)
+        loss = training.training_step(model, optimizer, inputs, targets)
+        plain.zero_grad()
+        expected = reference_loss(reference, inputs, targets)
+        expected.backward()
+        plain.step()
+        assert loss == pytest.approx(float(expected.detach()), rel=1e-5)
+    for name, value in reference.state_dict().items():
+        torch.testing.assert_close(model.state_dict()[name], value, rtol=1e-4, atol=1e-6)
+    assert not torch.equal(model.weights[0], bounded_model(config).weights[0])
+
+
 def test_step_matches_predict_and_uses_the_callers_noise():
     model = random_model()
     observations, actions = batch(40)
@@ -310,6 +382,26 @@ def test_interrupted_training_resumes_to_the_same_model(monkeypatch: pytest.Monk
     for key, value in uninterrupted.model.state_dict().items():
         torch.testing.assert_close(resumed.model.state_dict()[key], value, rtol=1e-5, atol=1e-6)
     assert [entry.state for entry in list_models()] == ["trained"]
+
+
+def test_a_checkpoint_with_one_optimizer_group_per_layer_still_resumes():
+    """Checkpoints written when each layer's weight had its own Adam group load into the single group."""
+    model = bounded_model()
+    groups = [{"params": [weight], "weight_decay": 1e-5} for weight in model.weights]
+    groups.append({"params": [*model.biases, model.max_logvar, model.min_logvar], "weight_decay": 0.0})
+    old = torch.optim.Adam(groups, lr=1e-3)
+    for seed in range(2):
+        model.loss_and_gradients(*training_batch(model, seed=seed))
+        old.step()
+    optimizer = training.make_optimizer(model, TINY)
+    optimizer.load_state_dict(training._regrouped(old.state_dict(), optimizer))
+    for parameter in training._member_parameters(model):
+        for name in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(optimizer.state[parameter][name], old.state[parameter][name])
+        assert float(optimizer.state[parameter]["step"]) == 2.0
+    smaller = torch.optim.Adam(list(model.weights), lr=1e-3)
+    with pytest.raises(ValueError, match="parameters"):
+        training._regrouped(smaller.state_dict(), optimizer)
 
 
 def test_cache_hit_and_metadata(monkeypatch: pytest.MonkeyPatch, p3bench_home: Path):

@@ -43,6 +43,7 @@ from p3bench.common.checks import check_seed
 from p3bench.common.files import atomic_path, read_json, write_json
 from p3bench.common.provenance import package_versions
 from p3bench.data.dataset import OfflineDataset
+from p3bench.dynamics.card import model_card
 from p3bench.dynamics.config import EnsembleConfig
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.errors import P3BenchError
@@ -133,15 +134,32 @@ def _bootstrap(train_size: int, config: EnsembleConfig, seed: int) -> np.ndarray
 
 
 def make_optimizer(model: ProbabilisticEnsemble, config: EnsembleConfig) -> torch.optim.Adam:
-    """Adam (Table 3) with each layer's weight decay on its weight matrix; biases and logvar bounds undecayed."""
-    groups: list[dict[str, Any]] = [
-        {"params": [weight], "weight_decay": decay}
-        for weight, decay in zip(model.weights, config.layer_weight_decay(), strict=True)
-    ]
-    groups.append(
-        {"params": [*model.biases, model.max_logvar, model.min_logvar], "weight_decay": 0.0},
-    )
-    return torch.optim.Adam(groups, lr=config.learning_rate)
+    """Adam (Table 3) over every parameter, in one group and fused (one kernel instead of about ten passes per
+    tensor: the same update up to floating-point rounding).
+
+    The L2 weight decay of each layer's weight matrix (biases and logvar bounds undecayed) is not the optimizer's:
+    :meth:`ProbabilisticEnsemble.loss_and_gradients` adds ``decay * W`` to ``W``'s gradient, which is what Adam's
+    ``weight_decay`` does, so one group serves every layer's decay and the per-group overhead is paid once (the
+    decay is the model's ``config``'s, which :func:`train_ensemble` builds from the same config).
+    """
+    return torch.optim.Adam(_member_parameters(model), lr=config.learning_rate, fused=True)
+
+
+def _regrouped(saved: dict[str, Any], optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+    """A saved optimizer state laid out in ``optimizer``'s parameter groups.
+
+    Checkpoints written before :func:`make_optimizer` used one group held one group per layer, over the same
+    parameters in the same order; the per-parameter state (keyed by that order) carries over unchanged.
+    """
+    flat = [index for group in saved["param_groups"] for index in group["params"]]
+    groups, start = [], 0
+    for group in optimizer.state_dict()["param_groups"]:
+        count = len(group["params"])
+        groups.append({**group, "params": flat[start : start + count]})
+        start += count
+    if start != len(flat):
+        raise ValueError(f"the checkpoint's optimizer holds {len(flat)} parameters, this one {start}")
+    return {"state": saved["state"], "param_groups": groups}
 
 
 def _member_parameters(model: ProbabilisticEnsemble) -> list[torch.Tensor]:
@@ -194,19 +212,16 @@ def training_step(
 ) -> float:
     """One Adam step on one minibatch per member; returns the loss.
 
+    The loss is the Gaussian negative log-likelihood (up to a constant) averaged over each member's rows and
+    summed over members, so that each member trains as if alone, plus the log-variance bound term; its gradient
+    comes from :meth:`ProbabilisticEnsemble.loss_and_gradients` (an explicit backward pass).
+
     :param inputs: raw ``[members, batch, in]``.
     :param targets: raw ``[members, batch, obs_dim + 1]``.
     """
-    mean, logvar = model(inputs)
-    target = model.standardize_targets(targets)
-    # Gaussian NLL up to a constant; summed over members so that each member trains as if alone
-    nll = ((mean - target).square() * torch.exp(-logvar) + logvar).mean(dim=(1, 2)).sum()
-    bounds = model.config.logvar_bound_coefficient * (model.max_logvar.sum() - model.min_logvar.sum())
-    loss = nll + bounds
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
+    loss = model.loss_and_gradients(inputs, targets)
     optimizer.step()
-    return float(loss.detach())
+    return loss
 
 
 def _save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
@@ -239,7 +254,9 @@ def train_ensemble(
     :return: the trained model (elites first) and its metadata: ``holdout_mse`` per member, ``elites``,
         ``member_order`` (original index of each sorted member), ``epochs``, ``stopped_by`` (``early_stopping``,
         ``max_epochs`` or ``max_minutes``), ``wall_time_s``, ``dataset_hash``, ``uncertainty_error_spearman``,
-        ``history`` (mean holdout MSE and training loss per epoch), ``package_versions`` and more.
+        ``history`` (mean holdout MSE and training loss per epoch), ``card`` (the model card of
+        :mod:`p3bench.dynamics.card`: holdout MSE per output dimension, open-loop error at h = 1, 5, 25, 100),
+        ``package_versions`` and more.
     """
     config = config or EnsembleConfig()
     device = torch.device(device)
@@ -271,7 +288,7 @@ def train_ensemble(
             saved = ProbabilisticEnsemble.from_checkpoint(state["model"], device)
             _check_dimensions(saved, dataset, checkpoint_path)
             model.load_state_dict(saved.state_dict())
-            optimizer.load_state_dict(state["optimizer"])
+            optimizer.load_state_dict(_regrouped(state["optimizer"], optimizer))
             snapshot = [tensor.to(device) for tensor in state["snapshot"]]
             best = state["best"]
             shuffle.bit_generator.state = state["shuffle_state"]
@@ -360,6 +377,7 @@ def train_ensemble(
         "wall_time_s": elapsed,
         "resumed_from_epoch": resumed_from,
         "uncertainty_error_spearman": uncertainty_error_correlation(model, holdout_inputs, holdout_targets),
+        "card": model_card(model, dataset, holdout_rows, holdout_inputs, holdout_targets, seed),
         "history": history,
         "device": str(device),
         "package_versions": package_versions(),
