@@ -42,7 +42,11 @@ def _spawned_children(pid: int) -> list[int]:
     """The spawned worker processes (not the resource tracker) of ``pid``, from /proc."""
     children = []
     for task in Path(f"/proc/{pid}/task").glob("*"):
-        for child in (task / "children").read_text().split():
+        try:
+            listed = (task / "children").read_text().split()
+        except OSError:  # the thread ended between the listing and the read
+            continue
+        for child in listed:
             try:
                 command = Path(f"/proc/{child}/cmdline").read_bytes()
             except OSError:

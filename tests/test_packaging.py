@@ -49,7 +49,9 @@ def _undeclared(declared: set[str]) -> list[str]:
         if module in sys.stdlib_module_names or module in ours:
             continue
         distributions = {name.lower().replace("_", "-") for name in providers.get(module, [])}
-        if not distributions & declared:
+        # an optional extra that this environment did not install (ray without [ray]) is still declared
+        installed_elsewhere = not distributions and module.replace("_", "-") in declared
+        if not distributions & declared and not installed_elsewhere:
             missing.append(
                 f"{module} (imported in {where}; installed by {sorted(distributions) or 'nothing'})"
             )
