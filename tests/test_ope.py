@@ -111,6 +111,21 @@ def test_lstdq_values_do_not_depend_on_chunking():
     assert together.flops > 0 and np.isfinite(together.values).all()
 
 
+def test_lstdq_gives_the_same_values_on_two_threads():
+    # torch's batched CPU solve failed in MKL with two threads (d = 257 here); the solve is per policy now
+    dataset, actor = _small_dataset(), random_actor(11, 3, count=3, seed=4)
+    config = LSTDQConfig(features=256, transitions=None, ridge=0.05)
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = lstdq_values(dataset, actor, config, progress=False).values
+        torch.set_num_threads(2)
+        two = lstdq_values(dataset, actor, config, progress=False).values
+    finally:
+        torch.set_num_threads(previous)
+    np.testing.assert_allclose(one, two, rtol=1e-4, atol=1e-4)
+
+
 def test_estimator_specs_parse_and_refuse_clearly():
     estimator = parse_estimator("lstdq:features=64,ridge=0.01,transitions=none")
     assert (

@@ -220,7 +220,9 @@ def _lstdq_once(
             product = phi[block].T @ successor.transpose(0, 1).reshape(successor.shape[1], m * d)
             cross += product.reshape(d, m, d).transpose(0, 1)
         system = gram - config.gamma * cross / n + ridge  # [m, d, d]
-        weights = torch.linalg.solve(system, b.expand(m, -1).unsqueeze(-1)).squeeze(-1).float()  # [m, d]
+        # one 2-D solve per policy: torch 2.13's batched CPU solve fails in MKL's DLASWP with more than one
+        # thread ("Parameter 6 was incorrect"); m is a chunk of a few policies, so the loop costs nothing
+        weights = torch.stack([torch.linalg.solve(system[i], b) for i in range(m)]).float()  # [m, d]
         starts = initial.expand(m, -1, -1)
         start_features = features(starts, _act(actor, policies, starts))  # [m, S, d]
         start_values = (start_features @ weights.unsqueeze(-1)).squeeze(-1)  # [m, S]: Q_i(s0, pi_i(s0))

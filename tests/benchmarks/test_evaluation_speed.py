@@ -178,3 +178,51 @@ def test_async_vector_env_throughput(benchmark):
         f"250 x 10 x 1000 steps: {FULL_EVALUATION_STEPS / rate / 60:.1f} min"
     )
     benchmark.pedantic(lambda: None, rounds=1, iterations=1)
+
+
+def test_lstdq_against_gemm_and_a_250_policy_pool(benchmark, threads):
+    """(c) LSTD-Q (the default preset: 1,024 features, 200k transitions) on 8 of P3's MLP(32, 32) policies,
+    as the ratio of its counted FLOP/s (:func:`~p3bench.evaluation.lstdq.lstdq_flops`) to a GEMM of the same
+    run, and the wall time it implies for a 250-policy pool (issue 14's target: <= 30 minutes on 2 cores)."""
+    from p3bench.evaluation.lstdq import LSTDQ_PRESETS, lstdq_flops, lstdq_values
+
+    rows, policies = 200_000, 8
+    generator = np.random.default_rng(0)
+    observations = generator.standard_normal((rows, OBSERVATION_DIM)).astype(np.float32)
+    terminals = np.zeros(rows, bool)
+    terminals[999::1000] = True
+    dataset = OfflineDataset(
+        observations=observations,
+        actions=generator.uniform(-1, 1, (rows, ACTION_DIM)).astype(np.float32),
+        rewards=generator.standard_normal(rows).astype(np.float32),
+        next_observations=np.roll(observations, -1, axis=0),
+        terminals=terminals,
+        timeouts=np.zeros(rows, bool),
+        metadata={},
+    )
+    actor = pool_actor(OBSERVATION_DIM, ACTION_DIM, policies, device=torch.device("cpu"))
+    config = LSTDQ_PRESETS["default"]
+    left, right = torch.randn(GEMM_SIZE, GEMM_SIZE), torch.randn(GEMM_SIZE, GEMM_SIZE)
+    product = torch.empty(GEMM_SIZE, GEMM_SIZE)
+    gemm = best_time(lambda: torch.matmul(left, right, out=product), 10, rounds=3)
+    run = benchmark.pedantic(
+        lambda: lstdq_values(dataset, actor, config, progress=False), rounds=2, iterations=1
+    )
+    seconds = benchmark.stats.stats.min
+    gemm_rate = 2 * GEMM_SIZE**3 / gemm
+    rate = run.flops / seconds
+    input_dim = OBSERVATION_DIM + ACTION_DIM
+    pool_flops = lstdq_flops(rows, input_dim, config.features, 250)
+    pool_minutes = pool_flops / rate / 60
+    benchmark.extra_info.update(
+        gemm_gflops=gemm_rate / 1e9,
+        lstdq_gflops=rate / 1e9,
+        ratio_to_gemm=rate / gemm_rate,
+        pool_250_minutes=pool_minutes,
+        threads=threads,
+    )
+    print(
+        f"\nLSTD-Q {policies} policies: {seconds:.1f} s, {rate / 1e9:.1f} GFLOP/s vs GEMM {gemm_rate / 1e9:.1f}: "
+        f"ratio {rate / gemm_rate:.2f}; a 250-policy pool: {pool_minutes:.1f} min at {threads} thread(s)"
+    )
+    assert np.isfinite(run.values).all()
