@@ -122,10 +122,11 @@ def estimate_values(
     return Estimate(estimator, result.values, result.wall_seconds, result.flops)
 
 
-def check_estimators(specs: list[str]) -> list[Estimator]:
-    """Every spec parsed, and all with one gamma (they are compared with one discounted truth)."""
+def check_estimators(specs: list[str], gamma: float | None = None) -> list[Estimator]:
+    """Every spec parsed, and all with one gamma (they are compared with one discounted truth): ``gamma`` when
+    given (that of an estimator already chosen, such as the evaluation's FQE)."""
     estimators = [parse_estimator(spec) for spec in specs]
-    gammas = {estimator.gamma for estimator in estimators}
+    gammas = {estimator.gamma for estimator in estimators} | ({gamma} if gamma is not None else set())
     if len(gammas) > 1:
         raise P3BenchError(
             f"The estimators use different discounts ({', '.join(map(str, sorted(gammas)))}).",

@@ -136,7 +136,7 @@ def evaluate_run(
     _check_pool(directory)
     config = preset_config(fqe_config) if isinstance(fqe_config, str) else fqe_config
     check_episodes(episodes, selection_episodes)
-    extra = check_estimators([*estimators, f"fqe-paper:gamma={config.gamma}"])[:-1]  # one gamma for all
+    extra = check_estimators(list(estimators), gamma=config.gamma)  # FQE's gamma for all
     record = read_record(directory) if (directory / RUN_RECORD).exists() else {}
     if dataset is None:
         dataset = run_dataset(directory, record)

@@ -24,7 +24,7 @@ import torch
 from p3bench.dynamics.config import PRESETS
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.dynamics.training import make_optimizer, training_step
-from tests.benchmarks.timing import best_time
+from tests.benchmarks.timing import best_time, interleaved_against_gemm
 
 OBSERVATION_DIM, ACTION_DIM = 11, 3  # Hopper
 ROWS = 300
@@ -65,25 +65,19 @@ def step_arguments(model: ProbabilisticEnsemble, rows: int) -> tuple[torch.Tenso
 def test_rollout_step_reaches_gemm_throughput(benchmark, threads):
     model = paper_model()
     arguments = step_arguments(model, ROWS)
-    left, right = torch.randn(GEMM_SIZE, GEMM_SIZE), torch.randn(GEMM_SIZE, GEMM_SIZE)
-    product = torch.empty(GEMM_SIZE, GEMM_SIZE)
-    gemm_times, step_times = [], []
-    for _ in range(6):  # interleaved: both see the same load from other processes
-        gemm_times.append(best_time(lambda: torch.matmul(left, right, out=product), 10, rounds=2))
-        step_times.append(best_time(lambda: model.step(*arguments), 50, rounds=2))
-    gemm_rate = 2 * GEMM_SIZE**3 / min(gemm_times)
-    step_rate = model.step_flops(ROWS) / min(step_times)
+    gemm_rate, step_time = interleaved_against_gemm(lambda: model.step(*arguments), 50, GEMM_SIZE)
+    step_rate = model.step_flops(ROWS) / step_time
     ratio = step_rate / gemm_rate
     benchmark.extra_info.update(
         threads=threads,
         gemm_gflops=gemm_rate / 1e9,
         step_gflops=step_rate / 1e9,
-        step_ms=min(step_times) * 1e3,
+        step_ms=step_time * 1e3,
         ratio_to_gemm=ratio,
         target=0.8,
     )
     print(
-        f"\n(a) step B={ROWS}, 5 elites, 4x200, {threads} threads: {min(step_times) * 1e3:.2f} ms, "
+        f"\n(a) step B={ROWS}, 5 elites, 4x200, {threads} threads: {step_time * 1e3:.2f} ms, "
         f"{step_rate / 1e9:.1f} GFLOP/s vs GEMM {gemm_rate / 1e9:.1f} GFLOP/s: ratio {ratio:.3f} (target 0.8)"
     )
     benchmark.pedantic(model.step, args=arguments, rounds=30, iterations=5, warmup_rounds=3)
@@ -144,26 +138,22 @@ def test_training_step_reaches_gemm_throughput(benchmark, threads):
     generator = torch.Generator().manual_seed(3)
     inputs = torch.randn(config.members, config.batch_size, OBSERVATION_DIM + ACTION_DIM, generator=generator)
     targets = torch.randn(config.members, config.batch_size, OBSERVATION_DIM + 1, generator=generator)
-    left, right = torch.randn(GEMM_SIZE, GEMM_SIZE), torch.randn(GEMM_SIZE, GEMM_SIZE)
-    product = torch.empty(GEMM_SIZE, GEMM_SIZE)
-    gemm_times, step_times = [], []
-    for _ in range(6):  # interleaved: both see the same load from other processes
-        gemm_times.append(best_time(lambda: torch.matmul(left, right, out=product), 10, rounds=2))
-        step_times.append(best_time(lambda: training_step(model, optimizer, inputs, targets), 10, rounds=2))
-    gemm_rate = 2 * GEMM_SIZE**3 / min(gemm_times)
-    step_rate = training_step_flops(model, config.batch_size) / min(step_times)
+    gemm_rate, step_time = interleaved_against_gemm(
+        lambda: training_step(model, optimizer, inputs, targets), 10, GEMM_SIZE
+    )
+    step_rate = training_step_flops(model, config.batch_size) / step_time
     ratio = step_rate / gemm_rate
     benchmark.extra_info.update(
         threads=threads,
         gemm_gflops=gemm_rate / 1e9,
         step_gflops=step_rate / 1e9,
-        step_ms=min(step_times) * 1e3,
+        step_ms=step_time * 1e3,
         ratio_to_gemm=ratio,
         target=0.6,
     )
     print(
         f"\n(d) training step {config.members} x {config.batch_size}, 4x200, {threads} threads: "
-        f"{min(step_times) * 1e3:.2f} ms, {step_rate / 1e9:.1f} GFLOP/s vs GEMM {gemm_rate / 1e9:.1f} GFLOP/s: "
+        f"{step_time * 1e3:.2f} ms, {step_rate / 1e9:.1f} GFLOP/s vs GEMM {gemm_rate / 1e9:.1f} GFLOP/s: "
         f"ratio {ratio:.3f} (target 0.6)"
     )
     benchmark.pedantic(
