@@ -24,7 +24,7 @@ from tqdm import tqdm
 from p3bench.common.files import atomic_path
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.policies import BehaviorPolicy
-from p3bench.envs.model_env import ModelVectorEnv
+from p3bench.envs.rollouts import policy_returns
 from p3bench.errors import P3BenchError
 from p3bench.pools import ModulePoolActor
 
@@ -248,30 +248,14 @@ def model_objectives(
 ) -> list[list[float]]:
     """``[J^r, J^u]`` of every policy: the mean over ``episodes`` model rollouts of its deterministic action.
 
-    Every policy's rollouts are lanes of one :class:`ModelVectorEnv` (``len(policies) x episodes`` lanes, one
-    model step per time step for all of them); a lane's sums stop at the end of its first episode (horizon
-    ``H``, the task's termination, or an invalid prediction).
+    Every policy's rollouts are lanes stepped together (:func:`p3bench.envs.rollouts.policy_returns`); a lane's
+    sums stop at the end of its first episode (horizon ``H``, the task's termination, or an invalid prediction).
 
     :param start_observations: rho_0 hat, the dataset's initial observations.
     """
-    count = len(policies)
-    lanes = count * int(episodes)
-    vector = ModelVectorEnv(
-        model, env, start_observations, num_envs=lanes, horizon=horizon, kappa=kappa, device=device
-    )
     actor = ModulePoolActor(list(policies), device)
-    policy_index = torch.arange(count, device=actor.device).repeat_interleave(int(episodes))
-    observations, _ = vector.reset(seed=seed)
-    totals = np.zeros((lanes, 2), dtype=np.float64)
-    running = np.ones(lanes, dtype=bool)
-    for _ in range(int(horizon)):
-        actions = actor.act(policy_index, torch.as_tensor(observations, device=actor.device))
-        observations, reward, terminated, truncated, _ = vector.step(actions)
-        totals[running] += reward[running]
-        running &= ~(terminated | truncated)
-        if not running.any():
-            break
-    return totals.reshape(count, int(episodes), 2).mean(1).tolist()
+    outcome = policy_returns(model, env, actor, start_observations, episodes, horizon, kappa, seed=seed)
+    return outcome.returns.tolist()
 
 
 # -- a sweep of Stable-Baselines3 agents ---------------------------------------------------------------------------

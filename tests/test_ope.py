@@ -204,3 +204,97 @@ def test_lstdq_values_stay_within_the_rewards_bounds():
     )
     assert ((bounded.values >= 0.0) & (bounded.values <= 10.0 + 1e-6)).all()
     assert not ((unclipped.values >= 0.0) & (unclipped.values <= 10.0)).all()  # the unclipped fit leaves them
+
+
+# -- model-based evaluation ------------------------------------------------------------------------------------------
+def _constant_policies(values: tuple[float, ...], observation_dim: int, action_dim: int) -> list:
+    from p3bench.baselines.common import deterministic_policy
+
+    policies = []
+    for value in values:
+        policy = deterministic_policy(observation_dim, action_dim, (4,))
+        with torch.no_grad():  # a constant action: tanh(arctanh(value)) = value
+            for parameter in policy.parameters():
+                parameter.zero_()
+            policy.mean_head.bias.fill_(float(np.arctanh(value)))
+        policies.append(policy)
+    return policies
+
+
+def test_policy_returns_discount_is_the_geometric_sum_and_batching_does_not_change_it():
+    from p3bench.dynamics.config import EnsembleConfig
+    from p3bench.dynamics.ensemble import ProbabilisticEnsemble
+    from p3bench.envs.rollouts import policy_returns
+    from p3bench.pools import ModulePoolActor
+    from tests.test_baselines import AnalyticModel
+
+    horizon, gamma = 12, 0.9
+    model = AnalyticModel(2, 1, lambda s, a: a[:, 0])  # reward = the action, no termination (halfcheetah)
+    actor = ModulePoolActor(_constant_policies((0.0, 0.5, -0.25), 2, 1), "cpu")
+    starts = np.zeros((4, 2), np.float32)
+    outcome = policy_returns(model, "halfcheetah", actor, starts, 3, horizon, discount=gamma)
+    geometric = (1 - gamma**horizon) / (1 - gamma)
+    np.testing.assert_allclose(outcome.returns[:, 0], [0.0, 0.5 * geometric, -0.25 * geometric], rtol=1e-5)
+    np.testing.assert_allclose(outcome.returns[:, 1], geometric, rtol=1e-5)  # u = 0: exp(0) every step
+    np.testing.assert_array_equal(outcome.lengths, horizon)
+    assert outcome.model_steps == 3 * 3 * horizon
+    # a real (random) ensemble, noise and elite draws included: batches of 2 lanes give the same numbers as one
+    ensemble = ProbabilisticEnsemble(
+        17, 6, EnsembleConfig(hidden_sizes=(8,)), generator=torch.Generator().manual_seed(1)
+    )
+    actor = ModulePoolActor(_constant_policies((0.1, -0.3, 0.7), 17, 6), "cpu")
+    starts = np.random.default_rng(0).standard_normal((10, 17)).astype(np.float32)
+    whole = policy_returns(ensemble, "halfcheetah", actor, starts, 4, 9, discount=0.95, seed=3)
+    split = policy_returns(
+        ensemble, "halfcheetah", actor, starts, 4, 9, discount=0.95, seed=3, lanes_per_batch=5
+    )
+    np.testing.assert_allclose(split.returns, whole.returns, rtol=1e-6)
+    assert not np.allclose(whole.returns[0], whole.returns[2])  # the policies differ, and so do their values
+
+
+def test_model_based_estimator_recovers_a_constant_reward_and_uses_another_seed():
+    from p3bench.evaluation.estimators import estimate_values
+    from p3bench.pools import ModulePoolActor
+
+    # halfcheetah-shaped data where nothing moves and every reward is 2: V = 2 (1 - gamma^H) / (1 - gamma)
+    rng = np.random.default_rng(0)
+    length = 3000
+    observations = rng.standard_normal((length, 17)).astype(np.float32)
+    terminals = np.zeros(length, bool)
+    timeouts = np.zeros(length, bool)
+    timeouts[99::100] = True
+    dataset = OfflineDataset(
+        observations=observations,
+        actions=rng.uniform(-1, 1, (length, 6)).astype(np.float32),
+        rewards=np.full(length, 2.0, np.float32),
+        next_observations=observations.copy(),
+        terminals=terminals,
+        timeouts=timeouts,
+        metadata={"name": "static-test", "env": "halfcheetah"},
+    )
+    actor = ModulePoolActor(_constant_policies((0.0, 0.4), 17, 6), "cpu")
+    own = parse_estimator(
+        "model-quick:gamma=0.9,horizon=40,rollouts=4,model_seed_offset=0,model_max_epochs=8"
+    )
+    other = parse_estimator("model-quick:gamma=0.9,horizon=40,rollouts=4,model_max_epochs=8")
+    first = estimate_values(own, dataset, actor, seed=0, progress=False)
+    second = estimate_values(other, dataset, actor, seed=0, progress=False)
+    expected = 2.0 * (1 - 0.9**40) / (1 - 0.9)
+    np.testing.assert_allclose(first.values, expected, rtol=0.1)
+    np.testing.assert_allclose(second.values, expected, rtol=0.1)
+    assert first.details["model_directory"] != second.details["model_directory"]  # seed + 1: another ensemble
+    row = second.as_dict()
+    assert row["family"] == "model" and row["model_steps"] == 2 * 4 * 40 and row["flops"] > 0
+
+
+def test_model_based_settings_are_checked_in_one_line():
+    for spec, message in [
+        ("model:model_preset=nope", "model_preset='nope' is not an ensemble preset"),
+        ("model:rollouts=0", "rollouts, horizon and lanes_per_batch must be >= 1"),
+        ("model:gamma=1.5", "gamma=1.5 must lie in (0, 1]"),
+        ("model:model_seed_offset=-1", "model_seed_offset=-1 must be >= 0"),
+    ]:
+        with pytest.raises(
+            P3BenchError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")
+        ):
+            parse_estimator(spec)

@@ -1,9 +1,10 @@
 """Off-policy estimators of a pool's values, by name, with one interface: ``V_hat`` for every policy at 0 real
 steps, with its wall time, FLOPs and settings (what an offline pick and ``p3bench ope-check`` need).
 
-Names: ``fqe-paper`` / ``fqe-quick`` (Algorithm 3, :mod:`~p3bench.evaluation.fqe`) and ``lstdq`` /
-``lstdq-quick`` (:mod:`~p3bench.evaluation.lstdq`). A spec may override fields: ``lstdq:features=2048,ridge=0.01``
-or ``fqe-paper:steps=50000,learning_rate=0.001``.
+Names: ``fqe-paper`` / ``fqe-quick`` (Algorithm 3, :mod:`~p3bench.evaluation.fqe`), ``lstdq`` /
+``lstdq-quick`` (:mod:`~p3bench.evaluation.lstdq`) and ``model`` / ``model-quick`` (model-based rollouts in an
+ensemble of another seed, :mod:`~p3bench.evaluation.model_based`). A spec may override fields:
+``lstdq:features=2048,ridge=0.01``, ``fqe-paper:steps=50000,learning_rate=0.001`` or ``model:rollouts=50``.
 """
 
 from __future__ import annotations
@@ -18,15 +19,19 @@ from p3bench.data.dataset import OfflineDataset
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.fqe import FQE_PRESETS, FQEConfig, critic_step_flops, fitted_q_evaluation
 from p3bench.evaluation.lstdq import LSTDQ_PRESETS, LSTDQConfig, lstdq_values
+from p3bench.evaluation.model_based import MODEL_BASED_PRESETS, ModelBasedConfig, model_based_values
 from p3bench.pools import BatchedActor
 from p3bench.tasks import unknown_name_error
 
 #: name -> (family, preset config)
-ESTIMATORS: dict[str, tuple[str, FQEConfig | LSTDQConfig]] = {
+EstimatorConfig = FQEConfig | LSTDQConfig | ModelBasedConfig
+ESTIMATORS: dict[str, tuple[str, EstimatorConfig]] = {
     "fqe-paper": ("fqe", FQE_PRESETS["paper"]),
     "fqe-quick": ("fqe", FQE_PRESETS["quick"]),
     "lstdq": ("lstdq", LSTDQ_PRESETS["default"]),
     "lstdq-quick": ("lstdq", LSTDQ_PRESETS["quick"]),
+    "model": ("model", MODEL_BASED_PRESETS["default"]),
+    "model-quick": ("model", MODEL_BASED_PRESETS["quick"]),
 }
 
 
@@ -36,7 +41,7 @@ class Estimator:
 
     spec: str
     family: str
-    config: FQEConfig | LSTDQConfig
+    config: EstimatorConfig
 
     @property
     def gamma(self) -> float:
@@ -51,9 +56,11 @@ class Estimate:
     values: np.ndarray
     wall_seconds: float
     flops: int
+    details: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {
+            **self.details,
             "estimator": self.estimator.spec,
             "family": self.estimator.family,
             "config": dataclasses.asdict(self.estimator.config),
@@ -66,6 +73,8 @@ class Estimate:
 
 def _converted(field: dataclasses.Field, text: str) -> Any:
     kind = str(field.type)
+    if kind == "str":
+        return text
     if "tuple" in kind:
         return tuple(int(part) for part in text.split("x"))
     if "bool" in kind:
@@ -105,8 +114,12 @@ def estimate_values(
     actor: BatchedActor,
     seed: int = 0,
     progress: bool = True,
+    env: str | None = None,
 ) -> Estimate:
-    """``V_hat`` of every policy of ``actor`` on ``dataset`` (on ``actor.device``), at 0 real steps."""
+    """``V_hat`` of every policy of ``actor`` on ``dataset`` (on ``actor.device``), at 0 real steps.
+
+    :param env: the task, for model-based estimators (default: the dataset's ``env`` attribute).
+    """
     if estimator.family == "fqe":
         assert isinstance(estimator.config, FQEConfig)
         result = fitted_q_evaluation(
@@ -117,6 +130,21 @@ def estimate_values(
             input_dim, tuple(estimator.config.hidden_sizes), actor.policy_count, estimator.config.batch_size
         )
         return Estimate(estimator, result.values, result.wall_seconds, flops)
+    if estimator.family == "model":
+        assert isinstance(estimator.config, ModelBasedConfig)
+        env = env or dataset.metadata.get("env")
+        if env is None:
+            raise P3BenchError(
+                f"Estimator {estimator.spec} needs the dataset's environment.", "pass env= (e.g. 'hopper')."
+            )
+        outcome = model_based_values(dataset, str(env), actor, estimator.config, seed=seed, progress=progress)
+        details = {
+            "model_directory": outcome.model_directory,
+            "model_wall_seconds": outcome.model_wall_seconds,
+            "model_steps": outcome.model_steps,
+            "mean_model_episode_length": outcome.lengths.tolist(),
+        }
+        return Estimate(estimator, outcome.values, outcome.wall_seconds, outcome.flops, details)
     assert isinstance(estimator.config, LSTDQConfig)
     result = lstdq_values(dataset, actor, estimator.config, seed=seed, progress=progress)
     return Estimate(estimator, result.values, result.wall_seconds, result.flops)

@@ -149,7 +149,9 @@ def ope_check(
     rows: list[dict[str, Any]] = []
     for estimator in estimators:
         torch.manual_seed(seed)
-        estimate: Estimate = estimate_values(estimator, dataset, actor, seed=seed, progress=progress)
+        estimate: Estimate = estimate_values(
+            estimator, dataset, actor, seed=seed, progress=progress, env=task.name
+        )
         rows.append({**estimate.as_dict(), **agreement(estimate.values, discounted, undiscounted)})
     payload = {
         "env": task.name,

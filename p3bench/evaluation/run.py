@@ -188,7 +188,7 @@ def evaluate_run(
     }
     offline: dict[str, Any] = {}
     for estimator in extra:
-        other = estimate_values(estimator, dataset, actor, seed=seed, progress=progress)
+        other = estimate_values(estimator, dataset, actor, seed=seed, progress=progress, env=task.name)
         selections[f"offline:{estimator.spec}"] = offline_selection(
             real, other.values, estimator.spec
         ).as_dict()

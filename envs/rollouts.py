@@ -1,0 +1,86 @@
+"""Returns of many policies in a learned model: every policy's rollouts as lanes of one
+:class:`~p3bench.envs.model_env.ModelVectorEnv`, stepped together.
+
+One loop serves two jobs: the pool's model objectives ``[J^r, J^u]`` of Eq. (4) (undiscounted sums over ``H``
+steps, :func:`p3bench.baselines.common.model_objectives`) and model-based off-policy evaluation (the
+discounted model return, :mod:`p3bench.evaluation.model_based`). A lane's sums stop at the end of its first
+episode (horizon ``H``, the task's termination, or an invalid prediction).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from p3bench.envs.model_env import ModelVectorEnv
+
+
+@dataclass(frozen=True)
+class PolicyReturns:
+    """Per-policy means over the rollouts, and what they cost.
+
+    :param returns: ``(policies, 2)``: ``sum_h gamma^h r_hat`` and ``sum_h gamma^h exp(-u / kappa)``
+        (``gamma = 1``: Eq. 4's ``J^r``, ``J^u``).
+    :param lengths: ``(policies,)``, the mean episode length in the model.
+    :param model_steps: lane-steps computed in the model (finished lanes included: they step on with the batch).
+    """
+
+    returns: np.ndarray
+    lengths: np.ndarray
+    model_steps: int
+
+
+@torch.no_grad()
+def policy_returns(
+    model: Any,
+    env: str,
+    actor: Any,
+    start_observations: np.ndarray,
+    episodes: int,
+    horizon: int,
+    kappa: float = 1.5,
+    discount: float = 1.0,
+    seed: int = 0,
+    lanes_per_batch: int = 8192,
+) -> PolicyReturns:
+    """Mean (discounted) returns of every policy of ``actor`` over ``episodes`` model rollouts each.
+
+    :param actor: a :class:`~p3bench.pools.BatchedActor` (``policy_count``, ``device``, ``act``).
+    :param start_observations: rho_0 hat, the dataset's initial observations.
+    :param discount: gamma of ``sum_h gamma^h r_h`` (1: the plain sums of Eq. 4).
+    :param lanes_per_batch: lanes stepped together at most (policies are split between batches, never a
+        policy's rollouts); the result does not depend on it, since every lane's randomness is seeded by its
+        global index.
+    """
+    count, episodes = int(actor.policy_count), int(episodes)
+    per_batch = max(1, int(lanes_per_batch) // episodes)
+    totals = np.zeros((count * episodes, 2), dtype=np.float64)
+    lengths = np.zeros(count * episodes, dtype=np.float64)
+    model_steps = 0
+    for first in range(0, count, per_batch):
+        policies = torch.arange(first, min(first + per_batch, count), device=actor.device)
+        lanes = policies.numel() * episodes
+        offset = int(first) * episodes
+        vector = ModelVectorEnv(
+            model, env, start_observations, num_envs=lanes, horizon=horizon, kappa=kappa, device=actor.device
+        )
+        policy_index = policies.repeat_interleave(episodes)
+        observations, _ = vector.reset(seed=[seed + offset + lane for lane in range(lanes)])
+        running = np.ones(lanes, dtype=bool)
+        weight = 1.0
+        for _ in range(int(horizon)):
+            actions = actor.act(policy_index, torch.as_tensor(observations, device=actor.device))
+            observations, reward, terminated, truncated, _ = vector.step(actions)
+            model_steps += lanes
+            totals[offset : offset + lanes][running] += weight * reward[running]
+            lengths[offset : offset + lanes][running] += 1
+            running &= ~(terminated | truncated)
+            weight *= discount
+            if not running.any():
+                break
+    return PolicyReturns(
+        totals.reshape(count, episodes, 2).mean(1), lengths.reshape(count, episodes).mean(1), model_steps
+    )

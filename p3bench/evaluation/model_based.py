@@ -1,0 +1,134 @@
+"""Model-based off-policy evaluation: ``V_hat(pi) = E[sum_t gamma^t r_hat_t]`` over rollouts of ``pi`` in a
+learned dynamics ensemble, from the dataset's initial states (DOPE's "MB" estimator, Fu et al. 2021; issue 14).
+
+The ensemble is the suite's own (Appendix A.5, one random elite's Gaussian per step, the task's termination
+function), trained on the estimator's dataset with ``model_preset`` and seed ``seed + model_seed_offset``.
+The offset matters when the estimator scores a model-based learner's pool: a learner that maximized the return
+of *its* model (seed ``seed``) is scored by an ensemble it never saw (a different bootstrap, initialization and
+holdout split), so errors it exploited in its own model are less likely to be rewarded again. With offset 0
+the estimator reuses the learner's model, which is only an honest baseline for a model-free learner.
+
+Cost: ``policies x rollouts x horizon`` lane-steps of the elites (every lane steps until the batch ends, as
+:func:`p3bench.envs.rollouts.policy_returns` batches them), plus the ensemble's training if it is not cached.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from p3bench.data.dataset import OfflineDataset
+from p3bench.dynamics.config import PRESETS, get_preset
+from p3bench.dynamics.training import load_or_train
+from p3bench.envs.rollouts import policy_returns
+from p3bench.errors import P3BenchError
+from p3bench.pools import BatchedActor
+
+
+@dataclass(frozen=True)
+class ModelBasedConfig:
+    """Settings of model-based evaluation.
+
+    :param gamma: the discount of the estimated return (the paper's FQE: 0.99).
+    :param rollouts: model rollouts per policy.
+    :param horizon: steps per rollout; at gamma 0.99, 0.99^500 < 0.007, so 500 steps hold > 99% of the weight.
+    :param model_preset: the ensemble's preset (:data:`p3bench.dynamics.config.PRESETS`).
+    :param model_seed_offset: the ensemble's seed is the evaluation's seed plus this (see the module docstring).
+    :param model_max_epochs: an epoch cap for the ensemble (``None``: the preset's, i.e. early stopping for
+        ``paper``).
+    :param lanes_per_batch: lanes stepped together at most (memory; the result does not depend on it).
+    """
+
+    gamma: float = 0.99
+    rollouts: int = 20
+    horizon: int = 500
+    model_preset: str = "paper"
+    model_seed_offset: int = 1
+    model_max_epochs: int | None = None
+    lanes_per_batch: int = 8192
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.gamma <= 1.0:
+            raise P3BenchError(f"gamma={self.gamma} must lie in (0, 1].", "use e.g. model:gamma=0.99.")
+        if self.rollouts < 1 or self.horizon < 1 or self.lanes_per_batch < 1:
+            raise P3BenchError(
+                "model: rollouts, horizon and lanes_per_batch must be >= 1.",
+                "e.g. model:rollouts=20,horizon=500.",
+            )
+        if self.model_preset not in PRESETS:
+            raise P3BenchError(
+                f"model_preset={self.model_preset!r} is not an ensemble preset.",
+                f"use one of: {', '.join(sorted(PRESETS))}.",
+            )
+        if self.model_seed_offset < 0:
+            raise P3BenchError(
+                f"model_seed_offset={self.model_seed_offset} must be >= 0.", "e.g. model:model_seed_offset=1."
+            )
+
+
+#: Named settings: ``model`` is the default above; ``model-quick`` trains the quick ensemble preset (for smoke
+#: runs and tests, not results) and uses fewer rollouts.
+MODEL_BASED_PRESETS: dict[str, ModelBasedConfig] = {
+    "default": ModelBasedConfig(),
+    "quick": ModelBasedConfig(rollouts=5, horizon=200, model_preset="quick"),
+}
+
+
+@dataclass(frozen=True)
+class ModelBasedResult:
+    """``V_hat`` of every policy, the mean model episode length, and the cost: ``wall_seconds`` for the
+    rollouts, ``model_wall_seconds`` for loading (or, when not cached, training) the ensemble."""
+
+    values: np.ndarray
+    lengths: np.ndarray
+    model_steps: int
+    wall_seconds: float
+    flops: int
+    model_directory: str
+    model_wall_seconds: float
+
+
+def model_based_values(
+    dataset: OfflineDataset,
+    env: str,
+    actor: BatchedActor,
+    config: ModelBasedConfig,
+    seed: int = 0,
+    progress: bool = True,
+) -> ModelBasedResult:
+    """Model-based ``V_hat`` of every policy of ``actor`` (a :class:`~p3bench.pools.BatchedActor`) on ``dataset``.
+
+    Trains (or loads the cached) ensemble of ``(dataset, model_preset, seed + model_seed_offset)`` first.
+    """
+    overrides = {} if config.model_max_epochs is None else {"max_epochs": config.model_max_epochs}
+    ensemble_config = get_preset(config.model_preset, **overrides)
+    started = time.perf_counter()
+    trained = load_or_train(
+        dataset, ensemble_config, seed=seed + config.model_seed_offset, device=actor.device, progress=progress
+    )
+    model_wall = time.perf_counter() - started
+    model = trained.model
+    started = time.perf_counter()
+    outcome = policy_returns(
+        model,
+        env,
+        actor,
+        dataset.initial_observations,
+        config.rollouts,
+        config.horizon,
+        discount=config.gamma,
+        seed=seed,
+        lanes_per_batch=config.lanes_per_batch,
+    )
+    wall = time.perf_counter() - started
+    return ModelBasedResult(
+        values=outcome.returns[:, 0].copy(),
+        lengths=outcome.lengths,
+        model_steps=outcome.model_steps,
+        wall_seconds=wall,
+        flops=int(model.step_flops(1)) * outcome.model_steps,
+        model_directory=str(trained.directory),
+        model_wall_seconds=model_wall,
+    )
