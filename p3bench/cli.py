@@ -832,6 +832,63 @@ def command_report(arguments: argparse.Namespace) -> None:
         print(f"wrote {path}")
 
 
+def command_diagnose(arguments: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from p3bench.evaluation.diagnosis import DiagnosisConfig, diagnose_prepared, prepare_runs
+    from p3bench.report.diagnosis import write_diagnosis
+
+    config = DiagnosisConfig(
+        episodes=arguments.episodes,
+        horizons=arguments.horizons,
+        model_rollouts=arguments.model_rollouts,
+        open_loop_starts=arguments.open_loop_starts,
+        policies=arguments.policies,
+        every=arguments.every or 1,
+        seed=arguments.seed,
+        workers=arguments.workers,
+        device=arguments.device,
+    )
+    if arguments.output is None and len(arguments.runs) > 1:
+        raise P3BenchError(
+            f"{len(arguments.runs)} runs need one output directory.", "pass -o reports/diagnosis/NAME."
+        )
+    prepared = prepare_runs(arguments.runs, config)  # every run checked and loaded before any measurement
+    output = arguments.output or str(Path("reports") / "diagnosis" / prepared[0].directory.name)
+    _check_writable_directory(output, "-o")
+    payload = diagnose_prepared(prepared, config)
+    written = write_diagnosis(payload, output)
+    _print_table(
+        [
+            [
+                run["run_id"],
+                run["variant"],
+                str(run["summary"]["pool_policies"]),
+                f"{run['summary']['start_real_score']:.1f}",
+                f"{run['summary']['start_gap']:.0f}",
+                ""
+                if run["summary"]["pool_real_score_best"] is None
+                else f"{run['summary']['pool_real_score_best']:.1f}",
+                "" if run["summary"]["pool_gap_mean"] is None else f"{run['summary']['pool_gap_mean']:.0f}",
+                f"{run['wall_seconds']['total']:.0f}",
+            ]
+            for run in payload["runs"]
+        ],
+        [
+            "run",
+            "variant",
+            "policies",
+            "start score",
+            "start gap",
+            "pool best score",
+            "pool mean gap",
+            "seconds",
+        ],
+    )
+    for path in written:
+        print(f"wrote {path}")
+
+
 def _record(
     run: str, output: str | None, policy: int | None, steps: int, seed: int | None, device: str
 ) -> None:
@@ -1169,6 +1226,51 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--runs-dir", default=None, help="stored runs (default: reports/runs)")
     report.add_argument("-o", "--output", default="reports", help="where to write (default: reports/)")
     report.set_defaults(function=command_report)
+
+    diagnose = commands.add_parser(
+        "diagnose",
+        help="model return vs real return and the model's error along each policy's own real trajectories, "
+        "for a P3 pool and its BC start (issue 15); several runs side by side",
+    )
+    diagnose.add_argument("runs", nargs="+", help="run ids or run directories (with their weights)")
+    diagnose.add_argument(
+        "--episodes", type=COUNT, default=3, help="real episodes recorded per policy (default: 3)"
+    )
+    diagnose.add_argument(
+        "--horizons",
+        type=_list_type(COUNT, "a list of horizons"),
+        default=(1, 5, 25, 100),
+        help="open-loop horizons (default: 1,5,25,100)",
+    )
+    diagnose.add_argument(
+        "--model-rollouts",
+        type=COUNT,
+        default=10,
+        help="model rollouts per policy for J^r, J^u (default: 10)",
+    )
+    diagnose.add_argument(
+        "--open-loop-starts",
+        type=COUNT,
+        default=512,
+        help="at most this many start states per policy and horizon (default: 512)",
+    )
+    chosen = diagnose.add_mutually_exclusive_group()
+    chosen.add_argument(
+        "--policies", type=_list_type(INDEX, "a list of pool indices"), default=None, help="e.g. 0,10,20"
+    )
+    chosen.add_argument("--every", type=COUNT, default=None, help="pool indices 0, K, 2K, ... (default: all)")
+    diagnose.add_argument(
+        "--seed",
+        type=SEED,
+        default=None,
+        help="real episodes' seed (default: the run's evaluation seed, else 0)",
+    )
+    diagnose.add_argument("--workers", type=COUNT, default=None, help="MuJoCo worker processes (default: 2)")
+    diagnose.add_argument("--device", default="cpu")
+    diagnose.add_argument(
+        "-o", "--output", default=None, help="output directory (default: reports/diagnosis/RUN for one run)"
+    )
+    diagnose.set_defaults(function=command_diagnose)
 
     viz = commands.add_parser("viz", help="a rerun recording (.rrd) of a pool policy, real and in the model")
     viz.add_argument("run", help="a run id or a run directory (with its weights)")

@@ -30,6 +30,7 @@ from p3bench.p3.pool import load_pool
 
 POOL_FILE = "pool.json"
 MODULE_WEIGHTS = "policies.pt"
+FLAT_MLP_WEIGHTS = "pool.pt"
 POOL_KINDS = ("flat_mlp", "modules")
 
 
@@ -173,6 +174,29 @@ def save_module_pool(
 def pool_kind(directory: Path) -> str:
     """``flat_mlp`` or ``modules`` (pools written before kinds existed are P3's ``flat_mlp``)."""
     return read_json(directory / POOL_FILE).get("kind", "flat_mlp")
+
+
+def check_pool_weights(directory: Path) -> None:
+    """A run's pool and its weights are there, or a one-line error that says how to get a run that has them
+    (``reports/runs/`` keeps result files only)."""
+    from p3bench.runs import read_record
+
+    if not (directory / POOL_FILE).exists():
+        raise P3BenchError(
+            f"Run {directory.name} has no {POOL_FILE}: it has not finished.",
+            "finish it with 'p3bench run ... --resume', then use it.",
+        )
+    weights = FLAT_MLP_WEIGHTS if pool_kind(directory) == "flat_mlp" else MODULE_WEIGHTS
+    if not (directory / weights).exists():
+        record = read_record(directory)
+        dataset = (record.get("dataset") or {}).get("name", "DATASET")
+        raise P3BenchError(
+            f"Run {directory.name} has no policy weights ({directory / weights} is missing): only its result "
+            "files were kept (reports/runs/ holds no weights).",
+            f"use a run that has its weights: rerun it with 'p3bench run --algo {record.get('algorithm', 'p3')} "
+            f"--dataset {dataset} --preset {record.get('preset', 'paper')} --seed {record.get('seed', 0)}' "
+            "and pass its id or its directory under $P3BENCH_HOME/runs.",
+        )
 
 
 def pool_entries(directory: Path) -> list[dict[str, Any]]:

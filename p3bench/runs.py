@@ -94,3 +94,12 @@ def failures_recorded(directory: Path, record: dict[str, Any]) -> Iterator[None]
 
 def read_record(directory: Path) -> dict[str, Any]:
     return read_json(directory / RUN_RECORD)
+
+
+def run_model_candidates(record: dict[str, Any]) -> list[Path]:
+    """Where a run's dynamics model may be on this machine: the directory its record names, then the same name
+    under :func:`p3bench.paths.models_dir` (a run made elsewhere); ``[]`` when the record names no model."""
+    recorded = (record.get("model") or {}).get("directory")
+    if not recorded:
+        return []
+    return list(dict.fromkeys([Path(recorded), paths.models_dir() / Path(recorded).name]))

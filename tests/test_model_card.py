@@ -4,11 +4,19 @@ recorded in the model's metadata and shown by ``p3bench model info``."""
 import numpy as np
 import pytest
 import torch
+from scipy.stats import spearmanr
 
 from p3bench.cli import main
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics import training
-from p3bench.dynamics.card import holdout_mse_per_dimension, open_loop_error, open_loop_starts
+from p3bench.dynamics.card import (
+    HORIZONS,
+    holdout_mse_per_dimension,
+    open_loop_error,
+    open_loop_starts,
+    prediction_errors,
+    state_variance,
+)
 from p3bench.dynamics.config import EnsembleConfig
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 
@@ -81,6 +89,46 @@ def test_open_loop_error_grows_as_the_missed_drift_compounds():
     assert identity["normalized_mse"] == pytest.approx(expected, rel=1e-4)
     exact = open_loop_error(constant_delta_model(DRIFT), dataset, starts)
     assert exact["normalized_mse"] == pytest.approx([0.0] * 4, abs=1e-8)
+
+
+def test_the_summed_reward_error_and_another_datas_variance_have_their_known_answers():
+    """A model that predicts reward 0 on data whose every reward is c is off by -h c over h steps; E(h) divided by
+    a given variance V (the training data's, when the trajectories are a policy's) is mean_j (h d_j)^2 / V_j."""
+    dataset = drift_dataset()
+    dataset.rewards[:] = 0.3
+    starts = open_loop_starts(dataset, np.arange(len(dataset)), 100)
+    exact = open_loop_error(constant_delta_model(DRIFT), dataset, starts)
+    assert exact["reward_error"] == pytest.approx([-0.3 * h for h in HORIZONS], rel=1e-5)
+    assert exact["reward_absolute_error"] == pytest.approx([0.3 * h for h in HORIZONS], rel=1e-5)
+    other = np.array([0.5, 2.0, 4.0])
+    identity = open_loop_error(constant_delta_model(np.zeros(OBS)), dataset, starts, variance=other)
+    expected = [float(np.mean((h * DRIFT.astype(np.float64)) ** 2 / other)) for h in HORIZONS]
+    assert identity["normalized_mse"] == pytest.approx(expected, rel=1e-4)
+
+
+def test_one_step_errors_equal_the_open_loop_error_at_h_1_and_u_is_the_largest_elite_sigma():
+    """Two code paths, one answer: the per-transition errors of :func:`prediction_errors` (one batched prediction)
+    average to the open-loop ``E(1)`` and reward error of the same starts (the rollout loop); ``u`` is
+    ``max_i ||sigma_i||`` over the elites, and training's Spearman(u, error) is Spearman's rho of the two."""
+    generator = torch.Generator().manual_seed(3)
+    dataset = drift_dataset()
+    dataset.rewards[:] = np.random.default_rng(3).standard_normal(len(dataset))
+    model = constant_delta_model(np.zeros(OBS))
+    with torch.no_grad():
+        for weight in model.weights:
+            weight.normal_(0, 0.3, generator=generator)
+    starts = open_loop_starts(dataset, np.arange(len(dataset)), 1)
+    assert starts.size == len(dataset)
+    looped = open_loop_error(model, dataset, starts, (1,))
+    inputs, targets = (torch.as_tensor(array) for array in training.transition_arrays(dataset))
+    uncertainty, error = prediction_errors(model, inputs, targets)
+    state_mse = float(np.mean(error[:, :OBS] ** 2 / state_variance(dataset)))
+    assert state_mse > 0 and looped["normalized_mse"][0] == pytest.approx(state_mse, rel=1e-5)
+    assert looped["reward_error"][0] == pytest.approx(float(error[:, OBS].mean()), rel=1e-4, abs=1e-6)
+    _, std = model.predict(inputs[:, :OBS], inputs[:, OBS:], list(range(model.elites)))
+    np.testing.assert_allclose(uncertainty, torch.linalg.vector_norm(std, dim=-1).amax(0).numpy(), rtol=1e-6)
+    expected = spearmanr(uncertainty, np.linalg.norm(error, axis=1)).statistic
+    assert training.uncertainty_error_correlation(model, inputs, targets) == pytest.approx(expected)
 
 
 def test_diverging_rollouts_are_counted_and_left_out():

@@ -125,21 +125,23 @@ def test_cli_passes_every_run_option_through(monkeypatch):
     assert seen["kwargs"] == {"model_overrides": {"max_minutes": 1.5, "max_epochs": 3}, "dataset_size": 900}
 
 
-def test_ablations_and_the_step_rule_reach_the_config_the_record_and_the_run_id(p3bench_home, capsys):
-    def run(**overrides: object):
-        return run_learner(
-            "p3",
-            "hopper-random",
-            "quick",
-            seed=0,
-            overrides={**TINY, **overrides},
-            model_overrides={"max_epochs": 2},
-            dataset_size=600,
-        )
+def tiny_run(**overrides: object):
+    """A quick-preset P3 run with :data:`TINY`'s settings (and ``overrides``) on 600 hopper-random transitions."""
+    return run_learner(
+        "p3",
+        "hopper-random",
+        "quick",
+        seed=0,
+        overrides={**TINY, **overrides},
+        model_overrides={"max_epochs": 2},
+        dataset_size=600,
+    )
 
-    default = run()
+
+def test_ablations_and_the_step_rule_reach_the_config_the_record_and_the_run_id(p3bench_home, capsys):
+    default = tiny_run()
     # neither resumes nor is refused by the default run: each has its own id, directory and checkpoint
-    ablated = run(**ABLATIONS["no-rank-shaping"], step_rule="ars")
+    ablated = tiny_run(**ABLATIONS["no-rank-shaping"], step_rule="ars")
     assert ablated.directory != default.directory
     assert ablated.record["run_id"] == default.record["run_id"] + "-no-rank-shaping-step-ars"
     recorded = read_json(ablated.directory / "run.json")["config"]

@@ -15,12 +15,20 @@ Recorded in every model's ``metadata.json`` (key ``card``), and therefore in eve
       E(h) = mean over starts and dimensions j of (s^_h - s_{t+h})_j^2 / Var(s_j),
 
   with ``Var(s_j)`` the variance of observation dimension ``j`` over the dataset (a model that predicts the data's
-  mean state everywhere scores about 2). The starts are holdout transitions with at least ``max(h)`` further steps
-  in their episode, so every horizon uses the same starts. The training holds out single transitions, not whole
+  mean state everywhere scores about 1; one that predicts a random state of the data, about 2). The starts are
+  holdout transitions with at least ``max(h)`` further steps in their episode, so every horizon uses the same
+  starts. The training holds out single transitions, not whole
   episodes: only the first step of each window is held out for sure, and about 90% of the later ones were
   trained on; ``E(h)`` measures how errors compound along the data, not generalization to unseen episodes. A
   rollout whose prediction leaves :data:`~p3bench.dynamics.ensemble.PREDICTION_BOUND` or is not finite counts as
-  ``diverged`` and is left out of ``E``.
+  ``diverged`` and is left out of ``E``. Beside ``E(h)``, the error of the summed reward: the elites' mean
+  predicted rewards along the same open-loop rollout, summed over the h steps, minus the data's summed rewards
+  (``reward_error``, signed: positive when the model promises more; ``reward_absolute_error``).
+
+The same functions check a model along any trajectories in the dataset layout, e.g. a policy's own real
+episodes (:mod:`p3bench.evaluation.diagnosis`): :func:`open_loop_error` then takes the variance of the
+*training* data (``variance``), so that errors along different policies share one scale, and
+:func:`prediction_errors` gives the one-step error and ``u(s, a)`` of every transition.
 """
 
 from __future__ import annotations
@@ -65,50 +73,97 @@ def open_loop_starts(dataset: OfflineDataset, candidates: np.ndarray, horizon: i
     return np.sort(candidates[candidates + horizon - 1 <= episode_end])
 
 
+def state_variance(dataset: OfflineDataset) -> np.ndarray:
+    """``Var(s_j)`` of every observation dimension over ``dataset`` (float64), a constant dimension counting as
+    1: the unit of ``E(h)``."""
+    variance = dataset.observations.astype(np.float64).var(axis=0)
+    return np.where(variance > 1e-12, variance, 1.0)
+
+
 @torch.no_grad()
 def open_loop_error(
     model: ProbabilisticEnsemble,
     dataset: OfflineDataset,
     starts: np.ndarray,
     horizons: Sequence[int] = HORIZONS,
+    variance: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """``E(h)`` of the module docstring from each row of ``starts`` (which must have ``max(horizons)`` further
-    steps in their episode; see :func:`open_loop_starts`).
+    """``E(h)`` of the module docstring, and the summed reward's error, from each row of ``starts`` (which must
+    have ``max(horizons)`` further steps in their episode; see :func:`open_loop_starts`).
 
-    :return: ``{"horizons", "normalized_mse" (one per horizon; None without a finite rollout), "starts",
-        "diverged"}``.
+    :param variance: ``Var(s_j)`` that ``E(h)`` divides by (default: :func:`state_variance` of ``dataset``).
+    :return: ``{"horizons", "normalized_mse", "reward_error", "reward_absolute_error" (one per horizon; None
+        without a finite rollout), "starts", "diverged"}``.
     """
     longest = max(horizons)
     if starts.size == 0:
         return {
             "horizons": list(horizons),
             "normalized_mse": [None] * len(horizons),
+            "reward_error": [None] * len(horizons),
+            "reward_absolute_error": [None] * len(horizons),
             "starts": 0,
             "diverged": 0,
         }
     device = model.device
-    variance = dataset.observations.astype(np.float64).var(axis=0)
-    variance = torch.as_tensor(np.where(variance > 1e-12, variance, 1.0), device=device)
+    scale = torch.as_tensor(state_variance(dataset) if variance is None else variance, device=device)
     state = torch.as_tensor(dataset.observations[starts], dtype=torch.float32, device=device)
     elites = list(range(model.elites))
     alive = torch.ones(starts.size, dtype=torch.bool, device=device)
-    errors: dict[int, torch.Tensor] = {}  # per horizon: the error of the rollouts still within bounds
+    predicted_sum = torch.zeros(starts.size, dtype=torch.float64, device=device)
+    real_sum = torch.zeros(starts.size, dtype=torch.float64, device=device)
+    errors: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # per horizon, of the rollouts within bounds
     for step in range(longest):
         actions = torch.as_tensor(dataset.actions[starts + step], dtype=torch.float32, device=device)
-        mean, _ = model.predict(state, actions, elites)
-        state = state + mean.mean(0)[:, : model.observation_dim]
-        alive &= (state.abs() <= model.prediction_bound).all(1)
+        mean = model.predict(state, actions, elites)[0].mean(0)
+        predicted_sum += mean[:, model.observation_dim].double()
+        real_sum += torch.as_tensor(dataset.rewards[starts + step], device=device).double()
+        state = state + mean[:, : model.observation_dim]
+        alive &= (state.abs() <= model.prediction_bound).all(1) & predicted_sum.isfinite()
         state = torch.where(alive[:, None], state, torch.zeros_like(state))
         if step + 1 in horizons:
             truth = torch.as_tensor(dataset.next_observations[starts + step], device=device).double()
-            errors[step + 1] = ((state.double() - truth).square() / variance).mean(1)[alive]
-    normalized = [float(errors[h].mean()) if errors[h].numel() else None for h in horizons]
+            errors[step + 1] = (
+                ((state.double() - truth).square() / scale).mean(1)[alive],
+                (predicted_sum - real_sum)[alive],
+            )
+
+    def mean_or_none(values: torch.Tensor) -> float | None:
+        return float(values.mean()) if values.numel() else None
+
     return {
         "horizons": list(horizons),
-        "normalized_mse": normalized,
+        "normalized_mse": [mean_or_none(errors[h][0]) for h in horizons],
+        "reward_error": [mean_or_none(errors[h][1]) for h in horizons],
+        "reward_absolute_error": [mean_or_none(errors[h][1].abs()) for h in horizons],
         "starts": int(starts.size),
         "diverged": int((~alive).sum()),
     }
+
+
+@torch.no_grad()
+def prediction_errors(
+    model: ProbabilisticEnsemble, inputs: torch.Tensor, targets: torch.Tensor
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per transition: the uncertainty ``u(s, a) = max_i ||sigma_i(s, a)||_2`` over the elites (Section 4.1) and
+    the error ``mean_i mu_i(s, a) - [s' - s, r]`` of the elites' mean prediction, both in raw units.
+
+    :param inputs: raw ``[s, a]``, ``[N, obs_dim + action_dim]`` (:func:`~p3bench.dynamics.training.transition_arrays`).
+    :param targets: raw ``[s' - s, r]``, ``[N, obs_dim + 1]``.
+    :return: ``(u [N], error [N, obs_dim + 1])`` as float64 arrays.
+    """
+    uncertainties, errors = [], []
+    elites = list(range(model.elites))
+    for start in range(0, inputs.shape[0], CHUNK):
+        chunk = inputs[start : start + CHUNK]
+        mean, std = model.predict(
+            chunk[:, : model.observation_dim], chunk[:, model.observation_dim :], elites
+        )
+        uncertainties.append(torch.linalg.vector_norm(std, dim=-1).amax(0).double().cpu())
+        errors.append((mean.mean(0) - targets[start : start + CHUNK]).double().cpu())
+    if not uncertainties:
+        return np.zeros(0), np.zeros((0, model.target_dim))
+    return torch.cat(uncertainties).numpy(), torch.cat(errors).numpy()
 
 
 def model_card(

@@ -43,7 +43,7 @@ from p3bench.common.checks import check_seed
 from p3bench.common.files import atomic_path, read_json, write_json
 from p3bench.common.provenance import package_versions
 from p3bench.data.dataset import OfflineDataset
-from p3bench.dynamics.card import model_card
+from p3bench.dynamics.card import model_card, prediction_errors
 from p3bench.dynamics.config import EnsembleConfig
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.errors import P3BenchError
@@ -180,25 +180,19 @@ def holdout_mse(model: ProbabilisticEnsemble, inputs: torch.Tensor, targets: tor
     return (total / (inputs.shape[0] * model.target_dim)).float()
 
 
-@torch.no_grad()
 def uncertainty_error_correlation(
     model: ProbabilisticEnsemble, inputs: torch.Tensor, targets: torch.Tensor
 ) -> float:
     """Spearman rank correlation, over ``(inputs, targets)``, between the uncertainty ``u(s, a)`` of Section 4.1
     (max over the elites of ``||sigma_i||_2``) and the real error ``||mean of the elites' means - truth||_2``,
-    both in raw units. High values mean ``u`` ranks transitions by how wrong the model really is."""
-    uncertainties, errors = [], []
-    elites = list(range(model.elites))
-    for start in range(0, inputs.shape[0], EVALUATION_CHUNK):
-        chunk = inputs[start : start + EVALUATION_CHUNK]
-        mean, std = model.predict(
-            chunk[:, : model.observation_dim], chunk[:, model.observation_dim :], elites
-        )
-        uncertainties.append(torch.linalg.vector_norm(std, dim=-1).amax(0).cpu())
-        errors.append(
-            torch.linalg.vector_norm(mean.mean(0) - targets[start : start + EVALUATION_CHUNK], dim=-1).cpu()
-        )
-    uncertainty, error = torch.cat(uncertainties).numpy(), torch.cat(errors).numpy()
+    both in raw units (:func:`~p3bench.dynamics.card.prediction_errors`). High values mean ``u`` ranks
+    transitions by how wrong the model really is."""
+    uncertainty, error = prediction_errors(model, inputs, targets)
+    return uncertainty_error_spearman(uncertainty, np.linalg.norm(error, axis=1))
+
+
+def uncertainty_error_spearman(uncertainty: np.ndarray, error: np.ndarray) -> float:
+    """Spearman's rho of ``u`` against the error per transition; NaN for fewer than 3 or a constant side."""
     if uncertainty.size < 3 or np.ptp(uncertainty) == 0 or np.ptp(error) == 0:
         return float("nan")
     return float(spearmanr(uncertainty, error).statistic)

@@ -56,20 +56,23 @@ class EnvironmentShard:
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
         """Step every live slot with its row of ``actions`` (in the order :meth:`reset` / :meth:`step` gave).
 
-        :return: ``(stepped_rows, rewards, terminated, truncated, rows, observations)``: the episode each
-            reward belongs to with its flags, then the live slots' episodes and observations for the next
-            action (a slot whose episode ended already holds its next episode's first observation).
+        :return: ``(stepped_rows, rewards, terminated, truncated, reached, rows, observations)``: the episode
+            each reward belongs to with its flags and the observation the step reached (an episode's final one
+            included, which the slot's reset then replaces), then the live slots' episodes and observations for
+            the next action (a slot whose episode ended already holds its next episode's first observation).
         """
         live = np.flatnonzero(self.slot_row >= 0)
         stepped_rows = self.slot_row[live].copy()
         rewards = np.zeros(live.size)
         terminated = np.zeros(live.size, bool)
         truncated = np.zeros(live.size, bool)
+        reached = np.zeros((live.size, self.observations.shape[1]))
         for position, slot in enumerate(
             live
         ):  # MuJoCo steps one environment at a time, as SyncVectorEnv does
             observation, reward, end, cut, _ = self.envs[slot].step(actions[position])
             self.observations[slot] = observation
+            reached[position] = observation
             rewards[position], terminated[position], truncated[position] = reward, end, cut
             if end or cut:
                 self._start(slot)
@@ -79,6 +82,7 @@ class EnvironmentShard:
             rewards,
             terminated,
             truncated,
+            reached,
             self.slot_row[alive].copy(),
             self.observations[alive].copy(),
         )

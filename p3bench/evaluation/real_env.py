@@ -12,6 +12,9 @@ Episode ``e`` has the same reset seed for every policy (common random numbers: a
 ``E`` start states), derived from ``seed`` alone, so a policy evaluated alone gets exactly the returns it gets
 inside a pool (a test checks it).
 
+With ``record=True`` every episode's states, actions and rewards are kept (:class:`RealTrajectories`), so that
+a model can be checked along a policy's own real trajectories (:mod:`p3bench.evaluation.diagnosis`).
+
 The policy side is the :class:`BatchedActor` protocol, so that a baseline's policies (SB3 networks) can be
 scored by the same loop: anything that maps ``(policy_index[N], observations[N, d])`` to ``actions[N, a]``.
 """
@@ -25,11 +28,13 @@ from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from p3bench.common.workers import check_spawn_allowed, describe_exit, worker_count
+from p3bench.data.dataset import OfflineDataset
 from p3bench.data.rollouts import default_workers
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.environment_worker import EnvironmentShard, serve
@@ -39,6 +44,50 @@ from p3bench.tasks import get_task, normalized_score
 #: Environment instances per worker: enough rows per batched forward that the forward and the pipe cost a
 #: few percent of the MuJoCo steps, few enough that memory stays small (about 1 MB per Walker2d instance).
 SLOTS_PER_WORKER = 256
+
+
+@dataclass(frozen=True)
+class RealTrajectories:
+    """The recorded episodes of :func:`evaluate_in_real_env` (``record=True``); row ``m * E + e`` is episode ``e``
+    of policy ``m``, as in :class:`RealEvaluation`.
+
+    :param observations: ``[R, T + 1, obs_dim]`` float32, ``s_0 .. s_L`` of each episode of length ``L <= T``
+        (the time limit); later entries are 0.
+    :param actions: ``[R, T, action_dim]`` float32, the executed (clipped) actions ``a_0 .. a_{L-1}``.
+    :param rewards: ``[R, T]`` float64, ``r_0 .. r_{L-1}``.
+    :param lengths: ``[R]`` episode lengths ``L``.
+    :param terminated: ``[R]`` the episode ended by termination (else by the time limit).
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    lengths: np.ndarray
+    terminated: np.ndarray
+
+    def as_dataset(
+        self, rows: list[int] | np.ndarray, metadata: dict[str, Any] | None = None
+    ) -> OfflineDataset:
+        """Episodes ``rows`` in D4RL's flat layout, back to back: a terminated episode ends with ``terminals``, one
+        cut by the time limit with ``timeouts``, so every dataset-side tool (the model card's open-loop error,
+        :func:`~p3bench.dynamics.training.transition_arrays`) reads them as it reads a dataset."""
+        parts = []
+        for row in rows:
+            length = int(self.lengths[row])
+            end = np.zeros(length, bool)
+            end[-1:] = True
+            ended_by_termination = bool(self.terminated[row])
+            parts.append(
+                OfflineDataset(
+                    self.observations[row, :length],
+                    self.actions[row, :length],
+                    self.rewards[row, :length].astype(np.float32),
+                    self.observations[row, 1 : length + 1],
+                    end & ended_by_termination,
+                    end & (not ended_by_termination),
+                )
+            )
+        return OfflineDataset.concatenate(parts, metadata)
 
 
 @dataclass(frozen=True)
@@ -56,6 +105,7 @@ class RealEvaluation:
     :param discounted_returns: ``[M, E]`` ``sum_t discount^t r_t`` of each episode from its start state (the
         quantity an off-policy estimator such as FQE estimates), when a ``discount`` was asked for.
     :param discount: the discount of ``discounted_returns``.
+    :param trajectories: every episode's states, actions and rewards, when ``record`` was asked for.
     """
 
     env: str
@@ -68,6 +118,7 @@ class RealEvaluation:
     workers: int
     discounted_returns: np.ndarray | None = None
     discount: float | None = None
+    trajectories: RealTrajectories | None = None
 
     @property
     def scores(self) -> np.ndarray:
@@ -174,6 +225,7 @@ def evaluate_in_real_env(
     slots_per_worker: int = SLOTS_PER_WORKER,
     progress: bool = True,
     discount: float | None = None,
+    record: bool = False,
 ) -> RealEvaluation:
     """Run ``episodes`` deterministic episodes of every policy of ``actor`` in ``env``'s Gymnasium v5 env.
 
@@ -185,6 +237,8 @@ def evaluate_in_real_env(
         one shard while ``workers - 1`` spawned workers step the others. The returns do not depend on it.
     :param slots_per_worker: environment instances per worker.
     :param discount: also accumulate each episode's discounted return at this discount (``gamma``).
+    :param record: also keep every episode's states, actions and rewards (:class:`RealTrajectories`; about
+        ``M * E * T * (obs_dim + action_dim) * 4`` bytes for the time limit ``T``).
     """
     task = get_task(env)
     count = actor.policy_count
@@ -199,6 +253,10 @@ def evaluate_in_real_env(
     discounted = np.zeros(total)
     lengths = np.zeros(total, dtype=np.int64)
     terminated = np.zeros(total, bool)
+    limit = gym.spec(task.gym_id).max_episode_steps if record else 0
+    states = np.zeros((total, limit + 1, task.observation_dim) if record else (0,), np.float32)
+    acted = np.zeros((total, limit, task.action_dim) if record else (0,), np.float32)
+    step_rewards = np.zeros((total, limit) if record else (0,))
     context = multiprocessing.get_context("spawn")
     shards: list[_LocalShard | _WorkerShard] = []
     try:
@@ -232,6 +290,9 @@ def evaluate_in_real_env(
                         ),
                     )
                 actions = actions.clamp(-1.0, 1.0).cpu().numpy()
+                if record:  # s_t and the executed a_t of every live episode, at its own step t
+                    states[rows, lengths[rows]] = np.concatenate(observations)
+                    acted[rows, lengths[rows]] = actions
                 splits = np.cumsum([part.size for part in live_rows])[:-1]
                 parts = dict(zip(map(id, shards), np.split(actions, splits), strict=True))
                 for shard in sending_order:
@@ -239,7 +300,10 @@ def evaluate_in_real_env(
                 finished = 0
                 live_rows, observations = [], []
                 for shard in shards:
-                    stepped, rewards, ended, cut, next_rows, next_observations = shard.receive()
+                    stepped, rewards, ended, cut, reached, next_rows, next_observations = shard.receive()
+                    if record:  # s_{t+1} as the step reached it: an episode's final state is kept too
+                        step_rewards[stepped, lengths[stepped]] = rewards
+                        states[stepped, lengths[stepped] + 1] = reached
                     returns[stepped] += rewards  # a row is stepped at most once per round
                     if discount is not None:
                         discounted[stepped] += rewards * discount ** lengths[stepped]
@@ -264,4 +328,7 @@ def evaluate_in_real_env(
         workers=workers,
         discounted_returns=discounted.reshape(count, episodes) if discount is not None else None,
         discount=discount,
+        trajectories=RealTrajectories(states, acted, step_rewards, lengths.copy(), terminated.copy())
+        if record
+        else None,
     )

@@ -70,11 +70,17 @@ class P3State:
     wall_seconds: float = 0.0
     behavior_cloning_loss: float = float("nan")
     guided_parameters: torch.Tensor | None = None
+    start_parameters: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
 class PoolResult:
-    """The output of Algorithm 1: the pool, and what the run did to make it."""
+    """The output of Algorithm 1: the pool, and what the run did to make it.
+
+    :param start_parameters: ``[P]``, the behaviour-cloned start the n policies began from (A.6 (1)), kept so
+        that the pool can be compared with it (issue 15: the start may beat every pool policy); ``None`` when
+        the run did not start from behaviour cloning, or its checkpoint predates the field.
+    """
 
     parameters: torch.Tensor
     entries: list[dict[str, Any]]
@@ -85,6 +91,7 @@ class PoolResult:
     model_steps: int
     wall_seconds: float
     behavior_cloning_loss: float
+    start_parameters: torch.Tensor | None = None
 
     def policy(self) -> BatchedPolicy:
         return BatchedPolicy(self.shape, self.observation_mean, self.observation_std)
@@ -126,23 +133,36 @@ class ParetoPolicyPool:
         )
 
     # -- set-up --------------------------------------------------------------------------------------------------
+    def _clone(self, generator: torch.Generator) -> tuple[torch.Tensor, float]:
+        """Behaviour cloning (A.6 (1)) from the next initialization that ``generator`` (seeded with the run's
+        seed) draws, with its own generator seeded likewise: the seed and config fix the start."""
+        config = self.config
+        return behavior_clone(
+            self.policy,
+            self.shape.initial_parameters(generator).to(self.device),
+            self.observations,
+            self.actions,
+            config.behavior_cloning_steps,
+            config.behavior_cloning_batch_size,
+            config.behavior_cloning_learning_rate,
+            torch.Generator(device=self.device).manual_seed(self.seed),
+        )
+
+    def behavior_cloned_start(self) -> tuple[torch.Tensor, float]:
+        """The behaviour-cloned start that :meth:`run` begins from with this seed and config, fitted again
+        (deterministic for the same torch, device and thread count; other thread counts may round
+        differently), with the final minibatch loss. With ``behavior_cloning`` off, the start such a run would
+        have had. For runs whose pool predates :attr:`PoolResult.start_parameters`."""
+        return self._clone(torch.Generator().manual_seed(self.seed))
+
     def _initial_state(self) -> P3State:
         config = self.config
         generator = torch.Generator().manual_seed(self.seed)
         count = config.reference_count
+        start = None
         if config.behavior_cloning:
-            start = self.shape.initial_parameters(generator)
-            cloned, loss = behavior_clone(
-                self.policy,
-                start.to(self.device),
-                self.observations,
-                self.actions,
-                config.behavior_cloning_steps,
-                config.behavior_cloning_batch_size,
-                config.behavior_cloning_learning_rate,
-                torch.Generator(device=self.device).manual_seed(self.seed),
-            )
-            parameters = cloned.expand(count, -1).clone()
+            start, loss = self._clone(generator)
+            parameters = start.expand(count, -1).clone()
         else:
             parameters = torch.stack([self.shape.initial_parameters(generator) for _ in range(count)]).to(
                 self.device
@@ -163,6 +183,7 @@ class ParetoPolicyPool:
             phase_of_branch=["guided"] * count,
             generator_state=generator.get_state(),
             behavior_cloning_loss=loss,
+            start_parameters=None if start is None else start.detach().cpu().clone(),
         )
 
     def _schedule(self, update: int) -> str:
@@ -390,4 +411,5 @@ class ParetoPolicyPool:
             model_steps=state.model_steps,
             wall_seconds=state.wall_seconds,
             behavior_cloning_loss=state.behavior_cloning_loss,
+            start_parameters=state.start_parameters,
         )

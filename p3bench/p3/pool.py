@@ -1,4 +1,9 @@
-"""Saving and loading a Pareto policy pool: ``pool.pt`` holds the weights, ``pool.json`` the metadata."""
+"""Saving and loading a Pareto policy pool: ``pool.pt`` holds the weights, ``pool.json`` the metadata.
+
+``pool.pt`` also keeps the behaviour-cloned start of the run (``start_parameters``, when the run had one), so
+that the pool can be compared with where it began (:mod:`p3bench.evaluation.diagnosis`); pools written before
+it have none.
+"""
 
 from __future__ import annotations
 
@@ -22,6 +27,7 @@ def save_pool(directory: Path, result: PoolResult) -> None:
                 "shape": dataclasses.asdict(result.shape),
                 "observation_mean": result.observation_mean,
                 "observation_std": result.observation_std,
+                **({} if result.start_parameters is None else {"start_parameters": result.start_parameters}),
             },
             temporary,
         )
@@ -45,3 +51,9 @@ def load_pool(
     shape = PolicyShape(shape["observation_dim"], shape["action_dim"], tuple(shape["hidden_sizes"]))
     entries = read_json(directory / "pool.json")["entries"]
     return payload["parameters"], shape, payload["observation_mean"], payload["observation_std"], entries
+
+
+def load_start_parameters(directory: Path) -> torch.Tensor | None:
+    """The run's behaviour-cloned start ``[P]`` as :func:`save_pool` stored it, or ``None`` (no BC start, or a
+    pool written before the start was kept)."""
+    return torch.load(directory / "pool.pt", weights_only=True).get("start_parameters")

@@ -42,15 +42,14 @@ import torch
 from matplotlib import colormaps
 from rerun.chunk import RrdReader
 
-from p3bench import paths
 from p3bench.common.files import atomic_path, read_json
 from p3bench.data.names import parse_dataset_name
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.dynamics.termination import termination_function
 from p3bench.dynamics.training import METADATA_FILE, MODEL_FILE, load_model
 from p3bench.errors import P3BenchError
-from p3bench.pools import MODULE_WEIGHTS, POOL_FILE, load_pool_actor, pool_kind
-from p3bench.runs import RUN_RECORD, read_record, resolve_run
+from p3bench.pools import check_pool_weights, load_pool_actor
+from p3bench.runs import RUN_RECORD, read_record, resolve_run, run_model_candidates
 from p3bench.tasks import Task, get_task, normalized_score
 from p3bench.viz.geometry import BodyGeometry
 
@@ -61,7 +60,6 @@ MODEL_OFFSET = np.array([0.0, 1.0, 0.0])
 MODEL_TINT = (235, 125, 40, 255)
 REAL_COLOR = (40, 110, 220, 255)
 MODEL_COLOR = (235, 125, 40, 255)
-FLAT_MLP_WEIGHTS = "pool.pt"
 
 
 @dataclass
@@ -97,25 +95,6 @@ def read_entity_rows(path: str | Path, timeline: str = TIMELINE) -> dict[str, in
     return dict(sorted(rows.items()))
 
 
-def _check_weights(directory: Path) -> None:
-    if not (directory / POOL_FILE).exists():
-        raise P3BenchError(
-            f"Run {directory.name} has no {POOL_FILE}: it has not finished.",
-            "finish it with 'p3bench run ... --resume', then record it.",
-        )
-    weights = FLAT_MLP_WEIGHTS if pool_kind(directory) == "flat_mlp" else MODULE_WEIGHTS
-    if not (directory / weights).exists():
-        record = read_record(directory)
-        dataset = (record.get("dataset") or {}).get("name", "DATASET")
-        raise P3BenchError(
-            f"Run {directory.name} has no policy weights ({directory / weights} is missing): only its result "
-            "files were kept (reports/runs/ holds no weights).",
-            f"record a run that has its weights: rerun it with 'p3bench run --algo {record.get('algorithm', 'p3')} "
-            f"--dataset {dataset} --preset {record.get('preset', 'paper')} --seed {record.get('seed', 0)}' "
-            "and pass its id or its directory under $P3BENCH_HOME/runs.",
-        )
-
-
 def load_run_model(
     record: dict[str, Any], task: Task, device: str
 ) -> tuple[ProbabilisticEnsemble | None, str]:
@@ -124,10 +103,9 @@ def load_run_model(
     :return: the model (``None`` when absent) and a note saying which model it is or how to get it.
     """
     info = record.get("model") or {}
-    recorded = info.get("directory")
-    if not recorded:
+    candidates = run_model_candidates(record)
+    if not candidates:
         return None, "the run record names no dynamics model (a model-free learner): model entities skipped"
-    candidates = list(dict.fromkeys([Path(recorded), paths.models_dir() / Path(recorded).name]))
     for candidate in candidates:
         if (candidate / METADATA_FILE).exists() and (candidate / MODEL_FILE).exists():
             model = load_model(candidate, device).model
@@ -240,7 +218,7 @@ def record_rollout(
     :raises P3BenchError: for an unknown run, a run without weights, or a policy outside the pool.
     """
     directory = resolve_run(str(run))
-    _check_weights(directory)
+    check_pool_weights(directory)
     record = read_record(directory)
     evaluation_path = directory / "evaluation.json"
     evaluation = read_json(evaluation_path) if evaluation_path.exists() else None
