@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -66,7 +67,7 @@ from p3bench.dynamics.training import (
 )
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.metrics import finite_or_none, rank_correlations
-from p3bench.evaluation.real_env import evaluate_in_real_env
+from p3bench.evaluation.real_env import RealEvaluation, evaluate_in_real_env
 from p3bench.evaluation.run import EVALUATION_FILE, run_dataset
 from p3bench.p3.algorithm import ParetoPolicyPool
 from p3bench.p3.config import P3Config, variant_suffix
@@ -153,6 +154,7 @@ class PreparedRun:
     """A run with everything it needs loaded and checked, before any measurement starts.
 
     :param indices: the pool indices to diagnose, in order.
+    :param time_limit: the environment's episode length limit (Gymnasium's ``max_episode_steps``).
     :param evaluation: ``evaluation.json`` when it belongs to this pool, else ``None`` (``evaluation_note`` says
         why).
     """
@@ -172,6 +174,7 @@ class PreparedRun:
     evaluation: dict[str, Any] | None
     evaluation_note: str
     seed: int
+    time_limit: int
 
 
 def _run_config(directory: Path, record: dict[str, Any]) -> P3Config:
@@ -298,6 +301,7 @@ def prepare_run(
         evaluation=evaluation,
         evaluation_note=note,
         seed=seed,
+        time_limit=int(limit),
     )
 
 
@@ -536,54 +540,61 @@ def _summary(
     }
 
 
-def diagnose_run(prepared: PreparedRun, config: DiagnosisConfig) -> dict[str, Any]:
-    """The diagnosis of one prepared run (module docstring) as a JSON-ready dict."""
-    timings: dict[str, float] = {}
-    started = time.perf_counter()
-    start_parameters, start_info = _start(prepared)
-    timings["start"] = time.perf_counter() - started
-    labels = [(START, None)] + [(POOL, index) for index in prepared.indices]
-    parameters = torch.cat(
-        [start_parameters[None].float(), prepared.parameters[list(prepared.indices)].float()]
-    )
+class _Stopwatch:
+    """Wall seconds and this process's CPU seconds per phase: on a shared machine their ratio tells a slow phase
+    from a busy core (MuJoCo worker processes, with ``workers > 1``, are not in the CPU seconds)."""
 
-    clock = time.perf_counter()
-    in_model = model_objectives_of(prepared, parameters, config.model_rollouts, prepared.seed)
-    timings["model_returns"] = time.perf_counter() - clock
+    def __init__(self) -> None:
+        self.wall: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+        self._origin = (time.perf_counter(), time.process_time())
 
-    clock = time.perf_counter()
-    actor = PoolActor(prepared.policy, parameters, config.device)
-    real = evaluate_in_real_env(
-        prepared.task.name, actor, config.episodes, seed=prepared.seed, workers=config.workers, record=True
-    )
-    timings["real_environment"] = time.perf_counter() - clock
-    assert real.trajectories is not None
+    @contextmanager
+    def phase(self, name: str) -> Iterator[None]:
+        wall, cpu = time.perf_counter(), time.process_time()
+        yield
+        self.wall[name] = time.perf_counter() - wall
+        self.cpu[name] = time.process_time() - cpu
 
-    clock = time.perf_counter()
+    def totals(self) -> tuple[dict[str, float], dict[str, float]]:
+        self.wall["total"] = time.perf_counter() - self._origin[0]
+        self.cpu["total"] = time.process_time() - self._origin[1]
+        return self.wall, self.cpu
+
+
+def _policy_results(
+    prepared: PreparedRun,
+    config: DiagnosisConfig,
+    labels: list[tuple[str, int | None]],
+    in_model: list[dict[str, Any]],
+    real: RealEvaluation,
+) -> tuple[list[dict[str, Any]], dict[str, int | None]]:
+    """One result per diagnosed policy (its model objectives, real returns, gap and errors along its recorded
+    episodes), and how the recorded episodes compare with ``evaluation.json``'s (``checked`` episodes per pool
+    policy, ``mismatches`` policies whose returns differ)."""
+    trajectories_of = real.trajectories
+    assert trajectories_of is not None
     variance = state_variance(prepared.dataset)
-    kappa, episodes = prepared.config.kappa, config.episodes
-    evaluation = prepared.evaluation
+    episodes, evaluation = config.episodes, prepared.evaluation
     evaluated_seeds = list((evaluation or {}).get("episode_seeds") or [])
     shared = min(episodes, len(evaluated_seeds)) if evaluated_seeds[:1] == real.seeds[:1].tolist() else 0
     mismatches = 0
-    horizon, limit = prepared.config.horizon, int(real.trajectories.actions.shape[1])
+    horizon, limit = prepared.config.horizon, prepared.time_limit
     policies = []
     for row, (label, index) in enumerate(
         tqdm(labels, desc="model error along real trajectories", unit="policy")
     ):
         rows = list(range(row * episodes, (row + 1) * episodes))
-        trajectories = real.trajectories.as_dataset(rows)
         errors = model_error_along(
             prepared.model,
-            trajectories,
+            trajectories_of.as_dataset(rows),
             variance,
             config.horizons,
-            kappa,
+            prepared.config.kappa,
             config.open_loop_starts,
             prepared.seed,
         )
-        recorded = _real_summary(prepared.task, real.returns[row])
-        recorded["lengths"] = real.lengths[row].tolist()
+        recorded = {**_real_summary(prepared.task, real.returns[row]), "lengths": real.lengths[row].tolist()}
         entry = prepared.entries[index] if index is not None else {}
         scored = evaluation["policies"][index] if evaluation is not None and index is not None else None
         if scored is not None and shared:
@@ -592,7 +603,7 @@ def diagnose_run(prepared: PreparedRun, config: DiagnosisConfig) -> dict[str, An
         real_return = float(scored["return_mean"]) if scored is not None else recorded["return_mean"]
         # J^r sums H steps: the gap compares it with the real return over the same first H steps (the whole
         # episode, as scored, when H reaches the time limit)
-        over_horizon = float(real.trajectories.rewards[rows, :horizon].sum(1).mean())
+        over_horizon = float(trajectories_of.rewards[rows, :horizon].sum(1).mean())
         compared = real_return if horizon >= limit else over_horizon
         policies.append(
             {
@@ -618,17 +629,43 @@ def diagnose_run(prepared: PreparedRun, config: DiagnosisConfig) -> dict[str, An
                 "errors": errors,
             }
         )
-    reference = model_error_along(
-        prepared.model,
-        prepared.dataset,
-        variance,
-        config.horizons,
-        kappa,
-        config.open_loop_starts,
-        prepared.seed,
+    return policies, {"checked": shared, "mismatches": mismatches if shared else None}
+
+
+def diagnose_run(prepared: PreparedRun, config: DiagnosisConfig) -> dict[str, Any]:
+    """The diagnosis of one prepared run (module docstring) as a JSON-ready dict."""
+    stopwatch = _Stopwatch()
+    with stopwatch.phase("start"):
+        start_parameters, start_info = _start(prepared)
+    labels = [(START, None)] + [(POOL, index) for index in prepared.indices]
+    parameters = torch.cat(
+        [start_parameters[None].float(), prepared.parameters[list(prepared.indices)].float()]
     )
-    timings["model_errors"] = time.perf_counter() - clock
-    timings["total"] = time.perf_counter() - started
+
+    with stopwatch.phase("model_returns"):
+        in_model = model_objectives_of(prepared, parameters, config.model_rollouts, prepared.seed)
+    with stopwatch.phase("real_environment"):
+        actor = PoolActor(prepared.policy, parameters, config.device)
+        real = evaluate_in_real_env(
+            prepared.task.name,
+            actor,
+            config.episodes,
+            seed=prepared.seed,
+            workers=config.workers,
+            record=True,
+        )
+    with stopwatch.phase("model_errors"):
+        policies, checked = _policy_results(prepared, config, labels, in_model, real)
+        reference = model_error_along(
+            prepared.model,
+            prepared.dataset,
+            state_variance(prepared.dataset),
+            config.horizons,
+            prepared.config.kappa,
+            config.open_loop_starts,
+            prepared.seed,
+        )
+    wall, cpu = stopwatch.totals()
     record = prepared.record
     return {
         "run_id": prepared.directory.name,
@@ -653,21 +690,23 @@ def diagnose_run(prepared: PreparedRun, config: DiagnosisConfig) -> dict[str, An
         "seed": prepared.seed,
         "episode_seeds": real.seeds.tolist(),
         "evaluation": {
-            "used": evaluation is not None,
+            "used": prepared.evaluation is not None,
             "note": prepared.evaluation_note,
-            "episodes": None if evaluation is None else evaluation.get("episodes"),
-            "recorded_episodes_checked": shared,
-            "recorded_mismatches": mismatches if shared else None,
+            "episodes": None if prepared.evaluation is None else prepared.evaluation.get("episodes"),
+            "recorded_episodes_checked": checked["checked"],
+            "recorded_mismatches": checked["mismatches"],
         },
         "start": start_info,
         "gap_against": "the real return (the run's horizon reaches the time limit)"
-        if horizon >= limit
-        else f"the recorded episodes' real return over their first {horizon} steps (the run's horizon H)",
+        if prepared.config.horizon >= prepared.time_limit
+        else f"the recorded episodes' real return over their first {prepared.config.horizon} steps (the "
+        "run's horizon H)",
         "reference": reference,
         "policies": policies,
         "summary": _summary(policies, reference, config.horizons),
         "real_steps": real.real_steps,
-        "wall_seconds": timings,
+        "wall_seconds": wall,
+        "cpu_seconds": cpu,
     }
 
 

@@ -206,7 +206,8 @@ def diagnosis_markdown(payload: dict[str, Any]) -> str:
                 if checked
                 else ""
             ),
-            f"- {run['real_steps']:,} real steps; {run['wall_seconds']['total']:.0f} s",
+            f"- {run['real_steps']:,} real steps; {run['wall_seconds']['total']:.0f} s wall, "
+            f"{run['cpu_seconds']['total']:.0f} s CPU in the diagnosing process",
             "",
             _policy_rows(run, horizons),
         ]
