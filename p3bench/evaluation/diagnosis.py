@@ -295,7 +295,8 @@ def prepare_run(
         model_directory=model_directory,
         model_metadata=model_metadata,
         parameters=parameters,
-        policy=BatchedPolicy(shape, mean, std),
+        # the model rollouts act on the model's device
+        policy=BatchedPolicy(shape, mean.to(model.device), std.to(model.device)),
         entries=entries,
         indices=_chosen_indices(directory, len(entries), config),
         evaluation=evaluation,
