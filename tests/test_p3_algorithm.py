@@ -212,6 +212,36 @@ def test_resume_ends_with_the_same_pool_as_an_uninterrupted_run(tmp_path):
     ).run()
     torch.testing.assert_close(resumed.parameters, reference.parameters)
     assert [e["objectives"] for e in resumed.entries] == [e["objectives"] for e in reference.entries]
+    # the learning-curve snapshots taken before the interruption came back from the checkpoint
+    assert [s["updates"] for s in resumed.snapshots] == [s["updates"] for s in reference.snapshots]
+    for ours, theirs in zip(resumed.snapshots, reference.snapshots, strict=True):
+        torch.testing.assert_close(ours["parameters"], theirs["parameters"])
+
+
+def test_snapshots_hold_the_population_at_fractions_of_the_total_updates():
+    result = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), TINY, seed=3).run()
+    branches = [len(record["references"]) for record in result.history]
+    done = np.cumsum(branches)  # policy updates after each ES step: Algorithm 1's T counts these
+    assert done[-1] == TINY.total_updates and len(result.snapshots) == len(TINY.snapshot_fractions)
+    for snapshot, fraction in zip(result.snapshots, TINY.snapshot_fractions, strict=True):
+        step = int(np.argmax(done >= fraction * TINY.total_updates))  # the first step that reaches it
+        assert snapshot["fraction"] == fraction and snapshot["update"] == step + 1
+        assert snapshot["updates"] == done[step] and snapshot["parameters"].shape[0] == branches[step]
+    # a snapshot inside the extension phase is the population that the pool stores before the next step
+    inside = next(
+        s for s in result.snapshots if s["update"] < TINY.iterations and "v+" in s["phase_of_branch"]
+    )
+    stored = [
+        index
+        for index, entry in enumerate(result.entries)
+        if entry["phase"] == "v+" and entry["update"] == inside["update"]
+    ]
+    assert len(stored) == TINY.reference_count
+    torch.testing.assert_close(result.parameters[stored], inside["parameters"][: len(stored)])
+    none = ParetoPolicyPool(
+        _dataset(), "halfcheetah", _model(), dataclasses.replace(TINY, snapshot_fractions=()), seed=3
+    ).run()
+    assert none.snapshots == [] and torch.equal(none.parameters, result.parameters)  # bookkeeping only
 
 
 def test_guided_outcome_reports_order_and_kl():

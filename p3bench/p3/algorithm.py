@@ -17,6 +17,9 @@ Schedule (``T = n (T_g + 2 T_l)`` updates in total, so 200 per policy and 250 po
    and every m-th guided-phase policy as candidates, so that selection can fall back on policies nearer the
    data (the behaviour-cloned start, the early guided updates) when the model's optimum does not transfer.
 
+For the learning curves (issue 16, item 3), the population after the ES step at which each of
+``snapshot_fractions`` of the total updates ``T`` is reached is kept beside the pool (:mod:`p3bench.snapshots`).
+
 Rules the paper leaves open, made here:
 
 - the normalized objective space: :mod:`p3bench.p3.normalization` (population ideal / nadir, fixed per step);
@@ -51,6 +54,7 @@ from p3bench.p3.objectives import ModelRandomness, rollout_objectives
 from p3bench.p3.policy import BatchedPolicy, PolicyShape
 from p3bench.p3.reference_vectors import extension_vectors, reference_vectors
 from p3bench.p3.two_stage import ASCEND, STAGE_NAMES, two_stage_step
+from p3bench.snapshots import due_fractions
 
 
 @dataclass
@@ -70,6 +74,8 @@ class P3State:
     wall_seconds: float = 0.0
     behavior_cloning_loss: float = float("nan")
     guided_parameters: torch.Tensor | None = None
+    policy_updates: int = 0
+    snapshots: list[dict[str, Any]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -85,6 +91,7 @@ class PoolResult:
     model_steps: int
     wall_seconds: float
     behavior_cloning_loss: float
+    snapshots: list[dict[str, Any]] = field(default_factory=list)
 
     def policy(self) -> BatchedPolicy:
         return BatchedPolicy(self.shape, self.observation_mean, self.observation_std)
@@ -305,6 +312,22 @@ class ParetoPolicyPool:
         for branch in range(outcome["previous"].shape[0]):
             self._store(state, outcome, branch)
 
+    def _keep_snapshots(self, state: P3State, progress: float) -> None:
+        """Keep the population (every branch's current policy) for each snapshot fraction of the total updates
+        that ``progress`` has reached (:mod:`p3bench.snapshots`); ``inf`` takes every fraction left."""
+        for fraction in due_fractions(self.config.snapshot_fractions, len(state.snapshots), progress):
+            state.snapshots.append(
+                {
+                    "fraction": fraction,
+                    "update": state.update,
+                    "updates": state.policy_updates,
+                    "wall_seconds": state.wall_seconds,
+                    "parameters": state.parameters.detach().cpu().clone(),
+                    "policy_of_branch": list(state.policy_of_branch),
+                    "phase_of_branch": list(state.phase_of_branch),
+                }
+            )
+
     # -- the run ---------------------------------------------------------------------------------------------------
     def _save(self, state: P3State) -> None:
         if self.checkpoint_path is None:
@@ -354,8 +377,10 @@ class ParetoPolicyPool:
                 }
                 state.history.append(record)
                 state.update += 1
+                state.policy_updates += int(outcome["previous"].shape[0])  # one update per branch
                 state.generator_state = generator.get_state()
                 state.wall_seconds = time.perf_counter() - started
+                self._keep_snapshots(state, state.policy_updates / max(config.total_updates, 1))
                 if phase == "guided" and state.update == config.guided_updates:
                     state.guided_parameters = state.parameters.clone()
                 if state.update % config.checkpoint_every == 0 or state.update == total:
@@ -370,6 +395,7 @@ class ParetoPolicyPool:
                 bar.update(1)
                 if on_update is not None:
                     on_update(record)
+        self._keep_snapshots(state, float("inf"))
         order = sorted(
             range(len(state.pool_entries)),
             key=lambda i: (
@@ -390,4 +416,5 @@ class ParetoPolicyPool:
             model_steps=state.model_steps,
             wall_seconds=state.wall_seconds,
             behavior_cloning_loss=state.behavior_cloning_loss,
+            snapshots=state.snapshots,
         )

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from p3bench.errors import P3BenchError
+from p3bench.snapshots import DEFAULT_FRACTIONS, check_fractions
 from p3bench.tasks import get_task, unknown_name_error
 
 #: Algorithm 1 updates pi_i in place, so read literally the v_i^- phase starts where the v_i^+ phase ended;
@@ -60,6 +61,9 @@ class P3Config:
         updates 0, m, 2m, ... < T_g; update 0 is the start, which with behaviour cloning is one policy shared by
         the n (stored once, as ``policy`` -1, ``phase`` ``"start"``). Each is stored with the objective
         estimate of the ES step taken from it.
+    :param snapshot_fractions: fractions of :attr:`total_updates` at which the population is kept for the
+        learning curves (issue 16, item 3; :mod:`p3bench.snapshots`); ``()``: none. Bookkeeping: it does not
+        change the pool.
     """
 
     step_size: float = 2e-2
@@ -87,8 +91,10 @@ class P3Config:
     checkpoint_every: int = 5
     step_rule: str = "paper"
     guided_candidate_every: int = 0
+    snapshot_fractions: tuple[float, ...] = DEFAULT_FRACTIONS
 
     def __post_init__(self) -> None:
+        check_fractions(self.snapshot_fractions)
         if self.extension_start not in EXTENSION_STARTS:
             raise unknown_name_error("extension start", self.extension_start, list(EXTENSION_STARTS))
         if self.step_rule not in STEP_RULES:
@@ -147,7 +153,9 @@ class P3Config:
     @classmethod
     def from_dict(cls, payload: dict[str, Any]) -> P3Config:
         values = dict(payload)
-        values["hidden_sizes"] = tuple(values["hidden_sizes"])
+        for key in ("hidden_sizes", "snapshot_fractions"):
+            if key in values:
+                values[key] = tuple(values[key])
         return cls(**values)
 
 

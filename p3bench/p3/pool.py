@@ -13,27 +13,66 @@ from p3bench.p3.algorithm import PoolResult
 from p3bench.p3.policy import PolicyShape
 
 
-def save_pool(directory: Path, result: PoolResult) -> None:
-    """Write the pool's weights and metadata atomically (weights first: the JSON marks a complete pool)."""
+def save_flat_pool(
+    directory: Path,
+    parameters: torch.Tensor,
+    result: PoolResult,
+    entries: list[dict[str, Any]],
+    **metadata: Any,
+) -> None:
+    """Write flat parameter rows of ``result``'s policy shape and normalizer as a ``flat_mlp`` pool, atomically
+    (weights first: the JSON marks a complete pool).
+
+    :param metadata: further top-level fields of ``pool.json``.
+    """
     with atomic_path(directory / "pool.pt") as temporary:
         torch.save(
             {
-                "parameters": result.parameters,
+                "parameters": parameters,
                 "shape": dataclasses.asdict(result.shape),
                 "observation_mean": result.observation_mean,
                 "observation_std": result.observation_std,
             },
             temporary,
         )
-    write_json(
-        directory / "pool.json",
-        {
-            "kind": "flat_mlp",
-            "entries": result.entries,
-            "history": result.history,
-            "model_steps": result.model_steps,
-        },
+    write_json(directory / "pool.json", {"kind": "flat_mlp", **metadata, "entries": entries})
+
+
+def save_pool(directory: Path, result: PoolResult) -> None:
+    """Write the pool's weights and metadata (:func:`save_flat_pool`)."""
+    save_flat_pool(
+        directory,
+        result.parameters,
+        result,
+        result.entries,
+        history=result.history,
+        model_steps=result.model_steps,
     )
+
+
+def save_snapshots(directory: Path, result: PoolResult) -> bool:
+    """Write the run's learning-curve snapshots (the population at each snapshot fraction) as a pool in
+    ``directory``, one entry per branch and snapshot: ``policy`` (its row), ``pi`` (pi_i), ``phase``,
+    ``candidate`` (the branch),
+    ``fraction``, ``update`` (ES steps done), ``updates`` (policy updates done, the unit of ``T``) and
+    ``wall_seconds``. Returns whether there was any snapshot to write."""
+    if not result.snapshots:
+        return False
+    entries: list[dict[str, Any]] = []
+    for snapshot in result.snapshots:
+        for branch in range(snapshot["parameters"].shape[0]):
+            entries.append(
+                {
+                    "policy": len(entries),
+                    "pi": snapshot["policy_of_branch"][branch],
+                    "phase": snapshot["phase_of_branch"][branch],
+                    "candidate": branch,
+                    **{key: snapshot[key] for key in ("fraction", "update", "updates", "wall_seconds")},
+                }
+            )
+    parameters = torch.cat([snapshot["parameters"] for snapshot in result.snapshots])
+    save_flat_pool(directory, parameters, result, entries)
+    return True
 
 
 def load_pool(
