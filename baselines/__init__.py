@@ -3,8 +3,10 @@
 
 Each learner returns a pool of :class:`~p3bench.data.policies.BehaviorPolicy` networks (one per sweep value)
 that :func:`p3bench.pools.save_module_pool` stores and :func:`p3bench.pools.load_pool_actor` reads back, so the
-evaluator scores it like P3's. Every entry carries its sweep value and, where a model exists, its model
-objectives ``[J^r, J^u]`` (Eq. 4), so baselines sit on P3's axes. :func:`train_baseline` is the one entry point
+evaluator scores it like P3's. Every entry carries its sweep value (under its short key, ``lambda``, and as
+``config``: the config field and its value) and, where a model exists, its model objectives ``[J^r, J^u]``
+(Eq. 4), so baselines sit on P3's axes. The result also holds every candidate's learning-curve snapshots
+(:mod:`p3bench.snapshots`). :func:`train_baseline` is the one entry point
 (``p3bench run --algo mopo|morel|td3bc|bc`` goes through :func:`p3bench.experiment.run_learner`).
 """
 
@@ -15,8 +17,15 @@ from typing import Any
 
 import torch
 
-from p3bench.baselines.common import BaselineResult, TransitionTensors, model_objectives
+from p3bench.baselines.common import (
+    BaselineResult,
+    TrainedMembers,
+    TransitionTensors,
+    model_objectives,
+    policy_from_state,
+)
 from p3bench.baselines.config import (
+    GRID_FIELDS,
     BaselineConfig,
     BCConfig,
     MOPOConfig,
@@ -52,49 +61,45 @@ def train_baseline(
     """
     if algorithm in MODEL_BASED and model is None:
         raise ValueError(f"{algorithm} needs a dynamics model")
-    extra: dict[str, Any] = {}
     if algorithm == "mopo":
         from p3bench.baselines.mopo import train_mopo
 
         assert isinstance(config, MOPOConfig)
-        policies, members, wall = train_mopo(
-            dataset, env, model, config, seed, device, checkpoint_path, resume
-        )
+        trained = train_mopo(dataset, env, model, config, seed, device, checkpoint_path, resume)
     elif algorithm == "morel":
         from p3bench.baselines.morel import train_morel
 
         assert isinstance(config, MOReLConfig)
-        policies, members, wall, extra = train_morel(
-            dataset, env, model, config, seed, device, checkpoint_path, resume
-        )
-    elif algorithm in ("td3bc", "bc"):
+        trained = train_morel(dataset, env, model, config, seed, device, checkpoint_path, resume)
+    elif algorithm == "td3bc":
+        from p3bench.baselines.td3bc import train_td3bc_sweep
+
+        assert isinstance(config, TD3BCConfig)
         data = TransitionTensors.from_dataset(dataset, device)
-        if algorithm == "td3bc":
-            from p3bench.baselines.td3bc import train_td3bc
+        trained = train_td3bc_sweep(data, config, seed, device, checkpoint_path, resume)
+    elif algorithm == "bc":
+        from p3bench.baselines.bc import train_bc
 
-            assert isinstance(config, TD3BCConfig)
-            policy, accounting = train_td3bc(data, config, seed, device, checkpoint_path, resume)
-            sweep_value: dict[str, Any] = {"alpha": config.alpha}
-        else:
-            from p3bench.baselines.bc import train_bc
-
-            assert isinstance(config, BCConfig)
-            policy, accounting = train_bc(data, config, seed, device, checkpoint_path, resume)
-            sweep_value = {}
-        policies = [policy]
-        members = [{**sweep_value, **accounting, "model_steps": 0}]
-        wall = accounting["wall_seconds"]
+        assert isinstance(config, BCConfig)
+        data = TransitionTensors.from_dataset(dataset, device)
+        policy, accounting = train_bc(data, config, seed, device, checkpoint_path, resume)
+        snapshots = accounting.pop("snapshots")
+        member = {**accounting, "budget_minutes": config.budget_minutes, "model_steps": 0}
+        trained = TrainedMembers([policy], [member], accounting["wall_seconds"], [snapshots])
     else:
         raise ValueError(f"unknown baseline {algorithm!r}")
+    field, _ = GRID_FIELDS.get(algorithm, (None, None))
     entries: list[dict[str, Any]] = []
-    for index, member in enumerate(members):
+    for index, member in enumerate(trained.members):
         entry = {"policy": index, "algorithm": algorithm, "update": member["updates"], **member}
+        # the candidate's config value under its config field's own name, beside the short key (lambda, ...)
+        entry["config"] = {field: float(member[GRID_FIELDS[algorithm][1]])} if field else {}
         entries.append(entry)
     if model is not None:
         objectives = model_objectives(
             model,
             env,
-            policies,
+            trained.policies,
             dataset.initial_observations,
             config.objective_episodes,
             config.objective_horizon,
@@ -104,4 +109,25 @@ def train_baseline(
         )
         for entry, values in zip(entries, objectives, strict=True):
             entry["objectives"] = values
-    return BaselineResult(policies, entries, members, wall, extra)
+    snapshot_policies, snapshot_entries = [], []
+    for candidate, (entry, snapshots) in enumerate(zip(entries, trained.snapshots, strict=True)):
+        for snapshot in snapshots:
+            snapshot_policies.append(policy_from_state(snapshot["policy"]))
+            snapshot_entries.append(
+                {
+                    "policy": len(snapshot_entries),
+                    "candidate": candidate,
+                    "config": entry["config"],
+                    **({GRID_FIELDS[algorithm][1]: entry[GRID_FIELDS[algorithm][1]]} if field else {}),
+                    **{key: snapshot[key] for key in ("fraction", "updates", "wall_seconds")},
+                }
+            )
+    return BaselineResult(
+        trained.policies,
+        entries,
+        trained.members,
+        trained.wall_seconds,
+        trained.extra,
+        snapshot_policies,
+        snapshot_entries,
+    )

@@ -9,6 +9,7 @@ so a resumed run ends exactly where an uninterrupted one does.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -22,12 +23,14 @@ from p3bench.baselines.common import (
     BudgetClock,
     TransitionTensors,
     deterministic_policy,
+    keep_snapshots,
     load_checkpoint,
     save_checkpoint,
     state_statistics,
 )
 from p3bench.baselines.config import BCConfig
 from p3bench.data.policies import BehaviorPolicy
+from p3bench.snapshots import budget_progress
 
 
 def train_bc(
@@ -42,7 +45,8 @@ def train_bc(
     """Run (or continue) behaviour cloning on ``data``; return the policy and its accounting.
 
     :param on_update: called with the update count after every update (and after any checkpoint of it).
-    :return: ``(policy, {"updates", "wall_seconds", "stopped_by", "loss"})``.
+    :return: ``(policy, {"updates", "wall_seconds", "stopped_by", "snapshots", "loss"})``, ``snapshots`` the
+        learning-curve snapshots (:func:`~baselines.common.keep_snapshots`).
     """
     device = torch.device(device)
     observation_dim, action_dim = data.observations.shape[1], data.actions.shape[1]
@@ -59,6 +63,7 @@ def train_bc(
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         update, loss_value, spent = state["update"], state["loss"], state["wall_seconds"]
+    snapshots: list[dict[str, Any]] = list(state.get("snapshots", [])) if state is not None else []
     clock = BudgetClock(config.budget_minutes, spent)
 
     def checkpoint() -> None:
@@ -72,6 +77,7 @@ def train_bc(
                     "update": update,
                     "loss": loss_value,
                     "wall_seconds": clock.elapsed,
+                    "snapshots": snapshots,
                 },
             )
 
@@ -88,6 +94,10 @@ def train_bc(
             optimizer.step()
             loss_value = float(loss.detach())
             update += 1
+            progress = budget_progress(update, config.updates, clock.elapsed, clock.budget_seconds)
+            keep_snapshots(
+                snapshots, config.snapshot_fractions, progress, update, clock.elapsed, lambda: policy
+            )
             if update % config.checkpoint_every == 0 or update == config.updates:
                 checkpoint()
             bar.update(1)
@@ -95,11 +105,13 @@ def train_bc(
                 bar.set_postfix(loss=f"{loss_value:.4g}")
             if on_update is not None:
                 on_update(update)
+    keep_snapshots(snapshots, config.snapshot_fractions, math.inf, update, clock.elapsed, lambda: policy)
     checkpoint()
     policy.eval()
     return policy, {
         "updates": update,
         "wall_seconds": clock.elapsed,
         "stopped_by": stopped_by,
+        "snapshots": snapshots,
         "loss": loss_value,
     }

@@ -27,6 +27,7 @@ from p3bench.data.policies import BehaviorPolicy
 from p3bench.envs.model_env import ModelVectorEnv
 from p3bench.errors import P3BenchError
 from p3bench.pools import ModulePoolActor
+from p3bench.snapshots import budget_progress, due_fractions
 
 #: Which limit ended a policy's training.
 STOPPED_BY_UPDATES, STOPPED_BY_WALL_CLOCK = "updates", "wall_clock"
@@ -35,12 +36,14 @@ STOPPED_BY_UPDATES, STOPPED_BY_WALL_CLOCK = "updates", "wall_clock"
 class BudgetClock:
     """Wall-clock accounting that survives a resume: ``elapsed`` includes the seconds of earlier sessions.
 
-    :param budget_minutes: the limit of the whole run, or ``None`` for none.
+    :param budget_minutes: the limit, or ``None`` for none.
     :param spent_seconds: seconds already spent before this session (from a checkpoint).
+    :param scope: ``run`` (the limit of the whole run) or ``candidate`` (each candidate's own limit).
     """
 
-    def __init__(self, budget_minutes: float | None, spent_seconds: float = 0.0) -> None:
+    def __init__(self, budget_minutes: float | None, spent_seconds: float = 0.0, scope: str = "run") -> None:
         self.budget_seconds = None if budget_minutes is None else 60.0 * float(budget_minutes)
+        self.scope = scope
         self._origin = time.perf_counter() - float(spent_seconds)
 
     @property
@@ -50,12 +53,32 @@ class BudgetClock:
     def exhausted(self) -> bool:
         return self.budget_seconds is not None and self.elapsed >= self.budget_seconds
 
-    def share_for(self, remaining_members: int) -> float | None:
-        """The wall-clock deadline (in elapsed seconds) of the next member: an equal share of what is left."""
+    def member_deadline(self, started: float, remaining_members: int) -> float | None:
+        """The wall-clock deadline (in elapsed seconds) of the member that started at elapsed ``started``: its
+        own budget after its start (scope ``candidate``), or an equal share of what is left (scope ``run``)."""
         if self.budget_seconds is None:
             return None
+        if self.scope == "candidate":
+            return started + self.budget_seconds
         left = max(self.budget_seconds - self.elapsed, 0.0)
         return self.elapsed + left / max(remaining_members, 1)
+
+
+@dataclass
+class TrainedMembers:
+    """What a baseline's trainer returns: one policy per candidate (sweep value) and what each cost.
+
+    :param members: per candidate: its sweep value, updates, model steps, wall seconds, budget minutes and the
+        limit that stopped it.
+    :param snapshots: per candidate, its learning-curve snapshots (:func:`keep_snapshots`).
+    :param extra: run-level facts for the pool file (e.g. MOReL's dataset maximum disagreement).
+    """
+
+    policies: list[BehaviorPolicy]
+    members: list[dict[str, Any]]
+    wall_seconds: float
+    snapshots: list[list[dict[str, Any]]]
+    extra: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -65,6 +88,8 @@ class BaselineResult:
     :param policies: the pool's networks, one per sweep value (one for an unswept run).
     :param entries: one metadata dict per policy (sweep value, updates, ``objectives`` when a model exists).
     :param members: per policy: updates, model steps, wall seconds and the limit that stopped it.
+    :param snapshot_policies: the learning-curve snapshots of every candidate, in order.
+    :param snapshot_entries: one metadata dict per snapshot (candidate, sweep value, fraction, updates, wall).
     """
 
     policies: list[BehaviorPolicy]
@@ -72,6 +97,8 @@ class BaselineResult:
     members: list[dict[str, Any]] = field(default_factory=list)
     wall_seconds: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+    snapshot_policies: list[BehaviorPolicy] = field(default_factory=list)
+    snapshot_entries: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def updates(self) -> int:
@@ -295,19 +322,47 @@ class SB3Member:
     saves_replay: bool
 
 
+def keep_snapshots(
+    snapshots: list[dict[str, Any]],
+    fractions: Sequence[float],
+    progress: float,
+    updates: int,
+    wall_seconds: float,
+    policy: Callable[[], BehaviorPolicy],
+) -> None:
+    """Append a learning-curve snapshot (the policy's weights, its updates and wall seconds) for every fraction
+    of the budget that ``progress`` has reached and ``snapshots`` does not hold yet (:mod:`p3bench.snapshots`);
+    ``policy`` is called only when one is due. ``progress = inf`` takes every fraction left (the final policy)."""
+    due = due_fractions(fractions, len(snapshots), progress)
+    if not due:
+        return
+    state = policy_state(policy())
+    for fraction in due:
+        snapshots.append(
+            {
+                "fraction": fraction,
+                "updates": int(updates),
+                "wall_seconds": float(wall_seconds),
+                "policy": state,
+            }
+        )
+
+
 def _stop_callback(
     member_updates: int,
     deadline: float | None,
     clock: BudgetClock,
     checkpoint_every: int,
     save: Callable[[Any], None],
+    snapshot: Callable[[Any], None],
     updates_done: Callable[[Any], int],
     bar: tqdm,
 ) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class BudgetCallback(BaseCallback):
-        """Stops ``learn`` at the update budget or the wall-clock deadline; checkpoints on the way."""
+        """Stops ``learn`` at the update budget or the wall-clock deadline; snapshots and checkpoints on the
+        way."""
 
         def __init__(self) -> None:
             super().__init__()
@@ -318,6 +373,7 @@ def _stop_callback(
             done = updates_done(self.model)
             if done > bar.n:
                 bar.update(done - bar.n)
+            snapshot(self.model)
             if done >= member_updates:
                 self.stopped_by = STOPPED_BY_UPDATES
                 return False
@@ -332,33 +388,52 @@ def _stop_callback(
     return BudgetCallback()
 
 
+@dataclass(frozen=True)
+class SweepBudget:
+    """The limits of every member of a sweep: its updates, the wall-clock budget and its scope, and the fractions
+    of the member's budget at which its policy is kept (:class:`~baselines.config.BudgetFields`)."""
+
+    member_updates: int
+    budget_minutes: float | None
+    scope: str
+    snapshot_fractions: tuple[float, ...]
+
+    @classmethod
+    def of(cls, config: Any) -> SweepBudget:
+        return cls(
+            config.updates, config.budget_minutes, config.budget_scope, tuple(config.snapshot_fractions)
+        )
+
+
 def train_sb3_sweep(
     name: str,
     sweep_key: str,
     values: Sequence[float],
     member: SB3Member,
-    member_updates: int,
+    budget: SweepBudget,
     checkpoint_every: int,
-    budget_minutes: float | None,
     checkpoint_path: Path,
     resume: bool,
-) -> tuple[list[BehaviorPolicy], list[dict[str, Any]], BudgetClock]:
+) -> TrainedMembers:
     """Train one SB3 agent per sweep value, one after another, with checkpoints and resume.
 
-    ``checkpoint_path`` (``checkpoint.pt``) records the finished members (their exported policies and budget
-    accounting) and the member in progress, whose agent (and replay buffer) files sit beside it, named by
-    their update count and written before the checkpoint that points to them. A wall-clock budget is shared
-    out as the run goes: each member gets an equal share of what is left.
+    ``checkpoint_path`` (``checkpoint.pt``) records the finished members (their exported policies, snapshots and
+    budget accounting) and the member in progress, whose agent (and replay buffer) files sit beside it, named by
+    their update count and written before the checkpoint that points to them. A wall-clock budget applies per
+    member (scope ``candidate``) or to the whole run (scope ``run``: each member gets an equal share of what is
+    left as the run goes).
 
     :return: the exported policies, one dict per member (``sweep_key`` value, updates, model steps, wall
-        seconds, ``stopped_by``), and the clock.
+        seconds, its budget minutes, ``stopped_by``), the run's wall seconds and each member's learning-curve
+        snapshots (:func:`keep_snapshots`).
     """
     from p3bench.data.policies import export_sb3_policy
 
     state = load_checkpoint(checkpoint_path) if resume else None
     state = state or {"finished": [], "current": None, "wall_seconds": 0.0}
-    clock = BudgetClock(budget_minutes, state["wall_seconds"])
+    clock = BudgetClock(budget.budget_minutes, state["wall_seconds"], budget.scope)
     directory = checkpoint_path.parent
+    member_updates = budget.member_updates
 
     def write_state() -> None:
         state["wall_seconds"] = clock.elapsed
@@ -375,12 +450,17 @@ def train_sb3_sweep(
                 directory / current["replay"] if current.get("replay") else None,
             )
             started = clock.elapsed - current["wall_seconds"]
+            snapshots: list[dict[str, Any]] = list(current.get("snapshots", []))
         else:
             agent = member.build(value)
             started = clock.elapsed
-        deadline = clock.share_for(len(values) - index)
+            snapshots = []
+        deadline = clock.member_deadline(started, len(values) - index)
+        member_seconds = None if deadline is None else deadline - started
 
-        def save(agent: Any, index: int = index, started: float = started) -> None:
+        def save(
+            agent: Any, index: int = index, started: float = started, snapshots: list = snapshots
+        ) -> None:
             done = member.updates_done(agent)
             files = {"agent": f"member{index}-agent-{done}.zip"}
             with atomic_path(directory / files["agent"]) as temporary, temporary.open("wb") as handle:
@@ -390,16 +470,35 @@ def train_sb3_sweep(
                 with atomic_path(directory / files["replay"]) as temporary, temporary.open("wb") as handle:
                     agent.save_replay_buffer(handle)
             previous = state["current"]
-            state["current"] = {"index": index, "wall_seconds": clock.elapsed - started, **files}
+            state["current"] = {
+                "index": index,
+                "wall_seconds": clock.elapsed - started,
+                "snapshots": snapshots,
+                **files,
+            }
             write_state()
             for key in ("agent", "replay"):  # the files of the previous checkpoint are no longer pointed to
                 if previous and previous.get(key) and previous[key] != files.get(key):
                     (directory / previous[key]).unlink(missing_ok=True)
 
+        def snapshot(
+            agent: Any,
+            progress: float | None = None,
+            started: float = started,
+            snapshots: list = snapshots,
+            member_seconds: float | None = member_seconds,
+        ) -> None:
+            done, spent = member.updates_done(agent), clock.elapsed - started
+            if progress is None:
+                progress = budget_progress(done, member_updates, spent, member_seconds)
+            keep_snapshots(
+                snapshots, budget.snapshot_fractions, progress, done, spent, lambda: export_sb3_policy(agent)
+            )
+
         label = f"{name} {sweep_key}={value:g}"
         with tqdm(total=member_updates, initial=member.updates_done(agent), desc=label, unit="update") as bar:
             callback = _stop_callback(
-                member_updates, deadline, clock, checkpoint_every, save, member.updates_done, bar
+                member_updates, deadline, clock, checkpoint_every, save, snapshot, member.updates_done, bar
             )
             callback.last_saved = member.updates_done(agent)
             if member.updates_done(agent) < member_updates and not (
@@ -414,14 +513,17 @@ def train_sb3_sweep(
                     if member.updates_done(agent) >= member_updates
                     else STOPPED_BY_WALL_CLOCK
                 )
+        snapshot(agent, progress=math.inf)  # the fractions still due are the final policy's
         policy = export_sb3_policy(agent)
         state["finished"].append(
             {
                 "policy": policy_state(policy),
+                "snapshots": snapshots,
                 sweep_key: float(value),
                 "updates": int(member.updates_done(agent)),
                 "model_steps": int(agent.num_timesteps),
                 "wall_seconds": clock.elapsed - started,
+                "budget_minutes": None if member_seconds is None else member_seconds / 60.0,
                 "stopped_by": stopped_by,
             }
         )
@@ -432,5 +534,9 @@ def train_sb3_sweep(
             if previous and previous.get(key):
                 (directory / previous[key]).unlink(missing_ok=True)
     policies = [policy_from_state(item["policy"]) for item in state["finished"]]
-    members = [{key: value for key, value in item.items() if key != "policy"} for item in state["finished"]]
-    return policies, members, clock
+    members = [
+        {key: value for key, value in item.items() if key not in ("policy", "snapshots")}
+        for item in state["finished"]
+    ]
+    snapshots = [list(item.get("snapshots", [])) for item in state["finished"]]
+    return TrainedMembers(policies, members, clock.elapsed, snapshots)

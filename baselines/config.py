@@ -5,9 +5,15 @@ published budget; ``quick`` is a smoke run of a few minutes on 2 cores, not a re
 publication fixes are stated where they are made.
 
 Budgets: ``updates`` is the learner's own count of updates per policy (SAC gradient steps for MOPO, PPO
-iterations for MOReL, gradient steps for TD3+BC and BC); ``budget_minutes`` is an optional wall-clock limit for
-the whole run (all sweep members together), so that a baseline can be given the compute P3 used. Whichever
-limit is reached first stops a policy, and the run record says which.
+iterations for MOReL, gradient steps for TD3+BC and BC); ``budget_minutes`` is an optional wall-clock limit,
+of the whole run (``budget_scope="run"``: all candidates together, shared out as the run goes; the protocol of
+the first comparison runs) or of each candidate (``"candidate"``: the fair protocol of issue 16, where each
+candidate gets at least P3's learner wall clock on the same data and seed). Whichever limit is reached first
+stops a policy, and the run record says which.
+
+Candidates (issue 16, item 1): every method is a set of candidates that the same selection rules choose from.
+:func:`candidate_grid` is each baseline's grid, :func:`published_default` the config a user would run without
+a sweep, and :func:`default_candidate` finds it in a stored pool.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from typing import Any
 
 from p3bench.errors import P3BenchError
 from p3bench.p3.config import p3_config
+from p3bench.snapshots import DEFAULT_FRACTIONS, check_fractions
 from p3bench.tasks import unknown_name_error
 
 PRESETS = ("paper", "quick")
@@ -41,6 +48,16 @@ MOPO_DEFAULT_SETTING: tuple[int, float] = (5, 1.0)
 MOPO_SWEEP: tuple[float, ...] = (0.1, 0.3, 0.5)
 #: The MOReL sweep of the pessimism coefficient.
 MOREL_SWEEP: tuple[float, ...] = (1.0, 3.0, 5.0)
+#: TD3+BC's alpha grid: the published 2.5 (Fujimoto & Gu 2021) with half and double beside it (issue 16).
+TD3BC_SWEEP: tuple[float, ...] = (1.0, 2.5, 5.0)
+#: Per swept baseline: the config field its candidates differ in, and the key their pool entries record it by.
+GRID_FIELDS: dict[str, tuple[str, str]] = {
+    "mopo": ("uncertainty_penalty", "lambda"),
+    "morel": ("pessimism", "pessimism"),
+    "td3bc": ("alpha", "alpha"),
+}
+#: How a wall-clock budget applies: to the whole run, shared out across its candidates, or to each candidate.
+BUDGET_SCOPES = ("run", "candidate")
 
 
 def _check_positive(name: str, value: float, allow_zero: bool = False) -> None:
@@ -50,15 +67,38 @@ def _check_positive(name: str, value: float, allow_zero: bool = False) -> None:
         raise P3BenchError(f"{name} must be a finite number {bound}, got {value}.", f"pass {name} {bound}.")
 
 
-def _check_budget(updates: int, budget_minutes: float | None) -> None:
-    if int(updates) < 1:
-        raise P3BenchError(f"updates must be >= 1, got {updates}.", "pass --updates N with N >= 1.")
-    if budget_minutes is not None:
-        _check_positive("--budget-minutes", budget_minutes)
+@dataclass(frozen=True)
+class BudgetFields:
+    """The budget and snapshot fields every baseline shares (issue 16, items 2 and 3).
+
+    :param budget_minutes: the wall-clock limit, or ``None``.
+    :param budget_scope: ``run`` (the limit of the whole run, an equal share of what is left for each
+        candidate as the run goes) or ``candidate`` (each candidate's own limit).
+    :param budget_p3_multiple: when the budget was derived from P3's learner wall clock on the same data and
+        seed, the multiple of it (1: compute-matched); recorded, and part of the run id when not 1.
+    :param snapshot_fractions: fractions of each candidate's budget at which its policy is kept for the
+        learning curves (:mod:`p3bench.snapshots`); ``()``: none.
+    """
+
+    budget_minutes: float | None = None
+    budget_scope: str = "run"
+    budget_p3_multiple: float | None = None
+    snapshot_fractions: tuple[float, ...] = DEFAULT_FRACTIONS
+
+    def _check_budget_fields(self, updates: int) -> None:
+        if int(updates) < 1:
+            raise P3BenchError(f"updates must be >= 1, got {updates}.", "pass --updates N with N >= 1.")
+        if self.budget_minutes is not None:
+            _check_positive("--budget-minutes", self.budget_minutes)
+        if self.budget_scope not in BUDGET_SCOPES:
+            raise unknown_name_error("budget scope", self.budget_scope, list(BUDGET_SCOPES))
+        if self.budget_p3_multiple is not None:
+            _check_positive("--match-p3", self.budget_p3_multiple)
+        check_fractions(self.snapshot_fractions)
 
 
 @dataclass(frozen=True)
-class MOPOConfig:
+class MOPOConfig(BudgetFields):
     """MOPO (Yu et al. 2020) as OfflineRL-Kit runs it, with Stable-Baselines3's SAC.
 
     :param rollout_length: h, the length of the model rollouts branched from dataset states.
@@ -82,7 +122,8 @@ class MOPOConfig:
     :param objective_horizon: H of those rollouts (1000; quick: the P3 quick config's horizon).
     :param kappa: temperature of ``exp(-u / kappa)`` (Table 4: 1.5).
     :param checkpoint_every: gradient steps between checkpoints.
-    :param budget_minutes: wall-clock limit of the whole run, or ``None``.
+
+    The budget and snapshot fields are those of :class:`BudgetFields`.
     """
 
     rollout_length: int = 5
@@ -102,7 +143,6 @@ class MOPOConfig:
     objective_horizon: int = 1000
     kappa: float = 1.5
     checkpoint_every: int = 20_000
-    budget_minutes: float | None = None
 
     def __post_init__(self) -> None:
         for value in self.sweep_values:
@@ -115,7 +155,7 @@ class MOPOConfig:
             raise P3BenchError(
                 "rollout_envs, gradient_steps and batch_size must be >= 1.", "use positive integers."
             )
-        _check_budget(self.updates, self.budget_minutes)
+        self._check_budget_fields(self.updates)
 
     @property
     def sweep_values(self) -> tuple[float, ...]:
@@ -127,7 +167,7 @@ class MOPOConfig:
 
 
 @dataclass(frozen=True)
-class MOReLConfig:
+class MOReLConfig(BudgetFields):
     """MOReL (Kidambi et al. 2020) with Stable-Baselines3's PPO in the pessimistic MDP.
 
     MOReL learns with NPG from a behaviour-cloned start; PPO is SB3's on-policy trust-region-style
@@ -179,7 +219,6 @@ class MOReLConfig:
     objective_horizon: int = 1000
     kappa: float = 1.5
     checkpoint_every: int = 10
-    budget_minutes: float | None = None
 
     def __post_init__(self) -> None:
         for value in self.sweep_values:
@@ -188,7 +227,7 @@ class MOReLConfig:
         _check_positive("value_warmup_steps", self.value_warmup_steps, allow_zero=True)
         if self.horizon < 1 or self.envs < 1 or self.steps_per_env < 1:
             raise P3BenchError("horizon, envs and steps_per_env must be >= 1.", "use positive integers.")
-        _check_budget(self.updates, self.budget_minutes)
+        self._check_budget_fields(self.updates)
 
     @property
     def sweep_values(self) -> tuple[float, ...]:
@@ -199,11 +238,14 @@ class MOReLConfig:
 
 
 @dataclass(frozen=True)
-class TD3BCConfig:
+class TD3BCConfig(BudgetFields):
     """TD3+BC (Fujimoto & Gu 2021), its published settings.
 
     :param alpha: the BC weight: the actor maximizes ``lambda Q(s, pi(s)) - (pi(s) - a)^2`` with
         ``lambda = alpha / mean |Q|`` (2.5).
+    :param sweep: alphas of a sweep (one pool, one policy per value, e.g. :data:`TD3BC_SWEEP`); ``None``: one
+        policy with ``alpha``. A sweep with a wall-clock budget takes it per candidate (``budget_scope``
+        ``candidate``): the whole-run share is the old protocol of the MOPO and MOReL sweeps only.
     :param updates: gradient steps (1M).
     :param policy_delay: critic steps per actor step (2).
     :param target_noise: std of the target policy smoothing noise (0.2), clipped at ``noise_clip`` (0.5).
@@ -211,6 +253,7 @@ class TD3BCConfig:
     """
 
     alpha: float = 2.5
+    sweep: tuple[float, ...] | None = None
     updates: int = 1_000_000
     batch_size: int = 256
     hidden_sizes: tuple[int, ...] = (256, 256)
@@ -225,18 +268,28 @@ class TD3BCConfig:
     objective_horizon: int = 1000
     kappa: float = 1.5
     checkpoint_every: int = 50_000
-    budget_minutes: float | None = None
 
     def __post_init__(self) -> None:
-        _check_positive("alpha", self.alpha, allow_zero=True)
-        _check_budget(self.updates, self.budget_minutes)
+        for value in self.sweep_values:
+            _check_positive("alpha", value, allow_zero=True)
+        self._check_budget_fields(self.updates)
+        if self.sweep is not None and self.budget_minutes is not None and self.budget_scope == "run":
+            raise P3BenchError(
+                "TD3+BC's alpha sweep takes its wall-clock budget per candidate, not for the whole run.",
+                "pass --budget-minutes-per-candidate M (or --match-p3) instead of --budget-minutes.",
+            )
+
+    @property
+    def sweep_values(self) -> tuple[float, ...]:
+        """The alphas of the pool's policies, in order."""
+        return tuple(self.sweep) if self.sweep is not None else (self.alpha,)
 
     def as_dict(self) -> dict[str, Any]:
         return _as_dict(self)
 
 
 @dataclass(frozen=True)
-class BCConfig:
+class BCConfig(BudgetFields):
     """Behaviour cloning: MSE between the tanh-squashed deterministic action and the dataset's action.
 
     Settings of CORL's BC, which uses TD3+BC's actor: MLP(256, 256), Adam 3e-4, batch 256, 1M steps,
@@ -252,10 +305,9 @@ class BCConfig:
     objective_horizon: int = 1000
     kappa: float = 1.5
     checkpoint_every: int = 50_000
-    budget_minutes: float | None = None
 
     def __post_init__(self) -> None:
-        _check_budget(self.updates, self.budget_minutes)
+        self._check_budget_fields(self.updates)
 
     def as_dict(self) -> dict[str, Any]:
         return _as_dict(self)
@@ -335,16 +387,70 @@ def baseline_config(
             f"{algorithm} has no setting {', '.join(unknown)}.", f"use one of: {', '.join(sorted(known))}."
         )
     values.update(overrides)
-    for key in ("sweep", "hidden_sizes"):
-        if isinstance(values.get(key), list):
-            values[key] = tuple(values[key])
-    return CONFIG_CLASSES[algorithm](**values)
+    return config_from_dict(algorithm, values)
+
+
+#: Config fields stored as lists in JSON and held as tuples.
+TUPLE_FIELDS = ("sweep", "hidden_sizes", "snapshot_fractions")
 
 
 def config_from_dict(algorithm: str, payload: dict[str, Any]) -> BaselineConfig:
-    """Inverse of ``as_dict`` (from a run record)."""
+    """Inverse of ``as_dict`` (from a run record; a record written before a field existed gets its default)."""
     values = dict(payload)
-    for key in ("sweep", "hidden_sizes"):
+    for key in TUPLE_FIELDS:
         if isinstance(values.get(key), list):
             values[key] = tuple(values[key])
     return CONFIG_CLASSES[algorithm](**values)
+
+
+def _base_name(dataset_name: str) -> str:
+    return dataset_name.partition("@")[0]
+
+
+def published_default(algorithm: str, dataset_name: str) -> float | None:
+    """The value of the swept field that a user runs without a sweep: MOPO's OfflineRL-Kit lambda of the task
+    (:data:`MOPO_SETTINGS`, else our :data:`MOPO_DEFAULT_SETTING`), MOReL's pessimism 3 (p3bench's default: MOReL
+    publishes no single value), TD3+BC's alpha 2.5 (Fujimoto & Gu 2021); ``None`` for BC, which has one
+    policy."""
+    if algorithm == "mopo":
+        return MOPO_SETTINGS.get(_base_name(dataset_name), MOPO_DEFAULT_SETTING)[1]
+    if algorithm in GRID_FIELDS:
+        return float(getattr(CONFIG_CLASSES[algorithm](), GRID_FIELDS[algorithm][0]))
+    return None
+
+
+def published_updates(algorithm: str) -> int:
+    """The published update count of a baseline (its config's default ``updates``: MOPO 3M SAC steps, MOReL
+    1000 iterations, TD3+BC and BC 1M gradient steps), against which a run's updates are stated."""
+    return int(CONFIG_CLASSES[algorithm]().updates)
+
+
+def candidate_grid(algorithm: str, dataset_name: str) -> tuple[float, ...]:
+    """The fair protocol's candidates of a baseline on a dataset (issue 16, item 1), sorted: MOPO Fig. 1's
+    lambdas {0.1, 0.3, 0.5} and the task's :func:`published_default`; MOReL {1, 3, 5}; TD3+BC {1, 2.5, 5};
+    ``()`` for BC (one policy, no grid).
+
+    :raises P3BenchError: for an algorithm that is not a baseline.
+    """
+    if algorithm not in CONFIG_CLASSES:
+        raise unknown_name_error("baseline", algorithm, list(CONFIG_CLASSES))
+    grids = {"mopo": MOPO_SWEEP, "morel": MOREL_SWEEP, "td3bc": TD3BC_SWEEP}
+    if algorithm not in grids:
+        return ()
+    default = published_default(algorithm, dataset_name)
+    return tuple(sorted({*grids[algorithm], *(() if default is None else (default,))}))
+
+
+def default_candidate(algorithm: str, dataset_name: str, entries: list[dict[str, Any]]) -> int | None:
+    """The index of the pool entry that holds the :func:`published_default` config, or ``None`` when the pool
+    has none (a single config of another value); BC's one policy is its default."""
+    if algorithm == "bc":
+        return 0 if len(entries) == 1 else None
+    default = published_default(algorithm, dataset_name)
+    if default is None:
+        return None
+    key = GRID_FIELDS[algorithm][1]
+    for index, entry in enumerate(entries):
+        if entry.get(key) is not None and math.isclose(float(entry[key]), default):
+            return index
+    return None

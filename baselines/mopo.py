@@ -25,10 +25,15 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-from p3bench.baselines.common import SB3Member, TransitionTensors, train_sb3_sweep
+from p3bench.baselines.common import (
+    SB3Member,
+    SweepBudget,
+    TrainedMembers,
+    TransitionTensors,
+    train_sb3_sweep,
+)
 from p3bench.baselines.config import MOPOConfig
 from p3bench.data.dataset import OfflineDataset
-from p3bench.data.policies import BehaviorPolicy
 from p3bench.envs.model_env import ModelVectorEnv
 from p3bench.envs.sb3 import SB3VecEnvAdapter
 from p3bench.envs.wrappers import WeightedSumReward
@@ -166,9 +171,10 @@ def train_mopo(
     device: str | torch.device,
     checkpoint_path: Path,
     resume: bool = False,
-) -> tuple[list[BehaviorPolicy], list[dict[str, Any]], float]:
+) -> TrainedMembers:
     """Train one SAC agent per lambda of ``config.sweep_values``; return their actors, per-member accounting
-    (``lambda``, updates, model steps, wall seconds, ``stopped_by``) and the run's wall seconds.
+    (``lambda``, updates, model steps, wall seconds, budget minutes, ``stopped_by``), the run's wall seconds and
+    the members' learning-curve snapshots.
 
     :param checkpoint_path: the sweep's checkpoint (``checkpoint.pt``); agent and buffer files go beside it.
     """
@@ -207,15 +213,13 @@ def train_mopo(
         steps_for=steps_for,
         saves_replay=True,
     )
-    policies, members, clock = train_sb3_sweep(
+    return train_sb3_sweep(
         "MOPO",
         "lambda",
         config.sweep_values,
         member,
-        config.updates,
+        SweepBudget.of(config),
         config.checkpoint_every,
-        config.budget_minutes,
         checkpoint_path,
         resume,
     )
-    return policies, members, clock.elapsed

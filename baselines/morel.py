@@ -25,10 +25,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from p3bench.baselines.common import SB3Member, TransitionTensors, train_sb3_sweep
+from p3bench.baselines.common import (
+    SB3Member,
+    SweepBudget,
+    TrainedMembers,
+    TransitionTensors,
+    train_sb3_sweep,
+)
 from p3bench.baselines.config import MOReLConfig
 from p3bench.data.dataset import OfflineDataset
-from p3bench.data.policies import BehaviorPolicy
 from p3bench.envs.model_env import HaltingRule, ModelVectorEnv
 from p3bench.envs.sb3 import SB3VecEnvAdapter
 from p3bench.envs.wrappers import WeightedSumReward
@@ -238,13 +243,14 @@ def train_morel(
     device: str | torch.device,
     checkpoint_path: Path,
     resume: bool = False,
-) -> tuple[list[BehaviorPolicy], list[dict[str, Any]], float, dict[str, Any]]:
+) -> TrainedMembers:
     """Train one BC-initialized PPO agent per pessimism coefficient of ``config.sweep_values``.
 
     :param checkpoint_path: the sweep's checkpoint (``checkpoint.pt``); agent files go beside it.
     :return: the actors, per-member accounting (``pessimism``, ``threshold``, updates, model steps (the value
         warm-up's included), wall seconds, ``stopped_by``, ``behavior_cloning_loss``, ``value_warmup_loss``,
-        ``value_warmup_model_steps``), the run's wall seconds and the dataset's maximum disagreement.
+        ``value_warmup_model_steps``), the run's wall seconds, the members' learning-curve snapshots and (in
+        ``extra``) the dataset's maximum disagreement.
     """
     from stable_baselines3 import PPO
 
@@ -306,22 +312,22 @@ def train_morel(
     member = SB3Member(
         build=build, restore=restore, updates_done=iterations, steps_for=steps_for, saves_replay=False
     )
-    policies, members, clock = train_sb3_sweep(
+    trained = train_sb3_sweep(
         "MOReL",
         "pessimism",
         config.sweep_values,
         member,
-        config.updates,
+        SweepBudget.of(config),
         config.checkpoint_every,
-        config.budget_minutes,
         checkpoint_path,
         resume,
     )
-    for item in members:
+    for item in trained.members:
         item["threshold"] = halting_threshold(max_disagreement, item["pessimism"])
         if item["pessimism"] in cloning_losses:
             item["behavior_cloning_loss"] = cloning_losses[item["pessimism"]]
         if item["pessimism"] in warmups:  # the warm-up's model steps count in the member's budget
             item["value_warmup_loss"], item["value_warmup_model_steps"] = warmups[item["pessimism"]]
             item["model_steps"] += item["value_warmup_model_steps"]
-    return policies, members, clock.elapsed, {"max_disagreement": max_disagreement}
+    trained.extra["max_disagreement"] = max_disagreement
+    return trained

@@ -13,12 +13,15 @@ States are standardized with the dataset's mean and std (+1e-3), for actor and c
 ``tanh(mu(s))`` is the TD3 actor, so the pool stores it as it is. Adam 3e-4 for both; 1M updates published.
 
 Randomness (minibatch indices, smoothing noise) comes from one CPU generator saved in the checkpoint, so a
-resumed run ends exactly where an uninterrupted one does.
+resumed run ends exactly where an uninterrupted one does. A sweep over alpha (:func:`train_td3bc_sweep`, issue 16:
+{1, 2.5, 5}) trains one policy per value.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -31,9 +34,11 @@ from p3bench.baselines.common import (
     STOPPED_BY_UPDATES,
     STOPPED_BY_WALL_CLOCK,
     BudgetClock,
+    TrainedMembers,
     TransitionTensors,
     TwinCritic,
     deterministic_policy,
+    keep_snapshots,
     load_checkpoint,
     save_checkpoint,
     soft_update,
@@ -41,6 +46,7 @@ from p3bench.baselines.common import (
 )
 from p3bench.baselines.config import TD3BCConfig
 from p3bench.data.policies import BehaviorPolicy
+from p3bench.snapshots import budget_progress
 
 
 def train_td3bc(
@@ -55,7 +61,8 @@ def train_td3bc(
     """Run (or continue) TD3+BC on ``data``; return the actor and its accounting.
 
     :param on_update: called with the update count after every update (and after any checkpoint of it).
-    :return: ``(policy, {"updates", "wall_seconds", "stopped_by", "critic_loss", "actor_loss"})``.
+    :return: ``(policy, {"updates", "wall_seconds", "stopped_by", "snapshots", "critic_loss", "actor_loss"})``,
+        ``snapshots`` the learning-curve snapshots (:func:`~baselines.common.keep_snapshots`).
     """
     device = torch.device(device)
     observation_dim, action_dim = data.observations.shape[1], data.actions.shape[1]
@@ -86,6 +93,7 @@ def train_td3bc(
             module.load_state_dict(state[key])
         generator.set_state(state["generator"])
         update, losses, spent = state["update"], state["losses"], state["wall_seconds"]
+    snapshots: list[dict[str, Any]] = list(state.get("snapshots", [])) if state is not None else []
     clock = BudgetClock(config.budget_minutes, spent)
 
     def checkpoint() -> None:
@@ -104,6 +112,7 @@ def train_td3bc(
                 "update": update,
                 "losses": losses,
                 "wall_seconds": clock.elapsed,
+                "snapshots": snapshots,
             },
         )
 
@@ -142,6 +151,10 @@ def train_td3bc(
                 soft_update(actor_target, actor, config.tau)
                 losses["actor_loss"] = float(actor_loss.detach())
             update += 1
+            progress = budget_progress(update, config.updates, clock.elapsed, clock.budget_seconds)
+            keep_snapshots(
+                snapshots, config.snapshot_fractions, progress, update, clock.elapsed, lambda: actor
+            )
             if update % config.checkpoint_every == 0 or update == config.updates:
                 checkpoint()
             bar.update(1)
@@ -149,6 +162,48 @@ def train_td3bc(
                 bar.set_postfix(critic=f"{losses['critic_loss']:.3g}", actor=f"{losses['actor_loss']:.3g}")
             if on_update is not None:
                 on_update(update)
+    keep_snapshots(snapshots, config.snapshot_fractions, math.inf, update, clock.elapsed, lambda: actor)
     checkpoint()
     actor.eval()
-    return actor, {"updates": update, "wall_seconds": clock.elapsed, "stopped_by": stopped_by, **losses}
+    return actor, {
+        "updates": update,
+        "wall_seconds": clock.elapsed,
+        "stopped_by": stopped_by,
+        "snapshots": snapshots,
+        **losses,
+    }
+
+
+def train_td3bc_sweep(
+    data: TransitionTensors,
+    config: TD3BCConfig,
+    seed: int,
+    device: str | torch.device,
+    checkpoint_path: Path,
+    resume: bool = False,
+) -> TrainedMembers:
+    """One TD3+BC policy per alpha of ``config.sweep_values``, one after another, each with the same seed and its
+    own budget (a sweep's wall-clock budget is per candidate, :class:`~baselines.config.TD3BCConfig`).
+
+    Unswept, the run's checkpoint is ``checkpoint_path`` itself (as before sweeps existed, so such runs still
+    resume). Swept, member ``i`` keeps ``member{i}-checkpoint.pt`` beside it and ``checkpoint_path`` lists those
+    files, so that a run with a checkpoint is resumed; a finished member's checkpoint holds its final state, and
+    resuming it costs one load.
+    """
+    values = config.sweep_values
+    paths = [checkpoint_path]
+    if config.sweep is not None:
+        paths = [checkpoint_path.with_name(f"member{index}-checkpoint.pt") for index in range(len(values))]
+        save_checkpoint(checkpoint_path, {"members": [path.name for path in paths]})
+    policies, members, snapshots = [], [], []
+    for value, path in zip(values, paths, strict=True):
+        member_config = dataclasses.replace(config, alpha=value, sweep=None)
+        policy, accounting = train_td3bc(data, member_config, seed, device, path, resume)
+        snapshots.append(accounting.pop("snapshots"))
+        policies.append(policy)
+        members.append(
+            {"alpha": value, **accounting, "budget_minutes": config.budget_minutes, "model_steps": 0}
+        )
+    return TrainedMembers(
+        policies, members, float(sum(member["wall_seconds"] for member in members)), snapshots
+    )

@@ -9,6 +9,7 @@ form; the task is ``halfcheetah``, whose termination function only checks that o
 from __future__ import annotations
 
 import dataclasses
+import math
 import pickle
 from collections.abc import Callable
 
@@ -18,8 +19,26 @@ import torch
 from gymnasium import spaces
 
 from p3bench.baselines.bc import train_bc
-from p3bench.baselines.common import TransitionTensors, deterministic_policy, model_objectives
-from p3bench.baselines.config import BCConfig, MOPOConfig, MOReLConfig, TD3BCConfig, baseline_config
+from p3bench.baselines.common import (
+    TransitionTensors,
+    deterministic_policy,
+    model_objectives,
+    policy_from_state,
+)
+from p3bench.baselines.config import (
+    MOPO_SETTINGS,
+    MOPO_SWEEP,
+    MOREL_SWEEP,
+    TD3BC_SWEEP,
+    BCConfig,
+    MOPOConfig,
+    MOReLConfig,
+    TD3BCConfig,
+    baseline_config,
+    candidate_grid,
+    default_candidate,
+    published_default,
+)
 from p3bench.baselines.mopo import MixedReplayBuffer, model_vec_env, train_mopo
 from p3bench.baselines.morel import (
     behavior_clone_ppo_actor,
@@ -30,7 +49,7 @@ from p3bench.baselines.morel import (
     train_morel,
     warm_up_value_function,
 )
-from p3bench.baselines.td3bc import train_td3bc
+from p3bench.baselines.td3bc import train_td3bc, train_td3bc_sweep
 from p3bench.cli import main
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.ensemble import PREDICTION_BOUND, StepResult
@@ -187,9 +206,8 @@ def test_mopo_sac_improves_on_its_start_towards_the_known_penalized_optimum(tmp_
         learning_rate=3e-3,
         checkpoint_every=10_000,
     )
-    policies, members, _ = train_mopo(
-        data, "halfcheetah", model, config, 0, "cpu", tmp_path / "checkpoint.pt"
-    )
+    trained = train_mopo(data, "halfcheetah", model, config, 0, "cpu", tmp_path / "checkpoint.pt")
+    policies, members = trained.policies, trained.members
     assert members[0]["updates"] == 500 and members[0]["stopped_by"] == "updates"
     assert members[0]["lambda"] == 1.0 and members[0]["model_steps"] > 0
     states = torch.as_tensor(data.observations)
@@ -229,7 +247,8 @@ def test_mopo_resume_continues_from_its_checkpoint(tmp_path):
     saved_updates = int(state["current"]["agent"].split("-")[-1].removesuffix(".zip"))
     assert saved_updates >= 20
     resumed_model = AnalyticModel(2, 1, reward)
-    policies, members, _ = train_mopo(data, "halfcheetah", resumed_model, config, 0, "cpu", path, resume=True)
+    trained = train_mopo(data, "halfcheetah", resumed_model, config, 0, "cpu", path, resume=True)
+    policies, members = trained.policies, trained.members
     assert [member["lambda"] for member in members] == [0.1, 0.3] and len(policies) == 2
     assert [member["updates"] for member in members] == [60, 60]
     # the resumed member continued from its checkpoint: it needed fewer model steps than a fresh start
@@ -322,9 +341,8 @@ def test_morel_ppo_improves_on_its_behaviour_cloned_start(tmp_path):
         behavior_cloning_steps=300,
         checkpoint_every=100,
     )
-    policies, members, _, extra = train_morel(
-        data, "halfcheetah", model, config, 0, "cpu", tmp_path / "checkpoint.pt"
-    )
+    trained = train_morel(data, "halfcheetah", model, config, 0, "cpu", tmp_path / "checkpoint.pt")
+    policies, members, extra = trained.policies, trained.members, trained.extra
     threshold = members[0]["threshold"]
     assert threshold == pytest.approx(extra["max_disagreement"]) and threshold == pytest.approx(0.5, abs=0.01)
     assert members[0]["behavior_cloning_loss"] < 0.1  # the clone fits the data's mean action
@@ -413,12 +431,139 @@ def test_resume_equals_an_uninterrupted_run(tmp_path, learner):
         torch.testing.assert_close(resumed.state_dict()[key], value, rtol=0, atol=0)
 
 
+def _same_weights(left: torch.nn.Module, right: torch.nn.Module) -> bool:
+    return all(torch.equal(value, right.state_dict()[key]) for key, value in left.state_dict().items())
+
+
+def test_td3bc_sweep_is_each_alpha_alone_and_resumes_exactly(tmp_path):
+    data, _ = _bandit(length=300)
+    tensors = TransitionTensors.from_dataset(data)
+    config = TD3BCConfig(
+        sweep=(1.0, 5.0), updates=30, batch_size=32, hidden_sizes=(16, 16), checkpoint_every=10
+    )
+    whole = train_td3bc_sweep(tensors, config, 3, "cpu", tmp_path / "whole" / "checkpoint.pt")
+    assert [member["alpha"] for member in whole.members] == [1.0, 5.0]
+    assert [member["updates"] for member in whole.members] == [30, 30]
+    alone, _ = train_td3bc(tensors, dataclasses.replace(config, sweep=None, alpha=5.0), 3)
+    assert _same_weights(whole.policies[1], alone)  # a candidate is TD3+BC with its alpha, nothing shared
+    assert not _same_weights(whole.policies[0], alone)
+    # interrupted inside the second candidate, then resumed: the same two policies
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    first = dataclasses.replace(config, sweep=None, alpha=1.0)
+    train_td3bc(tensors, first, 3, checkpoint_path=parts / "member0-checkpoint.pt")
+
+    def interrupt(update: int) -> None:
+        if update == 23:
+            raise KeyboardInterrupt
+
+    second = dataclasses.replace(config, sweep=None, alpha=5.0)
+    with pytest.raises(KeyboardInterrupt):
+        train_td3bc(tensors, second, 3, checkpoint_path=parts / "member1-checkpoint.pt", on_update=interrupt)
+    resumed = train_td3bc_sweep(tensors, config, 3, "cpu", parts / "checkpoint.pt", resume=True)
+    assert all(_same_weights(a, b) for a, b in zip(resumed.policies, whole.policies, strict=True))
+    assert [len(snapshots) for snapshots in resumed.snapshots] == [len(config.snapshot_fractions)] * 2
+    with pytest.raises(P3BenchError, match="per candidate"):
+        TD3BCConfig(sweep=TD3BC_SWEEP, budget_minutes=1.0)  # the old whole-run share is refused for a grid
+
+
+def test_snapshots_sit_at_fractions_of_the_budget_and_are_the_policy_there():
+    data, _ = _bandit(length=300)
+    tensors = TransitionTensors.from_dataset(data)
+    fractions = (0.25, 0.5, 1.0)
+    config = TD3BCConfig(updates=40, batch_size=32, hidden_sizes=(16, 16), snapshot_fractions=fractions)
+    final, accounting = train_td3bc(tensors, config, 3)
+    snapshots = accounting["snapshots"]
+    assert [snapshot["updates"] for snapshot in snapshots] == [
+        math.ceil(f * config.updates) for f in fractions
+    ]
+    assert [snapshot["fraction"] for snapshot in snapshots] == list(fractions)
+    assert all(a["wall_seconds"] <= b["wall_seconds"] for a, b in zip(snapshots, snapshots[1:], strict=False))
+    halfway, _ = train_td3bc(tensors, dataclasses.replace(config, updates=20), 3)
+    assert _same_weights(policy_from_state(snapshots[1]["policy"]), halfway)
+    assert _same_weights(policy_from_state(snapshots[2]["policy"]), final)
+    for bad in ((0.5, 0.25), (0.0, 1.0), (0.5, 1.5)):
+        with pytest.raises(P3BenchError, match="snapshot_fractions"):
+            BCConfig(snapshot_fractions=bad)
+
+
+def test_a_per_candidate_budget_gives_every_candidate_its_own_wall_clock(tmp_path):
+    data, _ = _bandit(length=300)
+    budget = 0.4  # seconds per candidate
+    config = TD3BCConfig(
+        sweep=(1.0, 2.5),
+        updates=10**7,
+        batch_size=32,
+        hidden_sizes=(8, 8),
+        budget_minutes=budget / 60,
+        budget_scope="candidate",
+        snapshot_fractions=(0.5, 1.0),
+    )
+    trained = train_td3bc_sweep(TransitionTensors.from_dataset(data), config, 0, "cpu", tmp_path / "c.pt")
+    for member, snapshots in zip(trained.members, trained.snapshots, strict=True):
+        assert member["stopped_by"] == "wall_clock" and budget <= member["wall_seconds"] < budget + 2.0
+        assert member["budget_minutes"] == pytest.approx(budget / 60)
+        # the time limit bound, so the half-way snapshot was taken at half of it
+        assert budget / 2 <= snapshots[0]["wall_seconds"] < member["wall_seconds"]
+    # the SB3 sweep: per candidate, each member gets the whole budget; for the run, they share it
+    model = AnalyticModel(2, 1, lambda s, a: -(a[:, 0] ** 2))
+    settings = dict(
+        sweep=(0.1, 0.3),
+        updates=10**6,
+        rollout_envs=8,
+        gradient_steps=2,
+        model_buffer_size=1000,
+        batch_size=32,
+        hidden_sizes=(8, 8),
+        budget_minutes=2 * budget / 60,
+    )
+    runs = {}
+    for scope in ("candidate", "run"):
+        config = MOPOConfig(**settings, budget_scope=scope)
+        runs[scope] = train_mopo(
+            _dataset(), "halfcheetah", model, config, 0, "cpu", tmp_path / scope / "c.pt"
+        )
+    for member in runs["candidate"].members:  # each candidate had the whole limit after its own start
+        assert member["stopped_by"] == "wall_clock" and member["wall_seconds"] >= 2 * budget
+        assert member["budget_minutes"] == pytest.approx(2 * budget / 60)
+    # the old protocol: the members share the limit, so together they stay within it (building counts too)
+    shared = runs["run"].members
+    assert all(member["stopped_by"] == "wall_clock" for member in shared)
+    assert sum(member["wall_seconds"] for member in shared) <= runs["run"].wall_seconds <= 2 * budget + 1.0
+    assert shared[0]["budget_minutes"] < 2 * budget / 60 and runs["candidate"].wall_seconds > 4 * budget
+
+
 def test_a_wall_clock_budget_stops_training_and_says_so():
     data, _ = _bandit(length=300)
     config = TD3BCConfig(updates=10**7, batch_size=32, hidden_sizes=(8, 8), budget_minutes=0.2 / 60)
     _, accounting = train_td3bc(TransitionTensors.from_dataset(data), config, 0)
     assert accounting["stopped_by"] == "wall_clock" and 0 < accounting["updates"] < 10**7
     assert 0.2 <= accounting["wall_seconds"] < 2.0
+
+
+# -- candidate grids -------------------------------------------------------------------------------------------------
+def test_candidate_grids_hold_the_papers_sweeps_and_the_published_default():
+    for name in ("hopper-random", *MOPO_SETTINGS):
+        grid = candidate_grid("mopo", name)
+        assert list(grid) == sorted(set(grid)) and set(MOPO_SWEEP) <= set(grid)
+        # the published default is what a run without a sweep uses, and it is one of the candidates
+        assert published_default("mopo", name) == baseline_config("mopo", name, "paper").uncertainty_penalty
+        assert published_default("mopo", name) in grid
+    for algorithm, sweep, config in (
+        ("morel", MOREL_SWEEP, MOReLConfig()),
+        ("td3bc", TD3BC_SWEEP, TD3BCConfig()),
+    ):
+        assert candidate_grid(algorithm, "walker2d-medium") == sweep
+        default = published_default(algorithm, "walker2d-medium")
+        assert default in sweep and default == getattr(
+            config, "pessimism" if algorithm == "morel" else "alpha"
+        )
+    assert candidate_grid("bc", "hopper-random") == () and published_default("bc", "hopper-random") is None
+    entries = [{"lambda": value} for value in candidate_grid("mopo", "hopper-medium-replay")]
+    chosen = default_candidate("mopo", "hopper-medium-replay", entries)
+    assert entries[chosen]["lambda"] == MOPO_SETTINGS["hopper-medium-replay"][1]
+    assert default_candidate("mopo", "hopper-medium-replay", [{"lambda": 0.1}]) is None
+    assert default_candidate("bc", "hopper-random", [{}]) == 0
 
 
 # -- the pool's model objectives -------------------------------------------------------------------------------------
