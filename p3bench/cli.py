@@ -49,6 +49,7 @@ AMOUNT = _number_type(float, 0, False, "a number above 0")
 
 #: A pool index.
 INDEX = _number_type(int, 0, True, "a pool index (a whole number >= 0)")
+WHOLE = _number_type(int, 0, True, "a whole number >= 0")
 
 
 def _list_type(item: Callable[[str], object], wanted: str) -> Callable[[str], tuple]:
@@ -377,10 +378,11 @@ def _model_card_lines(meta: dict) -> list[str]:
 
 
 def _baseline_overrides(arguments: argparse.Namespace) -> dict:
-    """The baseline config fields set by ``--lambda``, ``--pessimism``, ``--sweep``, ``--updates`` and
-    ``--budget-minutes``; each flag is refused where the algorithm has no such setting."""
+    """The baseline config fields set by ``--lambda``, ``--pessimism``, ``--sweep``, ``--grid``, ``--updates``,
+    ``--budget-minutes`` and ``--budget-minutes-per-candidate``; each flag is refused where the algorithm has no
+    such setting (``--match-p3`` is resolved by :func:`_match_p3`)."""
     from p3bench.baselines import BASELINES
-    from p3bench.baselines.config import MOPO_SWEEP, MOREL_SWEEP
+    from p3bench.baselines.config import MOPO_SWEEP, MOREL_SWEEP, TD3BC_SWEEP, candidate_grid
 
     algorithm = arguments.algo
     flags = {
@@ -388,7 +390,22 @@ def _baseline_overrides(arguments: argparse.Namespace) -> dict:
         "--pessimism": (arguments.pessimism, ("morel",), "pessimism"),
         "--updates": (arguments.updates, BASELINES, "updates"),
         "--budget-minutes": (arguments.budget_minutes, BASELINES, "budget_minutes"),
+        "--budget-minutes-per-candidate": (
+            arguments.budget_minutes_per_candidate,
+            BASELINES,
+            "budget_minutes",
+        ),
+        "--match-p3": (arguments.match_p3, BASELINES, "budget_p3_multiple"),
     }
+    budgets = [
+        flag
+        for flag in ("--budget-minutes", "--budget-minutes-per-candidate", "--match-p3")
+        if flags[flag][0] is not None
+    ]
+    if len(budgets) > 1:
+        raise P3BenchError(
+            f"{' and '.join(budgets)} each set the wall-clock budget.", "pass only one of them."
+        )
     overrides = {}
     for flag, (value, algorithms, field) in flags.items():
         if value is None:
@@ -401,20 +418,53 @@ def _baseline_overrides(arguments: argparse.Namespace) -> dict:
                 + ".",
             )
         overrides[field] = value
-    if arguments.sweep:
-        sweeps = {"mopo": ("--lambda", MOPO_SWEEP), "morel": ("--pessimism", MOREL_SWEEP)}
+    if budgets and budgets[0] != "--budget-minutes":
+        overrides["budget_scope"] = "candidate"
+    if arguments.sweep and arguments.grid:
+        raise P3BenchError("--sweep and --grid each choose the candidates.", "pass only one of them.")
+    for option, chosen in (("--sweep", arguments.sweep), ("--grid", arguments.grid)):
+        if not chosen:
+            continue
+        sweeps = {
+            "mopo": ("--lambda", MOPO_SWEEP),
+            "morel": ("--pessimism", MOREL_SWEEP),
+            "td3bc": ("--alpha", TD3BC_SWEEP),
+        }
         if algorithm not in sweeps:
             raise P3BenchError(
-                f"--sweep does not apply to --algo {algorithm}.", "use it with --algo mopo or morel."
+                f"{option} does not apply to --algo {algorithm}"
+                + (
+                    " (P3's candidates are its pool)."
+                    if algorithm in ("p3", "scalarized")
+                    else " (one policy)."
+                ),
+                "use it with --algo mopo, morel or td3bc.",
             )
         flag, values = sweeps[algorithm]
+        if option == "--grid":
+            values = candidate_grid(algorithm, arguments.dataset)
         if flag in [name for name, (value, _, _) in flags.items() if value is not None]:
             raise P3BenchError(
-                f"--sweep runs {flag} over {', '.join(f'{v:g}' for v in values)}; it cannot also take {flag}.",
-                f"drop {flag} or --sweep.",
+                f"{option} runs {flag} over {', '.join(f'{v:g}' for v in values)}; it cannot also take {flag}.",
+                f"drop {flag} or {option}.",
             )
         overrides["sweep"] = values
     return overrides
+
+
+def _match_p3(arguments: argparse.Namespace, overrides: dict) -> dict | None:
+    """``--match-p3 [X]``: each candidate's budget is X times the learner wall clock of P3's run on the same
+    dataset, preset, size and seed (read from its run record before any work); returns what it was matched to,
+    and sets ``budget_minutes`` in ``overrides``."""
+    if arguments.match_p3 is None:
+        return None
+    from p3bench.pipeline import matched_minutes, p3_learner_reference
+    from p3bench.runs import run_directory, run_id
+
+    p3_run = run_id("p3", arguments.dataset, arguments.preset, arguments.seed, arguments.size)
+    reference = p3_learner_reference(run_directory(p3_run))
+    overrides["budget_minutes"] = matched_minutes(reference, arguments.match_p3)
+    return {**reference, "multiple": float(arguments.match_p3)}
 
 
 def _p3_overrides(arguments: argparse.Namespace) -> dict:
@@ -457,7 +507,12 @@ def _print_baseline_run(outcome: object, evaluation: dict | None) -> None:
     print(f"pool of {record['pool_size']} {record['algorithm']} policies in {outcome.directory}")
     print(
         f"budget: {budget['total_updates']:,} {budget['unit']} (limit {budget['updates_per_policy']:,} per policy"
-        + (f", {budget['budget_minutes']:g} min" if budget["budget_minutes"] else "")
+        + (
+            f", {budget['budget_minutes']:.3g} min"
+            + (" per candidate" if budget.get("budget_scope") == "candidate" else " for the run")
+            if budget["budget_minutes"]
+            else ""
+        )
         + f"; stopped by {budget['stopped_by']}); model steps {budget['model_steps']:,}; real steps 0; "
         f"learner {budget['learner_wall_seconds']:.0f} s, model {budget['model_wall_seconds']:.0f} s"
     )
@@ -476,6 +531,7 @@ def command_run(arguments: argparse.Namespace) -> None:
     from p3bench.experiment import run_learner
 
     overrides = {**_baseline_overrides(arguments), **_p3_overrides(arguments)}
+    budget_reference = _match_p3(arguments, overrides)
     outcome = run_learner(
         arguments.algo,
         arguments.dataset,
@@ -485,6 +541,7 @@ def command_run(arguments: argparse.Namespace) -> None:
         arguments.resume,
         model_overrides=_model_caps(arguments),
         dataset_size=arguments.size,
+        budget_reference=budget_reference,
         **({"overrides": overrides} if overrides else {}),
     )
     evaluation = None
@@ -507,6 +564,7 @@ def command_run(arguments: argparse.Namespace) -> None:
                 arguments.seed,
                 arguments.workers,
                 estimators=tuple(filter(None, arguments.estimators.split(";"))),
+                curve_episodes=arguments.curve_episodes,
             )
         ).payload
         selection_stage(SelectionInput((outcome.directory,), outcome.directory / SELECTION_FILE))
@@ -604,6 +662,12 @@ def _print_evaluation(payload: dict) -> None:
         f"real steps {payload['real_environment']['real_steps']:,} in {payload['wall_seconds']['real_environment']:.0f} s; "
         f"FQE {payload['wall_seconds']['fqe']:.0f} s ({payload['fqe']['config']['steps']} steps)"
     )
+    curves = payload.get("curves")
+    if curves:
+        print(
+            f"learning curves: {curves['snapshots']} snapshot policies x {curves['episodes']} episodes in "
+            f"{curves['file']} ({curves['wall_seconds']:.0f} s)"
+        )
 
 
 def command_eval(arguments: argparse.Namespace) -> None:
@@ -621,6 +685,7 @@ def command_eval(arguments: argparse.Namespace) -> None:
         arguments.seed,
         arguments.workers,
         estimators=tuple(filter(None, arguments.estimators.split(";"))),
+        curve_episodes=arguments.curve_episodes,
     )
     _print_evaluation(payload)
     print(f"written to {directory / 'evaluation.json'}")
@@ -663,11 +728,23 @@ def command_sweep(arguments: argparse.Namespace) -> None:
     from pathlib import Path
 
     from p3bench.experiment import check_learner
-    from p3bench.sweep import SweepConfig, default_results, run_sweep
+    from p3bench.sweep import ChainSpec, SweepConfig, check_baseline_budget, default_results, run_sweep
 
+    check_baseline_budget(arguments.algos, arguments.baseline_budget)
     for dataset in arguments.datasets:  # every setting of every chain, before any work
+        chain = ChainSpec(
+            dataset,
+            0,
+            arguments.algos,
+            arguments.preset,
+            baseline_budget=arguments.baseline_budget,
+            grids=arguments.grid,
+            p3_multiple=arguments.p3_multiple,
+        )
         for algorithm in arguments.algos:
-            check_learner(algorithm, dataset, arguments.preset, 0, arguments.device, {})
+            check_learner(
+                algorithm, dataset, arguments.preset, 0, arguments.device, chain.learner_overrides(algorithm)
+            )
         if "@" not in dataset:
             from p3bench.data.build import plan_build
 
@@ -693,6 +770,9 @@ def command_sweep(arguments: argparse.Namespace) -> None:
         estimators=tuple(filter(None, arguments.estimators.split(";"))),
         model_overrides=_model_caps(arguments),
         refresh_seconds=arguments.refresh,
+        grids=arguments.grid,
+        p3_multiple=arguments.p3_multiple,
+        curve_episodes=arguments.curve_episodes,
     )
     outcome = run_sweep(config, plan_only=arguments.plan)
     if outcome.failed:
@@ -878,6 +958,12 @@ def _add_evaluation_options(parser: argparse.ArgumentParser) -> None:
         help="';'-separated further offline estimators, each with its own 0-real-step pick (e.g. 'lstdq'; "
         "see 'p3bench ope-check')",
     )
+    parser.add_argument(
+        "--curve-episodes",
+        type=WHOLE,
+        default=5,
+        help="real episodes per learning-curve snapshot, into curves.json (default: 5; 0: skip)",
+    )
 
 
 def _not_built(name: str) -> Callable[[argparse.Namespace], None]:
@@ -1011,7 +1097,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--sweep",
         action="store_true",
-        help="mopo: lambda in {0.1, 0.3, 0.5}; morel: pessimism in {1, 3, 5}; one pool",
+        help="mopo: lambda in {0.1, 0.3, 0.5} (Fig. 1); morel: pessimism in {1, 3, 5}; td3bc: alpha in "
+        "{1, 2.5, 5}; one pool",
+    )
+    run.add_argument(
+        "--grid",
+        action="store_true",
+        help="mopo, morel, td3bc: the fair protocol's candidate grid (issue 16): --sweep's values, and for mopo "
+        "the task's OfflineRL-Kit lambda too; one pool (run id ...-grid)",
     )
     run.add_argument(
         "--updates",
@@ -1023,7 +1116,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--budget-minutes",
         type=float,
         default=None,
-        help="baselines: wall-clock limit of the whole run (all policies)",
+        help="baselines: wall-clock limit of the whole run (all policies; the old protocol)",
+    )
+    run.add_argument(
+        "--budget-minutes-per-candidate",
+        type=AMOUNT,
+        default=None,
+        help="baselines: wall-clock limit of each candidate (each policy of a sweep or grid)",
+    )
+    run.add_argument(
+        "--match-p3",
+        type=AMOUNT,
+        nargs="?",
+        const=1.0,
+        default=None,
+        metavar="X",
+        help="baselines: each candidate gets X (default 1: compute-matched) times the learner wall clock of "
+        "P3's run on the same dataset, preset, size and seed (run it first); X != 1 names the run ...-p3xX",
     )
     run.add_argument(
         "--ablation",
@@ -1122,7 +1231,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--baseline-budget",
         type=_known_name("baseline budget", BASELINE_BUDGETS),
         default="p3",
-        help="p3: baselines get ceil(P3's learner minutes), as the comparison runs; preset: their own",
+        help="p3 (default): each baseline candidate gets --p3-multiple times P3's learner wall clock on the "
+        "same data and seed (compute-matched); preset: their preset's own budget",
+    )
+    sweep.add_argument(
+        "--p3-multiple",
+        type=AMOUNT,
+        default=1.0,
+        help="with --baseline-budget p3: each candidate's budget in P3 learner wall clocks (default: 1; "
+        "e.g. 4 for the catch-up runs; != 1 names the runs ...-p3xX)",
+    )
+    sweep.add_argument(
+        "--grid",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the baselines run their candidate grids (default; --no-grid: their single preset config)",
+    )
+    sweep.add_argument(
+        "--curve-episodes",
+        type=WHOLE,
+        default=5,
+        help="real episodes per learning-curve snapshot (default: 5; 0: skip)",
     )
     sweep.add_argument(
         "--estimators",

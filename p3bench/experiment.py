@@ -68,6 +68,7 @@ def run_learner(
     overrides: dict[str, Any] | None = None,
     model_overrides: dict[str, Any] | None = None,
     dataset_size: int | None = None,
+    budget_reference: dict[str, Any] | None = None,
 ) -> RunOutcome:
     """Run a learner (P3, its scalarization ablation, or a baseline) on a dataset; return its directory and pool.
 
@@ -79,6 +80,8 @@ def run_learner(
         ``{"budget_minutes": 10}``). A baseline's sweep choice is part of its run id.
     :param model_overrides: ensemble config fields to change, e.g. ``{"max_minutes": 30}`` to cap training.
     :param dataset_size: size of the locally built dataset (default: the preset's).
+    :param budget_reference: what a baseline's budget was derived from (P3's run and wall clock, and the
+        multiple: :func:`p3bench.pipeline.p3_learner_reference`), recorded in its run record.
     """
     overrides = dict(overrides or {})
     check_learner(algorithm, dataset_name, preset, seed, device, overrides)
@@ -106,5 +109,7 @@ def run_learner(
         )
     )
     return learner_stage(
-        LearnerInput(algorithm, data, model, preset, seed, device, resume, dataset_size, overrides)
+        LearnerInput(
+            algorithm, data, model, preset, seed, device, resume, dataset_size, overrides, budget_reference
+        )
     )

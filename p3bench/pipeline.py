@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -28,6 +29,7 @@ from typing import Any
 import torch
 
 from p3bench.baselines import BASELINES, MODEL_BASED, BaselineResult, baseline_config, train_baseline
+from p3bench.baselines.config import candidate_grid, default_candidate, published_updates
 from p3bench.common.files import read_json, write_json
 from p3bench.data.build import build_dataset, is_built, plan_build
 from p3bench.data.dataset import OfflineDataset
@@ -42,15 +44,18 @@ from p3bench.dynamics.training import (
     load_or_train,
     model_directory,
 )
+from p3bench.errors import P3BenchError
+from p3bench.evaluation.curves import CURVES_FILE, DEFAULT_CURVE_EPISODES, has_snapshots
 from p3bench.evaluation.fqe import fqe_config
 from p3bench.evaluation.run import EVALUATION_FILE, evaluate_run
 from p3bench.p3.algorithm import ParetoPolicyPool, PoolResult
 from p3bench.p3.config import p3_config
 from p3bench.p3.config import variant_suffix as p3_variant_suffix
 from p3bench.p3.diagnostics import guided_outcome, stage_shares
-from p3bench.p3.pool import save_pool
+from p3bench.p3.pool import save_pool, save_snapshots
 from p3bench.pools import MODULE_WEIGHTS, POOL_FILE, save_module_pool
 from p3bench.runs import RUN_RECORD, failures_recorded, finish_record, run_directory, run_id, start_record
+from p3bench.snapshots import SNAPSHOT_DIRECTORY
 
 #: Transitions of the locally built dataset that each preset uses (None: the dataset's default size).
 PRESET_DATASET_SIZE: dict[str, int | None] = {"paper": None, "quick": 50_000}
@@ -205,14 +210,24 @@ def model_stage(spec: ModelInput) -> ModelOutput:
 # --- learner ---------------------------------------------------------------------------------------------
 
 
-def variant_suffix(overrides: Mapping[str, Any]) -> str:
-    """The part of a baseline's run id that names a non-default sweep choice: ``-sweep``, ``-lambda0.3``."""
-    if overrides.get("sweep") is not None:
-        return "-sweep"
-    for key, label in (("uncertainty_penalty", "lambda"), ("pessimism", "pessimism")):
-        if key in overrides:
-            return f"-{label}{overrides[key]:g}"
-    return ""
+def variant_suffix(overrides: Mapping[str, Any], algorithm: str = "", dataset_name: str = "") -> str:
+    """The part of a baseline's run id that names a non-default choice: ``-grid`` (the fair protocol's candidate
+    grid, :func:`~p3bench.baselines.config.candidate_grid`), ``-sweep`` (another sweep), ``-lambda0.3``; then
+    ``-p3x4`` for a budget of 4 times P3's learner wall clock (compute-matched, x1, adds nothing)."""
+    suffix = ""
+    sweep = overrides.get("sweep")
+    if sweep is not None:
+        grid = candidate_grid(algorithm, dataset_name) if algorithm in BASELINES else ()
+        suffix = "-grid" if tuple(sweep) == grid else "-sweep"
+    else:
+        for key, label in (("uncertainty_penalty", "lambda"), ("pessimism", "pessimism"), ("alpha", "alpha")):
+            if key in overrides:
+                suffix = f"-{label}{overrides[key]:g}"
+                break
+    multiple = overrides.get("budget_p3_multiple")
+    if multiple is not None and multiple != 1:
+        suffix += f"-p3x{multiple:g}"
+    return suffix
 
 
 def learner_id(
@@ -226,7 +241,9 @@ def learner_id(
     """The run id of a learner in a chain (a baseline's sweep choice, P3's ablation or step rule is part of it)."""
     identifier = run_id(algorithm, dataset_name, preset, seed, dataset_size)
     return identifier + (
-        variant_suffix(overrides) if algorithm in BASELINES else p3_variant_suffix(overrides)
+        variant_suffix(overrides, algorithm, dataset_name)
+        if algorithm in BASELINES
+        else p3_variant_suffix(overrides)
     )
 
 
@@ -242,6 +259,8 @@ class LearnerInput:
     :param dataset_size: the hand-chosen size (part of the run id), as in :class:`DataInput`.
     :param resume: continue from the run's checkpoint (a complete run is only re-saved).
     :param overrides: the learner's config fields to change (P3's or the baseline's).
+    :param budget_reference: where a baseline's budget came from, recorded as ``budget.matched_to``
+        (:func:`p3_learner_reference` and the multiple).
     """
 
     algorithm: str
@@ -253,6 +272,7 @@ class LearnerInput:
     resume: bool = False
     dataset_size: int | None = None
     overrides: Mapping[str, Any] = field(default_factory=dict)
+    budget_reference: Mapping[str, Any] | None = None
 
     @property
     def identifier(self) -> str:
@@ -283,6 +303,32 @@ def learner_done(directory: Path) -> bool:
         return False
     files = pool_files(directory)
     return complete and bool(files) and all((directory / name).exists() for name in files)
+
+
+def p3_learner_reference(p3_directory: Path) -> dict[str, Any]:
+    """What a compute-matched budget is derived from (issue 16, item 2): the P3 run in ``p3_directory`` (the same
+    data and seed) and its learner wall clock, ``{"run", "learner_wall_seconds"}``.
+
+    :raises P3BenchError: when that P3 run is missing or not complete.
+    """
+    try:
+        record = read_json(p3_directory / RUN_RECORD)
+    except (OSError, json.JSONDecodeError):
+        record = {}
+    seconds = (record.get("budget") or {}).get("learner_wall_seconds")
+    if record.get("status") != "complete" or seconds is None:
+        raise P3BenchError(
+            f"No complete P3 run {p3_directory.name} to match the budget to (looked in {p3_directory}).",
+            "run P3 first on the same dataset, preset, size and seed (p3bench run --algo p3 ...), or pass "
+            "--budget-minutes-per-candidate M.",
+        )
+    return {"run": p3_directory.name, "learner_wall_seconds": float(seconds)}
+
+
+def matched_minutes(reference: Mapping[str, Any], multiple: float = 1.0) -> float:
+    """A baseline candidate's wall-clock budget in minutes: ``multiple`` times P3's learner wall clock of
+    ``reference`` (:func:`p3_learner_reference`); 1 is compute-matched."""
+    return float(multiple) * float(reference["learner_wall_seconds"]) / 60.0
 
 
 def learner_config(
@@ -341,6 +387,7 @@ def learner_stage(spec: LearnerInput) -> RunOutcome:
     with failures_recorded(directory, record):
         result = learner.run(resume=spec.resume)
         save_pool(directory, result)
+        _replace_snapshots(directory, lambda target: save_snapshots(target, result))
     record = finish_record(
         directory,
         record,
@@ -352,6 +399,7 @@ def learner_stage(spec: LearnerInput) -> RunOutcome:
             "real_steps": 0,
             "learner_wall_seconds": result.wall_seconds,
             "model_wall_seconds": spec.model.seconds,
+            "snapshot_policies": sum(int(snapshot["parameters"].shape[0]) for snapshot in result.snapshots),
         },
         pool_size=len(result.entries),
         stage_shares=stage_shares(result.history),
@@ -359,6 +407,15 @@ def learner_stage(spec: LearnerInput) -> RunOutcome:
         behavior_cloning_loss=result.behavior_cloning_loss,
     )
     return RunOutcome(directory, result, record)
+
+
+def _replace_snapshots(directory: Path, write: Callable[[Path], bool]) -> None:
+    """Replace the run's snapshot pool (``snapshots/``) with what ``write`` writes there (nothing when it
+    returns ``False``), so that a rerun never leaves another run's snapshots beside its pool."""
+    target = directory / SNAPSHOT_DIRECTORY
+    shutil.rmtree(target, ignore_errors=True)
+    if not write(target):
+        shutil.rmtree(target, ignore_errors=True)
 
 
 def _train_baseline(spec: LearnerInput, config: Any, directory: Path, record: dict[str, Any]) -> RunOutcome:
@@ -383,6 +440,16 @@ def _train_baseline(spec: LearnerInput, config: Any, directory: Path, record: di
             model_steps=result.model_steps,
             **result.extra,
         )
+
+        def write_snapshots(target: Path) -> bool:
+            if not result.snapshot_policies:
+                return False
+            save_module_pool(
+                target, result.snapshot_policies, result.snapshot_entries, algorithm=spec.algorithm
+            )
+            return True
+
+        _replace_snapshots(directory, write_snapshots)
     stopped_by = sorted({member["stopped_by"] for member in result.members})
     record = finish_record(
         directory,
@@ -399,6 +466,14 @@ def _train_baseline(spec: LearnerInput, config: Any, directory: Path, record: di
             "model_wall_seconds": spec.model.seconds,
             "stopped_by": stopped_by[0] if len(stopped_by) == 1 else stopped_by,
             "stopped_by_policy": [member["stopped_by"] for member in result.members],
+            # issue 16, item 2: the budget each candidate had and used, and what it was matched to
+            "budget_scope": config.budget_scope,
+            "budget_p3_multiple": config.budget_p3_multiple,
+            "budget_minutes_by_policy": [member.get("budget_minutes") for member in result.members],
+            "wall_seconds_by_policy": [member["wall_seconds"] for member in result.members],
+            "published_updates": published_updates(spec.algorithm),
+            "matched_to": dict(spec.budget_reference) if spec.budget_reference else None,
+            "snapshot_policies": len(result.snapshot_entries),
         },
         pool_size=len(result.entries),
         **result.extra,
@@ -415,6 +490,7 @@ class EvaluationInput:
 
     :param dataset: the run's dataset when already loaded (default: found from ``run.json``).
     :param estimators: further off-policy estimator specs (``lstdq``), each with its own offline pick.
+    :param curve_episodes: real episodes per learning-curve snapshot (``curves.json``; 0: not scored).
     """
 
     directory: Path
@@ -427,6 +503,7 @@ class EvaluationInput:
     dataset: OfflineDataset | None = None
     progress: bool = True
     estimators: tuple[str, ...] = ()
+    curve_episodes: int = DEFAULT_CURVE_EPISODES
 
 
 @dataclass(frozen=True)
@@ -439,13 +516,15 @@ class EvaluationOutput:
 
 def evaluation_done(spec: EvaluationInput) -> bool:
     """``evaluation.json`` parses and belongs to this pool (its size) and these settings (E, K, seed, FQE, the
-    further estimators)."""
+    further estimators), and the run's snapshots, when it has any, are scored in ``curves.json`` at these
+    settings."""
     try:
         payload = read_json(spec.directory / EVALUATION_FILE)
         entries = read_json(spec.directory / POOL_FILE).get("entries", [])
     except (OSError, json.JSONDecodeError):
         return False
     wanted = json.loads(json.dumps(fqe_config(spec.fqe_preset).as_dict()))
+    curves = spec.curve_episodes if spec.curve_episodes and has_snapshots(spec.directory) else None
     return (
         payload.get("run") == spec.directory.name
         and payload.get("pool_size") == len(entries)
@@ -454,6 +533,8 @@ def evaluation_done(spec: EvaluationInput) -> bool:
         and payload.get("seed") == spec.seed
         and (payload.get("fqe") or {}).get("config") == wanted
         and sorted(payload.get("offline") or {}) == sorted(spec.estimators)
+        and (payload.get("curves") or {}).get("episodes") == curves
+        and (curves is None or (spec.directory / CURVES_FILE).exists())
     )
 
 
@@ -470,6 +551,7 @@ def evaluation_stage(spec: EvaluationInput) -> EvaluationOutput:
         dataset=spec.dataset,
         progress=spec.progress,
         estimators=spec.estimators,
+        curve_episodes=spec.curve_episodes,
     )
     return EvaluationOutput(spec.directory / EVALUATION_FILE, payload)
 
@@ -510,9 +592,32 @@ def selection_done(spec: SelectionInput) -> bool:
     return {row["run"]: row["evaluation_sha256"] for row in written.get("rows", [])} == wanted
 
 
+def published_default_pick(
+    run: Path, record: dict[str, Any], evaluation: dict[str, Any]
+) -> dict[str, Any] | None:
+    """A baseline run's published-default candidate (:func:`~p3bench.baselines.config.default_candidate`) and its
+    real score over all E episodes, chosen at no real-step cost; ``None`` for P3 or a pool without it."""
+    algorithm = record.get("algorithm")
+    if algorithm not in BASELINES:
+        return None
+    index = default_candidate(
+        algorithm, (record.get("dataset") or {}).get("name") or "", read_json(run / POOL_FILE)["entries"]
+    )
+    if index is None:
+        return None
+    policy = evaluation["policies"][index]
+    return {
+        "policy": index,
+        "score_mean": policy["score_mean"],
+        "score_std": policy["score_std"],
+        "selection_real_steps": 0,
+    }
+
+
 def selection_stage(spec: SelectionInput) -> SelectionOutput:
-    """For every run: the policy that offline selection (FQE) picks, with held-out and online beside it, the
-    pool's oracle best, and the real steps each rule spent choosing; written to ``spec.path``."""
+    """For every run: the policy that offline selection (FQE) picks, with held-out and online beside it, a
+    baseline's published-default candidate, the pool's oracle best, and the real steps each rule spent
+    choosing; written to ``spec.path``."""
     rows = []
     for run in spec.runs:
         evaluation = read_json(run / EVALUATION_FILE)
@@ -533,6 +638,7 @@ def selection_stage(spec: SelectionInput) -> SelectionOutput:
                     }
                     for rule in SELECTION_RULES
                 },
+                "published_default": published_default_pick(run, record, evaluation),
                 "evaluation_sha256": _file_hash(run / EVALUATION_FILE),
             }
         )

@@ -21,7 +21,6 @@ skipped when its own resume rule says it is done, and an interrupted learner res
 from __future__ import annotations
 
 import contextlib
-import math
 import multiprocessing
 import os
 import signal
@@ -35,9 +34,11 @@ from typing import Any, TextIO
 
 from p3bench import paths
 from p3bench.baselines import BASELINES
+from p3bench.baselines.config import GRID_FIELDS, candidate_grid
 from p3bench.common.files import atomic_path, read_json
 from p3bench.common.workers import POLL_SECONDS, check_spawn_allowed, describe_exit, worker_count
 from p3bench.errors import P3BenchError
+from p3bench.evaluation.curves import CURVES_FILE, DEFAULT_CURVE_EPISODES
 from p3bench.evaluation.run import EVALUATION_FILE
 from p3bench.pipeline import (
     DataInput,
@@ -52,19 +53,23 @@ from p3bench.pipeline import (
     learner_done,
     learner_id,
     learner_stage,
+    matched_minutes,
     model_done,
     model_stage,
     needs_model,
+    p3_learner_reference,
     pool_files,
     selection_stage,
 )
-from p3bench.runs import RUN_RECORD, run_directory
+from p3bench.runs import RUN_RECORD, run_directory, run_id
+from p3bench.snapshots import SNAPSHOT_DIRECTORY
 
 #: The learners a sweep runs by default, in chain order (P3 first: the baselines may take its wall clock).
 DEFAULT_ALGORITHMS = ("p3", "mopo", "morel", "td3bc", "bc")
 EXECUTORS = ("local", "ray")
-#: How the baselines' wall-clock budget is set: ``p3``: ceil(P3's learner minutes on the same data and seed),
-#: the rule of the comparison runs (reports/README.md); ``preset``: the preset's own budget.
+#: How the baselines' wall-clock budget is set: ``p3``: each candidate gets ``p3_multiple`` times P3's learner
+#: wall clock on the same data and seed (issue 16, item 2: x1 is compute-matched, so a grid of 3 costs 3 P3 runs);
+#: ``preset``: the preset's own budget.
 BASELINE_BUDGETS = ("p3", "preset")
 CELLS_DIRECTORY = "cells"
 LOGS_DIRECTORY = "logs"
@@ -77,7 +82,11 @@ class ChainSpec:
 
     :param skip: run ids whose results the driver already holds (their learner and evaluation are skipped).
     :param overrides: per algorithm, config fields to change (tests use tiny learners).
-    :param budget_minutes: the baselines' wall-clock budget when already known (P3's run is done).
+    :param grids: the baselines run their candidate grids (:func:`~p3bench.baselines.config.candidate_grid`),
+        unless ``overrides`` fix their sweep or its field.
+    :param p3_multiple: with ``baseline_budget="p3"``, each candidate's budget in P3 learner wall clocks.
+    :param p3_reference: P3's run and learner wall clock when already known (its results are held).
+    :param curve_episodes: real episodes per learning-curve snapshot.
     """
 
     dataset: str
@@ -90,18 +99,34 @@ class ChainSpec:
     selection_episodes: int = 3
     fqe_preset: str = "quick"
     baseline_budget: str = "p3"
-    budget_minutes: float | None = None
     estimators: tuple[str, ...] = ()
     overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     model_overrides: Mapping[str, Any] = field(default_factory=dict)
     skip: tuple[str, ...] = ()
+    grids: bool = True
+    p3_multiple: float = 1.0
+    p3_reference: Mapping[str, Any] | None = None
+    curve_episodes: int = DEFAULT_CURVE_EPISODES
 
     @property
     def cell(self) -> str:
         return f"{self.dataset}-s{self.seed}"
 
     def learner_overrides(self, algorithm: str) -> dict[str, Any]:
-        return dict(self.overrides.get(algorithm, {}))
+        """A learner's config fields to change: the given ones; for a baseline also its candidate grid
+        (``grids``) and, under ``baseline_budget="p3"``, a per-candidate budget scope and its P3 multiple (the
+        minutes themselves are known only once P3 has run, so they are not part of the run id)."""
+        overrides = dict(self.overrides.get(algorithm, {}))
+        if algorithm not in BASELINES:
+            return overrides
+        grid = candidate_grid(algorithm, self.dataset)
+        fixed = {"sweep", GRID_FIELDS.get(algorithm, ("sweep",))[0]} & set(overrides)
+        if self.grids and grid and not fixed:
+            overrides["sweep"] = grid
+        if self.baseline_budget == "p3":
+            overrides.setdefault("budget_scope", "candidate")
+            overrides.setdefault("budget_p3_multiple", self.p3_multiple)
+        return overrides
 
     def run_ids(self) -> dict[str, str]:
         """Each learner's run id, as ``p3bench run`` names it."""
@@ -191,13 +216,29 @@ def _run_stages(
     cached = model_done(model_input)
     model = model_stage(model_input)
     stages.append(("model", time.perf_counter() - start, cached))
-    budget = spec.budget_minutes
+    reference = spec.p3_reference
     for algorithm in todo:
         overrides = spec.learner_overrides(algorithm)
-        if algorithm in BASELINES and spec.baseline_budget == "p3" and budget:
-            overrides.setdefault("budget_minutes", budget)
+        budget_reference = None
+        if algorithm in BASELINES and spec.baseline_budget == "p3":
+            if reference is None:  # check_baseline_budget refuses this before any work; a chain says it too
+                raise P3BenchError(
+                    f"{algorithm}'s budget is P3's learner wall clock, but P3 has not run on {spec.cell}.",
+                    "put p3 first in --algos, or pass --baseline-budget preset.",
+                )
+            overrides.setdefault("budget_minutes", matched_minutes(reference, spec.p3_multiple))
+            budget_reference = {**reference, "multiple": spec.p3_multiple}
         learner_input = LearnerInput(
-            algorithm, data, model, spec.preset, spec.seed, spec.device, False, spec.size, overrides
+            algorithm,
+            data,
+            model,
+            spec.preset,
+            spec.seed,
+            spec.device,
+            False,
+            spec.size,
+            overrides,
+            budget_reference,
         )
         directory = learner_input.directory
         start = _timed(f"{algorithm} learner", report)
@@ -207,8 +248,7 @@ def _run_stages(
             learner_stage(replace(learner_input, resume=resume))
         stages.append((f"{algorithm} learner", time.perf_counter() - start, cached))
         if algorithm == "p3" and spec.baseline_budget == "p3":
-            seconds = read_json(directory / RUN_RECORD)["budget"]["learner_wall_seconds"]
-            budget = float(math.ceil(seconds / 60))
+            reference = p3_learner_reference(directory)
         evaluation_input = EvaluationInput(
             directory,
             spec.episodes,
@@ -220,6 +260,7 @@ def _run_stages(
             dataset=data.dataset,
             progress=False,
             estimators=spec.estimators,
+            curve_episodes=spec.curve_episodes,
         )
         start = _timed(f"{algorithm} evaluation", report)
         cached = evaluation_done(evaluation_input)
@@ -236,8 +277,11 @@ def _result_files(spec: ChainSpec) -> dict[str, bytes]:
         if identifier in spec.skip or not learner_done(directory):
             continue
         names = [*pool_files(directory), RUN_RECORD]
-        if (directory / EVALUATION_FILE).exists():
-            names.append(EVALUATION_FILE)
+        snapshots = directory / SNAPSHOT_DIRECTORY
+        names += [f"{SNAPSHOT_DIRECTORY}/{name}" for name in pool_files(snapshots)]
+        for name in (CURVES_FILE, EVALUATION_FILE):
+            if (directory / name).exists():
+                names.append(name)
         for name in names:
             files[f"{identifier}/{name}"] = (directory / name).read_bytes()
     return files
@@ -406,15 +450,52 @@ class SweepConfig:
     model_overrides: Mapping[str, Any] = field(default_factory=dict)
     rates_from: tuple[Path, ...] = (Path("reports") / "runs",)
     refresh_seconds: float = 5.0
+    grids: bool = True
+    p3_multiple: float = 1.0
+    curve_episodes: int = DEFAULT_CURVE_EPISODES
 
 
-def _budget_known(results: Path, spec: ChainSpec) -> float | None:
-    """P3's learner minutes (rounded up) when its results are already held."""
-    identifier = spec.run_ids().get("p3")
-    if identifier and results_done(results, identifier):
-        seconds = read_json(results / identifier / RUN_RECORD)["budget"]["learner_wall_seconds"]
-        return float(math.ceil(seconds / 60))
+def _p3_known(results: Path, spec: ChainSpec) -> Mapping[str, Any] | None:
+    """P3's run and learner wall clock (:func:`~p3bench.pipeline.p3_learner_reference`) when its results are
+    already held."""
+    identifier = spec.run_ids().get("p3") or run_id("p3", spec.dataset, spec.preset, spec.seed, spec.size)
+    if results_done(results, identifier):
+        return p3_learner_reference(results / identifier)
     return None
+
+
+def check_baseline_budget(algorithms: Sequence[str], baseline_budget: str) -> None:
+    """``baseline_budget="p3"`` derives every baseline candidate's budget from P3's learner wall clock on the same
+    data and seed, so p3 must be among the learners, before every baseline (a P3 run whose results are held is
+    skipped, not rerun). Checked before any work.
+
+    :raises P3BenchError: naming the fix.
+    """
+    baselines = [index for index, algorithm in enumerate(algorithms) if algorithm in BASELINES]
+    if baseline_budget != "p3" or not baselines:
+        return
+    if "p3" not in algorithms or list(algorithms).index("p3") > baselines[0]:
+        raise P3BenchError(
+            "--baseline-budget p3 gives each baseline candidate P3's learner wall clock on the same data and "
+            f"seed, but --algos {','.join(algorithms)} runs a baseline before P3.",
+            "put p3 first in --algos (held P3 results are not rerun), or pass --baseline-budget preset.",
+        )
+
+
+def _learner_estimate(
+    spec: ChainSpec, algorithm: str, measured: Estimate, estimates: Mapping[str, Estimate]
+) -> Estimate:
+    """A learner's estimated seconds: for a baseline whose candidates each get ``p3_multiple`` times P3's wall
+    clock, that times its candidate count times P3's estimate (an upper bound: a candidate may finish its updates
+    first); otherwise what the stored runs measured."""
+    p3 = estimates.get("p3 learner")
+    if algorithm not in BASELINES or spec.baseline_budget != "p3" or p3 is None or p3.seconds is None:
+        return measured
+    count = len(spec.learner_overrides(algorithm).get("sweep") or (None,))
+    return Estimate(
+        p3.seconds * count * spec.p3_multiple,
+        f"at most {count} candidate(s) x {spec.p3_multiple:g} x P3's learner ({p3.source})",
+    )
 
 
 def plan_sweep(config: SweepConfig) -> list[CellPlan]:
@@ -441,12 +522,15 @@ def plan_sweep(config: SweepConfig) -> list[CellPlan]:
                 estimators=tuple(config.estimators),
                 overrides=config.overrides,
                 model_overrides=config.model_overrides,
+                grids=config.grids,
+                p3_multiple=config.p3_multiple,
+                curve_episodes=config.curve_episodes,
             )
             identifiers = spec.run_ids()
             held = tuple(
                 identifier for identifier in identifiers.values() if results_done(config.results, identifier)
             )
-            spec = replace(spec, skip=held, budget_minutes=_budget_known(config.results, spec))
+            spec = replace(spec, skip=held, p3_reference=_p3_known(config.results, spec))
             size = data_input.build_size or ("@" not in dataset and plan_build(dataset).size) or None
             cached: dict[str, bool] = {}
             estimates: dict[str, Estimate] = {}
@@ -465,7 +549,9 @@ def plan_sweep(config: SweepConfig) -> list[CellPlan]:
             for algorithm in config.algorithms:
                 done = identifiers[algorithm] in held
                 cached[f"{algorithm} learner"] = cached[f"{algorithm} evaluation"] = done
-                estimates[f"{algorithm} learner"] = rates.learner(algorithm, config.preset, dataset, size)
+                estimates[f"{algorithm} learner"] = _learner_estimate(
+                    spec, algorithm, rates.learner(algorithm, config.preset, dataset, size), estimates
+                )
                 estimates[f"{algorithm} evaluation"] = rates.evaluation(
                     algorithm, config.preset, dataset, size
                 )
@@ -763,6 +849,7 @@ def run_sweep(config: SweepConfig, stream: TextIO | None = None, plan_only: bool
     """
     stream = stream or sys.stderr
     check_executor(config.executor, config.address, config.gpus)
+    check_baseline_budget(config.algorithms, config.baseline_budget)
     plans = plan_sweep(config)
     print_plan(plans, config, stream)
     if plan_only:

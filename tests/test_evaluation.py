@@ -313,3 +313,53 @@ def test_fqe_tradeoff_milestones_equal_shorter_runs(p3bench_home):
     with pytest.raises(P3BenchError, match="Cannot read critic sizes"):
         parse_sizes("64by64")
     assert parse_milestones("500,250,500") == (250, 500)
+
+
+def test_curves_score_every_snapshot_with_the_evaluations_start_states(p3bench_home):
+    from p3bench.p3.pool import save_snapshots
+    from p3bench.pipeline import EvaluationInput, evaluation_done
+
+    directory, result = fake_run(p3bench_home)
+    generator = torch.Generator().manual_seed(1)
+    early = torch.stack([result.shape.initial_parameters(generator) for _ in range(2)])
+    snapshot = {
+        "update": 1,
+        "wall_seconds": 0.5,
+        "policy_of_branch": [0, 1],
+        "phase_of_branch": ["guided"] * 2,
+    }
+    # the last snapshot holds the pool's own policies, so its scores must be the pool's on the same episodes
+    result = replace(
+        result,
+        snapshots=[
+            {**snapshot, "fraction": 0.5, "updates": 2, "parameters": early},
+            {
+                **snapshot,
+                "fraction": 1.0,
+                "updates": 4,
+                "wall_seconds": 1.0,
+                "parameters": result.parameters,
+                "policy_of_branch": [0, 1, 2],
+                "phase_of_branch": ["v+"] * 3,
+            },
+        ],
+    )
+    save_pool(directory, result)
+    assert save_snapshots(directory / "snapshots", result)
+    spec = EvaluationInput(directory, 3, 1, "quick", workers=1, progress=False, curve_episodes=2)
+    assert not evaluation_done(spec)
+    payload = evaluate_run(directory, 3, 1, "quick", workers=1, progress=False, curve_episodes=2)
+    assert evaluation_done(spec)
+    curves = read_json(directory / "curves.json")
+    assert payload["curves"]["episodes"] == 2 and payload["curves"]["snapshots"] == 5 == len(
+        curves["snapshots"]
+    )
+    assert curves["fractions"] == [0.5, 1.0] and curves["episode_seeds"] == payload["episode_seeds"][:2]
+    final = [row for row in curves["snapshots"] if row["fraction"] == 1.0]
+    assert [row["candidate"] for row in final] == [0, 1, 2] and all(row["updates"] == 4 for row in final)
+    for row, policy in zip(final, payload["policies"], strict=True):
+        assert row["returns"] == policy["returns"][:2]
+        assert row["score_mean"] == pytest.approx(np.mean(policy["scores"][:2]))
+    (directory / "curves.json").unlink()
+    assert not evaluation_done(spec)  # the snapshots are not scored any more
+    assert not evaluation_done(replace(spec, curve_episodes=3))

@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from p3bench.baselines.config import BCConfig
 from p3bench.cli import main
 from p3bench.common.files import read_json
 from p3bench.experiment import run_learner
@@ -87,6 +88,31 @@ def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
     evaluation = read_json(outcome.directory / "evaluation.json")
     assert len(evaluation["policies"]) == 4 and evaluation["real_environment"]["real_steps"] > 0
     assert evaluation["selections"]["fqe"]["selection_real_steps"] == 0
+    # the learning curves: the population kept at each snapshot fraction, scored on the default 5 episodes
+    snapshots = read_json(outcome.directory / "snapshots" / "pool.json")["entries"]
+    assert sorted({entry["fraction"] for entry in snapshots}) == list(
+        again.record["config"]["snapshot_fractions"]
+    )
+    curves = read_json(outcome.directory / "curves.json")
+    assert len(curves["snapshots"]) == len(snapshots) and curves["episodes"] == 5
+    assert curves["unit"].startswith("policy updates") and evaluation["curves"]["snapshots"] == len(snapshots)
+    # --match-p3 X: a baseline candidate gets X times this P3 run's learner wall clock, recorded as such
+    quick = ["--dataset", "hopper-random", "--preset", "quick", "--size", "600", "--model-max-epochs", "2"]
+    command = ["run", "--algo", "bc", *quick, "--updates", "30", "--match-p3", "3", "--no-eval"]
+    assert main(command) == 0
+    matched = read_json(outcome.directory.parent / "bc-hopper-random-quick-s0-n600-p3x3" / "run.json")
+    p3_seconds = read_json(outcome.directory / "run.json")["budget"]["learner_wall_seconds"]
+    assert matched["config"]["budget_scope"] == "candidate" and matched["config"]["budget_p3_multiple"] == 3
+    assert matched["config"]["budget_minutes"] == pytest.approx(3 * p3_seconds / 60)
+    assert matched["budget"]["matched_to"] == {
+        "run": outcome.directory.name,
+        "learner_wall_seconds": p3_seconds,
+        "multiple": 3.0,
+    }
+    assert matched["budget"]["budget_minutes_by_policy"] == [pytest.approx(3 * p3_seconds / 60)]
+    assert matched["budget"]["published_updates"] == BCConfig().updates
+    # whichever limit came first stopped it, and the record says which
+    assert (matched["budget"]["total_updates"] == 30) == (matched["budget"]["stopped_by"] == "updates")
 
 
 def test_unknown_algorithm_is_a_clear_error(capsys):
@@ -122,7 +148,11 @@ def test_cli_passes_every_run_option_through(monkeypatch):
         == 130
     )
     assert seen["args"] == ("scalarized", "walker2d-random", "quick", 4, "cpu", True)
-    assert seen["kwargs"] == {"model_overrides": {"max_minutes": 1.5, "max_epochs": 3}, "dataset_size": 900}
+    assert seen["kwargs"] == {
+        "model_overrides": {"max_minutes": 1.5, "max_epochs": 3},
+        "dataset_size": 900,
+        "budget_reference": None,
+    }
 
 
 def test_ablations_and_the_step_rule_reach_the_config_the_record_and_the_run_id(p3bench_home, capsys):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import importlib.util
 import io
 import json
-import math
 import multiprocessing
 import os
 import shutil
@@ -26,6 +25,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from p3bench.baselines.config import TD3BC_SWEEP, TD3BCConfig
 from p3bench.cli import main
 from p3bench.common.files import read_json
 from p3bench.pipeline import (
@@ -52,6 +52,9 @@ ROOT = Path(__file__).resolve().parents[1]
 BASELINE_TINY = {"hidden_sizes": (8, 8), "objective_episodes": 3, "objective_horizon": 5}
 OVERRIDES = {"p3": TINY, "td3bc": {**BASELINE_TINY, "updates": 30}, "bc": {**BASELINE_TINY, "updates": 20}}
 CELLS = ("hopper-random-s0", "hopper-random-s1")
+P3_MULTIPLE = 30.0
+#: The learners' run ids in a tiny cell: TD3+BC runs its candidate grid, at 30 times P3's wall clock.
+SUFFIXES = {"p3": "", "td3bc": f"-grid-p3x{P3_MULTIPLE:g}", "bc": f"-p3x{P3_MULTIPLE:g}"}
 requires_ray = pytest.mark.skipif(
     importlib.util.find_spec("ray") is None,
     reason="Ray is not installed (pip install -e '.[ray]'; CI installs it, as the README's set-up line says)",
@@ -59,7 +62,9 @@ requires_ray = pytest.mark.skipif(
 
 
 def tiny_config(results: Path, **changes: object) -> SweepConfig:
-    """Two cells (hopper-random, seeds 0 and 1) of P3, TD3+BC and BC on 2000 transitions."""
+    """Two cells (hopper-random, seeds 0 and 1) of P3, TD3+BC (its alpha grid) and BC on 2000 transitions, each
+    baseline candidate with 30 times P3's learner wall clock (so that the update limit, not a busy machine's
+    clock, stops the tiny learners, and the executors' results can be compared exactly)."""
     settings = dict(
         datasets=("hopper-random",),
         seeds=(0, 1),
@@ -74,13 +79,16 @@ def tiny_config(results: Path, **changes: object) -> SweepConfig:
         workers=2,
         rates_from=(),
         refresh_seconds=1.0,
+        p3_multiple=P3_MULTIPLE,
+        curve_episodes=2,
     )
     settings.update(changes)
     return SweepConfig(**settings)
 
 
 def comparable(results: Path) -> dict[str, dict]:
-    """Per run: pool weights, pool entries (less their wall clock), real returns, FQE values, selections."""
+    """Per run: pool weights, pool entries (less their wall clock and the budget derived from P3's), real returns,
+    FQE values, selections."""
     runs = {}
     for directory in sorted(path for path in results.iterdir() if (path / "run.json").exists()):
         weights = directory / ("pool.pt" if (directory / "pool.pt").exists() else "policies.pt")
@@ -88,7 +96,10 @@ def comparable(results: Path) -> dict[str, dict]:
         evaluation = read_json(directory / "evaluation.json")
         runs[directory.name] = {
             "weights": torch.load(weights, weights_only=True),
-            "entries": [{k: v for k, v in entry.items() if k != "wall_seconds"} for entry in entries],
+            "entries": [
+                {k: v for k, v in entry.items() if k not in ("wall_seconds", "budget_minutes")}
+                for entry in entries
+            ],
             "returns": [policy["returns"] for policy in evaluation["policies"]],
             "fqe": evaluation["fqe"]["values"],
             "selections": evaluation["selections"],
@@ -196,21 +207,33 @@ def test_a_local_sweep_writes_every_cell_a_rerun_skips_them_and_report_reads_the
 ):
     runs = sorted(path.name for path in local_results.iterdir() if (path / "run.json").exists())
     assert runs == sorted(
-        f"{algorithm}-hopper-random-quick-s{seed}-n2000"
-        for algorithm in ("p3", "td3bc", "bc")
+        f"{algorithm}-hopper-random-quick-s{seed}-n2000{suffix}"
+        for algorithm, suffix in SUFFIXES.items()
         for seed in (0, 1)
     )
     for run in runs:
         assert read_json(local_results / run / "run.json")["status"] == "complete"
         assert read_json(local_results / run / "run.json")["torch_threads"] == 1
         assert not (local_results / run / "checkpoint.pt").exists()  # results, not caches
+        # the learning curves came back: the snapshot pool and its real scores
+        curves = read_json(local_results / run / "curves.json")
+        assert len(curves["snapshots"]) == len(
+            read_json(local_results / run / "snapshots" / "pool.json")["entries"]
+        )
     p3 = read_json(local_results / "p3-hopper-random-quick-s0-n2000" / "run.json")
-    td3bc = read_json(local_results / "td3bc-hopper-random-quick-s0-n2000" / "run.json")
-    assert td3bc["config"]["budget_minutes"] == math.ceil(p3["budget"]["learner_wall_seconds"] / 60)
+    td3bc = read_json(local_results / f"td3bc-hopper-random-quick-s0-n2000{SUFFIXES['td3bc']}" / "run.json")
+    # every candidate of the grid got its own P3_MULTIPLE x P3's learner wall clock on the same data and seed
+    assert td3bc["config"]["sweep"] == list(TD3BC_SWEEP) and td3bc["config"]["budget_scope"] == "candidate"
+    seconds = p3["budget"]["learner_wall_seconds"]
+    assert td3bc["budget"]["budget_minutes_by_policy"] == [pytest.approx(P3_MULTIPLE * seconds / 60)] * 3
+    assert td3bc["budget"]["matched_to"]["run"] == "p3-hopper-random-quick-s0-n2000"
     for cell in CELLS:
         assert "Traceback" not in (local_results / "logs" / f"{cell}.log").read_text()
         rows = read_json(local_results / "cells" / f"{cell}-quick.json")["rows"]
         assert sorted(row["algorithm"] for row in rows) == ["bc", "p3", "td3bc"]
+        defaults = {row["algorithm"]: row["published_default"] for row in rows}
+        assert defaults["p3"] is None and defaults["bc"]["policy"] == 0
+        assert TD3BC_SWEEP[defaults["td3bc"]["policy"]] == TD3BCConfig().alpha
     # a rerun, even from an empty cache, finds every cell done and runs nothing
     monkeypatch.setenv("P3BENCH_HOME", str(tmp_path / "fresh"))
     stream = StampedStream()
@@ -282,6 +305,9 @@ def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_t
         ),
         (["--datasets", "hopper-random", "--gpus", "1"], "--gpus applies to --executor ray"),
         (["--datasets", "hopper-random", "--episodes", "2", "--selection-episodes", "2"], "1 <= K < E"),
+        (["--datasets", "hopper-random", "--algos", "td3bc,p3"], "runs a baseline before P3"),
+        (["--datasets", "hopper-random", "--algos", "bc"], "put p3 first in --algos"),
+        (["--datasets", "hopper-random", "--p3-multiple", "0"], "not a number above 0"),
     ],
 )
 def test_bad_sweep_options_are_one_line_errors_before_any_work(arguments, message, capsys, p3bench_home):
@@ -312,8 +338,10 @@ def test_the_plan_shows_cells_cache_and_core_hours_from_stored_records(monkeypat
     total = float(plan.split("estimate: ")[1].split()[0])
     assert total > 1.0  # the paper-preset learners of the stored runs take tens of minutes each
     assert "p3 learner: measured on this dataset (2 run(s)) for 2 cell(s)" in plan  # hopper-random's
-    assert "measured on other datasets" in plan  # walker2d-medium has no stored baseline run
-    assert "bc learner: no measurement" in plan and "data: no measurement" in plan
+    assert "measured on other datasets" in plan  # walker2d-medium has no stored P3 run
+    # each baseline candidate gets P3's wall clock: a grid of 3 costs (at most) 3 P3 learners
+    assert "td3bc learner: at most 3 candidate(s) x 1 x P3's learner" in plan
+    assert "bc learner: at most 1 candidate(s) x 1 x P3's learner" in plan and "data: no measurement" in plan
     assert not (tmp_path / "results" / "logs").exists()  # a plan runs nothing
 
 

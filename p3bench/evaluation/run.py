@@ -4,7 +4,8 @@ Steps: every policy x E deterministic episodes in the real environment (:mod:`~p
 online and held-out selection with their real-step cost (:mod:`~p3bench.evaluation.selection`); FQE on the
 run's own dataset (Algorithm 3, :mod:`~p3bench.evaluation.fqe`) and its selection, which costs no real
 steps; how well FQE ranks the pool against the real returns (Spearman rho, Kendall tau, regret@1); and the
-hypervolume of the pool's model-estimated objective vectors (:mod:`~p3bench.evaluation.metrics`).
+hypervolume of the pool's model-estimated objective vectors (:mod:`~p3bench.evaluation.metrics`); and, when the
+run kept learning-curve snapshots, their real scores in ``curves.json`` (:mod:`~p3bench.evaluation.curves`).
 
 The "true value" of a policy, for the rank metrics and regret, is its mean undiscounted real return over all
 E episodes (as in the paper's Fig. 5 and 6), while V_hat is FQE's discounted estimate: rank metrics compare
@@ -25,6 +26,13 @@ from p3bench.data.dataset import OfflineDataset
 from p3bench.data.names import parse_dataset_name
 from p3bench.data.registry import dataset_path, load_dataset
 from p3bench.errors import P3BenchError
+from p3bench.evaluation.curves import (
+    CURVES_FILE,
+    DEFAULT_CURVE_EPISODES,
+    P3_UPDATE_UNIT,
+    evaluate_curves,
+    has_snapshots,
+)
 from p3bench.evaluation.estimators import check_estimators, estimate_values
 from p3bench.evaluation.fqe import FQEConfig, fitted_q_evaluation
 from p3bench.evaluation.fqe import fqe_config as preset_config
@@ -117,6 +125,7 @@ def evaluate_run(
     dataset: OfflineDataset | None = None,
     progress: bool = True,
     estimators: tuple[str, ...] = (),
+    curve_episodes: int = DEFAULT_CURVE_EPISODES,
 ) -> dict[str, Any]:
     """Score a run's pool (real env, selections, FQE, metrics) and write ``evaluation.json`` atomically.
 
@@ -130,12 +139,18 @@ def evaluate_run(
     :param dataset: the dataset for FQE (default: the run's, from ``run.json``).
     :param estimators: further off-policy estimators (:mod:`~p3bench.evaluation.estimators` specs, e.g.
         ``lstdq``), each with its own offline pick (0 real steps) and agreement, stored under ``offline``.
+    :param curve_episodes: real episodes per learning-curve snapshot, written to ``curves.json`` first (0: the
+        snapshots are not scored); ``evaluation.json`` says how many under ``curves``.
     :return: what was written to ``evaluation.json``.
     """
     directory = Path(directory)
     _check_pool(directory)
     config = preset_config(fqe_config) if isinstance(fqe_config, str) else fqe_config
     check_episodes(episodes, selection_episodes)
+    if curve_episodes < 0:
+        raise P3BenchError(
+            f"--curve-episodes must be >= 0, got {curve_episodes}.", "pass e.g. 5, or 0 to skip the curves."
+        )
     extra = check_estimators(list(estimators), gamma=config.gamma)  # FQE's gamma for all
     record = read_record(directory) if (directory / RUN_RECORD).exists() else {}
     if dataset is None:
@@ -212,6 +227,17 @@ def evaluate_run(
         }
         for index, entry in enumerate(entries)
     ]
+    curves = None
+    if curve_episodes and has_snapshots(directory):
+        unit = (record.get("budget") or {}).get("unit") or P3_UPDATE_UNIT
+        written = evaluate_curves(directory, env, unit, curve_episodes, seed, device, workers, progress)
+        if written is not None:
+            curves = {
+                "file": CURVES_FILE,
+                "episodes": curve_episodes,
+                "snapshots": len(written["snapshots"]),
+                "wall_seconds": written["wall_seconds"],
+            }
     payload = {
         "run": directory.name,
         "env": task.name,
@@ -248,10 +274,12 @@ def evaluate_run(
         "offline": offline,
         "discount": config.gamma,
         "hypervolume": _hypervolumes(entries),
+        "curves": curves,
         "wall_seconds": {
             "real_environment": real.wall_seconds,
             "fqe": estimate.wall_seconds,
             **{f"offline:{spec}": entry["wall_seconds"] for spec, entry in offline.items()},
+            **({"curves": curves["wall_seconds"]} if curves else {}),
             "total": time.perf_counter() - started,
         },
     }
