@@ -17,6 +17,9 @@ from p3bench.p3.config import p3_config
 from p3bench.report.build import write_report
 from p3bench.report.results import collect_results, p3_config_changes
 from p3bench.report.statistics import bootstrap_interval, summarize
+from p3bench.report.tables import OFFLINE
+
+ROOT = Path(__file__).resolve().parents[1]
 
 EPISODES, SELECTION_EPISODES = 4, 1
 
@@ -35,8 +38,11 @@ def write_run(
     extra_entry: dict | None = None,
     budget: dict | None = None,
     generator: int = 1,
+    entry_values: list[dict] | None = None,
+    curves: list[dict] | None = None,
 ) -> Path:
-    """A run directory with run.json, pool.json and evaluation.json of known per-episode scores ``[M][E]``."""
+    """A run directory with run.json, pool.json and evaluation.json of known per-episode scores ``[M][E]``
+    (``entry_values``: per-policy entry fields; ``curves``: the snapshot rows of a curves.json)."""
     directory = root / run_id
     directory.mkdir(parents=True)
     count = len(scores)
@@ -67,9 +73,16 @@ def write_run(
         },
     )
     entries = [
-        {"policy": index, "objectives": [100.0 + 10 * index, 50.0 - index], **(extra_entry or {})}
+        {
+            "policy": index,
+            "objectives": [100.0 + 10 * index, 50.0 - index],
+            **(extra_entry or {}),
+            **(entry_values[index] if entry_values else {}),
+        }
         for index in range(count)
     ]
+    if curves is not None:
+        write_json(directory / "curves.json", {"episodes": 2, "unit": "updates", "snapshots": curves})
     write_json(directory / "pool.json", {"kind": "flat_mlp", "entries": entries})
     policies = [
         {
@@ -146,7 +159,14 @@ def runs(tmp_path: Path) -> Path:
         config={},
         extra_entry={"lambda": 0.5},
     )
-    write_run(root, "td3bc-hopper-random-quick-s0", [[4.0, 6.0, 8.0, 10.0]], algorithm="td3bc", config={})
+    write_run(
+        root,
+        "td3bc-hopper-random-quick-s0",
+        [[4.0, 6.0, 8.0, 10.0]],
+        algorithm="td3bc",
+        config={},
+        extra_entry={"alpha": 2.5},
+    )
     ablation = {**p3_config("hopper", "quick").as_dict(), "state_normalization": False}
     write_run(root, "p3-nostatenorm-s0", [[1.0, 1.0, 3.0, 5.0]], config=ablation)
     scalarized = {**p3_config("hopper", "quick").as_dict(), "scalarization": True}
@@ -185,12 +205,12 @@ def test_every_row_says_whether_it_had_p3s_wall_clock_budget(runs: Path):
     write_run(runs, "td3bc-hopper-random-quick-s7", [[1.0] * 4], algorithm="td3bc", seed=7, config={})
     results, _ = collect_results([], runs)
     verdicts = {(row.method, row.selection): row.wall_budget for row in table_1_rows(results)}
-    assert verdicts[("P3", "held-out")] == verdicts[("P3+FQE", "FQE")] == "reference"
-    assert verdicts[("MOPO", "held-out")] == "matched"
-    assert verdicts[("MOReL", "single policy")] == "unmatched (75% of P3)"
-    assert verdicts[("BC", "single policy")] == "finished its updates first"
+    assert verdicts[("P3", "held-out")] == verdicts[("P3", OFFLINE)] == "reference"
+    assert verdicts[("MOPO", "held-out")] == verdicts[("MOPO", OFFLINE)] == "matched"
+    assert verdicts[("MOReL", "held-out")] == "unmatched (75% of P3)"
+    assert verdicts[("BC", OFFLINE)] == "finished its updates first"
     # TD3+BC: seed 0 matched, seed 7 has no P3 run to compare with; the row says both
-    assert verdicts[("TD3+BC", "single policy")] == "matched/no P3 run"
+    assert verdicts[("TD3+BC", "held-out")] == "matched/no P3 run"
     ablations = {row.method: row.wall_budget for row in table_2_rows(results)}
     assert ablations["P3: no StateNorm"] == "matched"
 
@@ -202,13 +222,22 @@ def test_table_1_rows_numbers_and_provenance_by_hand(runs: Path, tmp_path: Path)
     ]
     write_report(results, tmp_path / "out")
     rows = {(row["method"], row["selection"]): row for row in _csv_rows(tmp_path / "out" / "table1.csv")}
-    assert list(rows) == [
-        ("P3", "held-out"),
-        ("P3", "oracle best-of-pool"),
-        ("P3+FQE", "FQE"),
-        ("MOPO", "held-out"),
-        ("TD3+BC", "single policy"),
-    ]  # ablations go to Table 2 only; P3's columns first, then the baselines in the paper's order
+    assert (
+        list(rows)
+        == [
+            ("P3", OFFLINE),
+            ("P3", "held-out"),
+            ("P3", "oracle best-of-pool"),
+            ("MOPO", OFFLINE),
+            ("MOPO", "held-out"),
+            ("MOPO", "oracle best-of-pool"),
+            ("TD3+BC", OFFLINE),
+            ("TD3+BC", "held-out"),
+            ("TD3+BC", "published default"),
+            ("TD3+BC", "oracle best-of-pool"),
+        ]
+    )  # ablations go to Table 2 only; P3 first, then the baselines in the paper's order, each under every rule;
+    # MOPO's pool holds no published-default lambda (1.0 on hopper-random), so it has no such row
     held_out = rows[("P3", "held-out")]
     # per-seed scores 10, 20, 33: mean 21, population std sqrt(((-11)^2 + (-1)^2 + 12^2) / 3) = sqrt(266 / 3)
     assert float(held_out["score_mean"]) == pytest.approx(21.0, abs=1e-4)
@@ -237,13 +266,18 @@ def test_table_1_rows_numbers_and_provenance_by_hand(runs: Path, tmp_path: Path)
     assert (float(mopo["score_mean"]), mopo["n"], mopo["over"]) == (7.0, "3", "episodes")
     assert float(mopo["score_std"]) == pytest.approx(np.std([6.0, 7.0, 8.0]), abs=1e-4)
     assert float(mopo["ci_low"]) <= 7.0 <= float(mopo["ci_high"])
-    single = rows[("TD3+BC", "single policy")]
+    single = rows[("TD3+BC", "published default")]  # its one policy, alpha 2.5, on all episodes
     assert (float(single["score_mean"]), single["n"], single["selection_real_steps"]) == (7.0, "4", "0")
-    markdown = (tmp_path / "out" / "table1.md").read_text()
+    # runs of the old protocol (no budget scope) are rendered and labelled as such
+    assert single["protocol"] == "old protocol: single config" and single["candidates"] == "1: alpha 2.5"
     assert (
-        "| Dataset | P3 (held-out) | P3 (oracle best-of-pool) | P3+FQE | MOPO (held-out) | TD3+BC (single policy) |"
-        in markdown
+        mopo["protocol"] == "old protocol: sweep, whole-run budget"
+        and held_out["protocol"] == "pool (Algorithm 1)"
     )
+    markdown = (tmp_path / "out" / "table1.md").read_text()
+    headline = markdown.index("### Offline pick (FQE, 0 real steps to select): the headline")
+    assert headline < markdown.index("### Held-out online pick") < markdown.index("### Oracle best-of-pool")
+    assert "| Dataset | P3 | MOPO | TD3+BC |" in markdown
     assert (
         "| hopper-random (50k, quick, generator 1) | 21.0 ± 9.4 |" in markdown
         and "percentile bootstrap" in markdown
@@ -381,3 +415,93 @@ def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
     # a wider sample gives a wider interval around the same mean
     wide_low, wide_high = bootstrap_interval([7.0 + 2 * (value - 7.0) for value in values])
     assert wide_low < low and wide_high > high
+
+
+def test_fair_protocol_rows_state_candidates_budgets_and_the_published_default(runs: Path, tmp_path: Path):
+    lambdas = [0.1, 0.5, 1.0]  # hopper-random's published default is 1.0 (MOPO_DEFAULT_SETTING)
+    write_run(
+        runs,
+        "mopo-hopper-random-quick-s0-grid",
+        [[1.0] * 4, [2.0] * 4, [4.0, 5.0, 6.0, 7.0]],
+        algorithm="mopo",
+        config={"budget_scope": "candidate", "budget_p3_multiple": 1.0, "budget_minutes": 1.0},
+        entry_values=[{"lambda": value} for value in lambdas],
+        budget={
+            "budget_minutes_by_policy": [1.0, 1.0, 1.0],
+            "updates_by_policy": [100, 200, 300],
+            "wall_seconds_by_policy": [61.0, 59.0, 60.5],
+            "stopped_by_policy": ["wall_clock"] * 3,
+            "published_updates": 3_000_000,
+        },
+    )
+    results, _ = collect_results(["p3-hopper-random-quick-s0", "mopo-hopper-random-quick-s0-grid"], runs)
+    write_report(results, tmp_path / "out")
+    rows = {
+        row["selection"]: row for row in _csv_rows(tmp_path / "out" / "table1.csv") if row["method"] == "MOPO"
+    }
+    default = rows["published default"]
+    assert default["selected_policies"] == str(lambdas.index(1.0)) and float(default["score_mean"]) == 5.5
+    assert default["selection_real_steps"] == "0" and default["n"] == "4"
+    assert default["protocol"] == "candidates, per-candidate budget"
+    assert default["candidates"] == "3: lambda 0.1, 0.5, 1"
+    assert default["budget_per_candidate"] == "1.0 min (x1 P3)" and default["updates_per_candidate"] == "200"
+    assert default["published_updates"] == "3000000"
+    # one candidate had less than P3's 60 s: the run is not compute-matched, and the row says by how much
+    assert {row["wall_vs_p3"] for row in rows.values()} == {"unmatched (98% of P3)"}
+    assert float(rows["held-out"]["selection_real_steps"]) > 0 == float(rows[OFFLINE]["selection_real_steps"])
+    markdown = (tmp_path / "out" / "table1.md").read_text()
+    assert "200 of 3.0M (0.0%)" in markdown and "### Published-default config alone" in markdown
+
+
+def test_learning_curves_draw_the_best_snapshot_and_p3s_mean_or_the_default(runs: Path, tmp_path: Path):
+    from p3bench.report.plots import curve_points
+
+    def rows(candidates: list[int], scores: list[list[float]], walls: list[float]) -> list[dict]:
+        return [
+            {
+                "fraction": fraction,
+                "candidate": candidate,
+                "updates": 10 * (position + 1),
+                "wall_seconds": walls[position] + candidate,
+                "score_mean": scores[position][candidate],
+            }
+            for position, fraction in enumerate((0.5, 1.0))
+            for candidate in candidates
+        ]
+
+    p3 = runs / "p3-hopper-random-quick-s0"
+    write_json(
+        p3 / "curves.json", {"unit": "policy updates", "snapshots": rows([0, 1], [[1, 3], [5, 9]], [30, 60])}
+    )
+    write_run(
+        runs,
+        "mopo-hopper-random-quick-s0-grid",
+        [[1.0] * 4, [2.0] * 4],
+        algorithm="mopo",
+        config={"budget_scope": "candidate"},
+        entry_values=[{"lambda": 0.5}, {"lambda": 1.0}],
+        curves=rows([0, 1], [[8, 2], [4, 6]], [60, 120]),
+    )
+    results, _ = collect_results([], runs)
+    by_id = {result.run_id: result for result in results}
+    ours = curve_points(by_id["p3-hopper-random-quick-s0"])
+    assert [point.score for point in ours["best"]] == [3, 9] and [p.score for p in ours["second"]] == [2, 7]
+    assert [point.compute_seconds for point in ours["best"]] == [30, 60]  # one learner: its own clock
+    mopo = curve_points(by_id["mopo-hopper-random-quick-s0-grid"])
+    assert [point.score for point in mopo["best"]] == [8, 6] and [p.score for p in mopo["second"]] == [2, 6]
+    # compute: both candidates' clocks together (60 + 61, 120 + 121), i.e. about 2 P3 runs at the end
+    assert [point.compute_seconds for point in mopo["best"]] == [121, 241]
+    outcome = write_report(results, tmp_path / "out")
+    names = {path.name for path in (tmp_path / "out" / "figures").iterdir()}
+    assert {"fig3_curves_hopper-random-n50000-quick.png", "fig3_compute.png"} <= names
+    assert not any(note.startswith("Fig. 3") for note in outcome.notes)
+
+
+def test_the_committed_runs_of_the_old_protocol_still_render_and_say_so(tmp_path: Path):
+    results, _ = collect_results([], ROOT / "reports" / "runs")
+    outcome = write_report(results, tmp_path / "out")
+    rows = _csv_rows(tmp_path / "out" / "table1.csv")
+    baselines = [row for row in rows if row["method"] != "P3"]
+    assert baselines and {row["protocol"] for row in baselines} == {"old protocol: single config"}
+    assert {row["method"] for row in rows if row["selection"] == OFFLINE} >= {"P3", "MOPO", "MOReL", "TD3+BC"}
+    assert any(note.startswith("Fig. 3 skipped") for note in outcome.notes)  # they kept no snapshots

@@ -5,6 +5,8 @@ Layout of the output directory::
     table1.md  table1.csv  table1.tex     Table 1 (learners per dataset setting)
     table2.md  table2.csv  table2.tex     Table 2 (P3's ablations)
     fqe_compute.{md,csv,tex}              only when a run was evaluated with several FQE configs
+    figures/fig3_curves_<setting>.png     Fig. 3: learning curves (one per setting with curves.json)
+    figures/fig3_compute.png              score against compute across methods (issue 16, item 3)
     figures/fig4_objective_space_<setting>.png   Figs. 1 and 4 (one per dataset setting)
     figures/fig5_fqe_rank.png             Fig. 5
     figures/fig6_rank_correlation.png     Fig. 6
@@ -20,7 +22,9 @@ from pathlib import Path
 
 from p3bench.common.files import atomic_path
 from p3bench.report.plots import (
+    compute_figure,
     fqe_rank_figure,
+    learning_curve_figure,
     objective_space_figure,
     rank_correlation_figure,
     save_figure,
@@ -67,7 +71,7 @@ def _write_table(directory: Path, stem: str, table: RenderedTable) -> list[Path]
 
 
 def write_report(results: Sequence[RunResult], output_dir: str | Path) -> ReportOutcome:
-    """Write Tables 1 and 2, the FQE compute table (when there is one) and Figs. 1/4, 5 and 6.
+    """Write Tables 1 and 2, the FQE compute table (when there is one) and Figs. 1/4, 3, 5 and 6.
 
     :param results: the runs (see :func:`p3bench.report.results.collect_results`).
     :param output_dir: where to write (created if needed).
@@ -116,7 +120,21 @@ def write_report(results: Sequence[RunResult], output_dir: str | Path) -> Report
             outcome.notes.append(f"Fig. 4 skipped for {setting.name}: no pool.json with model objectives")
             continue
         outcome.written.append(save_figure(figure, figures / f"fig4_objective_space_{setting.slug}.png"))
+    for setting in settings:
+        figure = learning_curve_figure(setting, results)
+        if figure is None:
+            outcome.notes.append(
+                f"Fig. 3 skipped for {setting.label}: no run has curves.json (runs of the old protocol kept no "
+                "snapshots)"
+            )
+            continue
+        outcome.written.append(save_figure(figure, figures / f"fig3_curves_{setting.slug}.png"))
     for name, figure, missing in (
+        (
+            "fig3_compute.png",
+            compute_figure(results),
+            "Fig. 3 (compute) skipped: no run with curves.json beside a P3 run of the same setting and seed",
+        ),
         ("fig5_fqe_rank.png", fqe_rank_figure(results), "Fig. 5 skipped: no P3 run with FQE values"),
         (
             "fig6_rank_correlation.png",

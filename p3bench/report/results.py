@@ -27,6 +27,8 @@ EVALUATION_FILE = "evaluation.json"
 POOL_FILE = "pool.json"
 #: Written by ``p3bench fqe-tradeoff`` (:mod:`p3bench.evaluation.fqe_tradeoff`).
 FQE_TRADEOFF_FILE = "fqe_tradeoff.json"
+#: The learning curves' scores (:mod:`p3bench.evaluation.curves`).
+CURVES_FILE = "curves.json"
 
 #: Display names of the learners (the paper's spelling).
 ALGORITHM_NAMES = {
@@ -49,7 +51,7 @@ ABLATION_SWITCHES = {
 P3_ALGORITHMS = ("p3", "scalarized")
 P3_OWN_VERSION = "P3: our version"
 #: Config fields that record bookkeeping, not what the learner does.
-NEUTRAL_CONFIG_FIELDS = ("checkpoint_every",)
+NEUTRAL_CONFIG_FIELDS = ("checkpoint_every", "snapshot_fractions")
 
 
 def transitions_label(size: float) -> str:
@@ -128,6 +130,7 @@ class RunResult:
     :param extra_evaluations: other ``evaluation*.json`` files beside it (e.g. another FQE config), by file
         name.
     :param fqe_tradeoff: ``fqe_tradeoff.json`` (FQE at several critic sizes and step counts), when present.
+    :param curves: ``curves.json`` (the learning-curve snapshots' real scores), when present.
     """
 
     run_id: str
@@ -136,6 +139,7 @@ class RunResult:
     pool: dict[str, Any] | None
     extra_evaluations: dict[str, dict[str, Any]]
     fqe_tradeoff: dict[str, Any] | None = None
+    curves: dict[str, Any] | None = None
 
     @property
     def algorithm(self) -> str:
@@ -271,12 +275,13 @@ def load_result(directory: Path) -> RunResult:
         tradeoff = (
             read_json(directory / FQE_TRADEOFF_FILE) if (directory / FQE_TRADEOFF_FILE).exists() else None
         )
+        curves = read_json(directory / CURVES_FILE) if (directory / CURVES_FILE).exists() else None
     except json.JSONDecodeError as error:
         raise P3BenchError(
             f"A result file of run {directory.name} is not valid JSON ({error}).",
             "restore it from git, or evaluate the run again with 'p3bench eval'.",
         ) from error
-    return RunResult(directory.name, record, evaluation, pool, extra, tradeoff)
+    return RunResult(directory.name, record, evaluation, pool, extra, tradeoff, curves)
 
 
 def collect_results(

@@ -1,10 +1,13 @@
 """Tables 1 and 2 of the paper (and an FQE compute table) from stored evaluations, as Markdown, CSV and LaTeX.
 
-Table 1 (paper Table 1) compares learners per dataset setting. P3's headline is *held-out* selection (chosen on
-the first K episodes of every policy, reported on the other E - K, so the report is unbiased); beside it, the
-*oracle best-of-pool* (online selection, the paper's protocol, reported on the very episodes that chose it)
-and *P3+FQE* (the argmax of FQE's estimate, no real steps). A baseline's sweep is a pool and is selected
-held-out the same way; a baseline that returns one policy is reported on all its episodes.
+Table 1 (paper Table 1) compares learners per dataset setting under one protocol (issue 16): every method is a
+set of candidates (P3: its pool; a baseline: its config grid, or the one config of a run of the old protocol;
+BC: one policy), and every method is shown under the same rules: the *offline pick* (the argmax of FQE's
+estimate, 0 real steps: the headline), the *held-out* online pick (chosen on the first K episodes of every
+candidate, reported on the other E - K, with its real-step cost), the *published default* config alone (a
+baseline's; P3 has none), and the *oracle best-of-pool* (online selection, the paper's protocol, reported on the
+very episodes that chose it: labelled, not a deployable choice). Every row states its candidates, the wall-clock
+budget of each candidate and whether it matched P3's, and the updates made against the published count.
 
 Table 2 (paper Table 2) compares P3 with its ablations (see :mod:`p3bench.report.results`), each with the
 held-out and the oracle score.
@@ -27,6 +30,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from p3bench.baselines.config import CONFIG_CLASSES, GRID_FIELDS, default_candidate, published_updates
+from p3bench.errors import P3BenchError
 from p3bench.report.results import (
     ALGORITHM_NAMES,
     BASELINE_ORDER,
@@ -37,13 +42,20 @@ from p3bench.report.results import (
 )
 from p3bench.report.statistics import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE, Spread, summarize
 
+OFFLINE = "offline pick (FQE)"
 HELD_OUT = "held-out"
+DEFAULT_CONFIG = "published default"
 ORACLE = "oracle best-of-pool"
-FQE = "FQE"
-SINGLE_POLICY = "single policy"
 #: Where each selection rule's record lives in ``evaluation.json``'s ``selections``.
-SELECTION_KEYS = {HELD_OUT: "held_out", ORACLE: "online", FQE: "fqe"}
-SELECTION_ORDER = (HELD_OUT, SINGLE_POLICY, ORACLE, FQE)
+SELECTION_KEYS = {OFFLINE: "fqe", HELD_OUT: "held_out", ORACLE: "online"}
+SELECTION_ORDER = (OFFLINE, HELD_OUT, DEFAULT_CONFIG, ORACLE)
+#: The matrices of Table 1's Markdown, one per rule, the headline first.
+SELECTION_TITLES = {
+    OFFLINE: "Offline pick (FQE, 0 real steps to select): the headline",
+    HELD_OUT: "Held-out online pick (chosen on K episodes per candidate, reported on fresh episodes)",
+    DEFAULT_CONFIG: "Published-default config alone (no selection)",
+    ORACLE: "Oracle best-of-pool (online selection reported on its own episodes: an upper bound, not a pick)",
+}
 #: Table 2's row order: the paper's, then any other variant alphabetically, P3 itself last.
 ABLATION_ORDER = (
     "P3: scalarization",
@@ -59,14 +71,20 @@ SCORE_CAPTION = (
     "seed, else over the selected policy's report episodes (population std, ddof 0). "
     f"{CONFIDENCE:.0%} CI: percentile bootstrap of the mean, {BOOTSTRAP_RESAMPLES:,} resamples with replacement "
     f"(numpy default_rng({BOOTSTRAP_SEED})), over the same values; 'n' and 'over' say which. "
-    "Held-out: chosen on the first K episodes of every policy, reported on the other E - K. "
-    "Oracle best-of-pool: online selection (the paper's protocol), reported on the episodes that chose it "
-    "(biased upwards). FQE: the argmax of the FQE estimate, reported on all E episodes, 0 real steps to select. "
+    "Every method is a set of candidates chosen by the same rules. Offline pick (FQE, the headline): the argmax "
+    "of the FQE estimate, reported on all E episodes, 0 real steps to select. Held-out: chosen on the first K "
+    "episodes of every candidate, reported on the other E - K. Published default: the baseline's default config "
+    "alone, reported on all E episodes (P3 has none). Oracle best-of-pool: online selection (the paper's "
+    "protocol), reported on the episodes that chose it (biased upwards; not a deployable pick). "
     "Real steps to select: real-environment steps the selection rule spends; learning real steps: those the "
-    "learner spent (0 offline). Learner / model: the run's wall time in minutes learning, and training (or, "
-    "cached, loading) its dynamics model. Wall vs P3: the learner's wall time against P3's learner on the same data "
-    "and seed: matched (at least P3's), finished its updates first (stopped by its own update budget in less "
-    "time) or unmatched (its share of P3's)."
+    "learner spent (0 offline). Candidates: P3's pool, a baseline's config grid, or the single config of a run "
+    "of the old protocol (one config, its wall clock the whole run's). Budget / candidate: each candidate's "
+    "wall-clock limit (compute-matched xN: N times P3's learner wall clock on the same data and seed; a grid "
+    "of 3 at x1 costs 3 P3 runs). Updates / candidate: the mean updates a candidate made, against the published "
+    "count (P3: its T against Table 4's). Learner / model: the run's wall time in minutes learning (all its "
+    "candidates), and training (or, cached, loading) its dynamics model. Wall vs P3: each candidate's wall time "
+    "against P3's learner on the same data and seed: matched (every candidate at least P3's), finished its "
+    "updates first (stopped by its own update budget in less time) or unmatched (its share of P3's)."
 )
 TABLE_1_TITLE = "Table 1: results on the benchmark datasets (paper Table 1)"
 TABLE_2_TITLE = "Table 2: ablation study of P3 (paper Table 2)"
@@ -92,16 +110,20 @@ class SelectedScore:
 
 
 def selected_score(result: RunResult, selection: str) -> SelectedScore | None:
-    """The score a run reports under ``selection``; ``None`` when its evaluation lacks that rule.
+    """The score a run reports under ``selection``; ``None`` when its evaluation lacks that rule, or (for
+    :data:`DEFAULT_CONFIG`) its pool lacks the published-default config.
 
-    A pool of one policy needs no selection: :data:`SINGLE_POLICY` reports it on every episode at no selection
-    cost.
+    :data:`DEFAULT_CONFIG` is the candidate :func:`~p3bench.baselines.config.default_candidate` finds, reported
+    on every episode at no selection cost.
     """
     evaluation = result.evaluation
     selections = evaluation.get("selections") or {}
-    if selection == SINGLE_POLICY:
-        policy = evaluation["policies"][0]
-        return SelectedScore(SINGLE_POLICY, 0, float(policy["score_mean"]), list(policy["scores"]), 0)
+    if selection == DEFAULT_CONFIG:
+        index = default_candidate(result.algorithm, str(result.dataset.get("name")), result.pool_entries)
+        if index is None or index >= len(evaluation.get("policies", [])):
+            return None
+        policy = evaluation["policies"][index]
+        return SelectedScore(DEFAULT_CONFIG, index, float(policy["score_mean"]), list(policy["scores"]), 0)
     chosen = selections.get(SELECTION_KEYS[selection])
     if chosen is None:
         return None
@@ -130,12 +152,12 @@ class TableRow:
 
     @property
     def column_label(self) -> str:
-        """The column of the matrix layout: ``P3 (held-out)``, ``P3+FQE``, ``MOPO (held-out)``."""
-        return self.method if self.selection == FQE else f"{self.method} ({self.selection})"
+        """The column of the matrix layout: ``P3 (held-out)``, ``MOPO (offline pick (FQE))``."""
+        return f"{self.method} ({self.selection})"
 
 
 def method_sort_key(method: str) -> tuple[int, str]:
-    if method in ("P3", "P3+FQE"):
+    if method == "P3":
         return (0, method)
     if method in BASELINE_ORDER:
         return (1 + BASELINE_ORDER.index(method), method)
@@ -202,19 +224,17 @@ def _build_rows(
     )
 
 
-def _baseline_selection(result: RunResult) -> str:
-    return SINGLE_POLICY if len(result.evaluation.get("policies", [])) == 1 else HELD_OUT
-
-
 def table_1_rows(results: Sequence[RunResult]) -> list[TableRow]:
-    """Table 1: P3 (held-out, oracle best-of-pool, FQE) and every baseline, per dataset setting."""
+    """Table 1: P3 and every baseline under the same rules (offline pick, held-out, published default for a
+    baseline, oracle best-of-pool), per dataset setting."""
 
     def cells(result: RunResult) -> list[tuple[str, str]]:
         if result.variant == P3_OWN_VERSION:
-            return [("P3", HELD_OUT), ("P3", ORACLE), ("P3+FQE", FQE)]
+            return [("P3", OFFLINE), ("P3", HELD_OUT), ("P3", ORACLE)]
         if result.is_p3_family:  # ablations belong to Table 2
             return []
-        return [(ALGORITHM_NAMES.get(result.algorithm, result.algorithm), _baseline_selection(result))]
+        name = ALGORITHM_NAMES.get(result.algorithm, result.algorithm)
+        return [(name, selection) for selection in SELECTION_ORDER]
 
     return _build_rows(results, cells, method_sort_key)
 
@@ -254,23 +274,41 @@ WALL_REFERENCE, WALL_MATCHED, WALL_FINISHED_FIRST, WALL_NO_REFERENCE = (
 
 
 def wall_budget_label(result: RunResult, reference_seconds: float | None) -> str:
-    """Issue #7's fairness rule: does a run get at least P3's wall-clock budget on the same data and seed?
+    """Issue #7's fairness rule, per candidate (issue 16): does every candidate of a run get at least P3's
+    wall-clock budget on the same data and seed?
 
-    Learner time only: a shared, cached dynamics model is trained once for all of them. ``matched``: at least
-    P3's learner time; ``finished its updates first``: stopped by its own (published) update budget in less;
-    else ``unmatched (N% of P3)``. P3's own run is the ``reference``.
+    Learner time only: a shared, cached dynamics model is trained once for all of them. ``matched``: every
+    candidate had at least P3's learner time; ``finished its updates first``: stopped by its own (published)
+    update budget in less; else ``unmatched (N% of P3)`` for the shortest candidate. P3's own run is the
+    ``reference``.
     """
     if result.variant == P3_OWN_VERSION:
         return WALL_REFERENCE
-    own = _budget_value(result.record, "learner_wall_seconds")
-    if reference_seconds is None or own is None:
+    walls = candidate_walls(result)
+    if reference_seconds is None or not walls:
         return WALL_NO_REFERENCE
+    own = min(walls)  # issue 16: every candidate gets at least P3's wall clock
     if own >= reference_seconds:
         return WALL_MATCHED
-    stopped_by = (result.record.get("budget") or {}).get("stopped_by")
-    if stopped_by == "updates":
+    budget = result.record.get("budget") or {}
+    stopped = budget.get("stopped_by_policy") or [budget.get("stopped_by")]
+    if all(stop == "updates" for stop in stopped):
         return WALL_FINISHED_FIRST
     return f"unmatched ({own / reference_seconds:.0%} of P3)"
+
+
+def candidate_walls(result: RunResult) -> list[float]:
+    """Each candidate's learner wall seconds: the record's ``wall_seconds_by_policy``, else the pool entries'
+    ``wall_seconds`` (records written before the fair protocol), else the run's (a single-policy run)."""
+    budget = result.record.get("budget") or {}
+    walls = budget.get("wall_seconds_by_policy")
+    if walls is None:
+        entries = [entry.get("wall_seconds") for entry in result.pool_entries]
+        walls = entries if entries and None not in entries else None
+    if walls is None:
+        run = _budget_value(result.record, "learner_wall_seconds")
+        walls = [] if run is None else [run]
+    return [float(wall) for wall in walls]
 
 
 def _mean_or_none(values: list[float | None]) -> float | None:
@@ -290,11 +328,86 @@ def _data_source(dataset: dict[str, Any]) -> str:
     return f"imported ({source})" if source else MISSING
 
 
+def protocol_label(result: RunResult) -> str:
+    """How a run's candidates were made: P3's pool; a baseline's candidates with per-candidate or whole-run
+    budgets; or, for records written before the fair protocol (no ``budget_scope``), the old protocol."""
+    if result.is_p3_family:
+        return "pool (Algorithm 1)"
+    config = result.record.get("config") or {}
+    several = len(result.evaluation.get("policies", [])) > 1
+    if "budget_scope" not in config:
+        return "old protocol: sweep, whole-run budget" if several else "old protocol: single config"
+    if config["budget_scope"] == "candidate":
+        return "candidates, per-candidate budget"
+    return "candidates, whole-run budget" if several else "single config"
+
+
+def candidates_label(result: RunResult) -> str:
+    """``pool of 250``, ``4: lambda 0.1, 0.3, 0.5, 2.5``, ``1: one policy``."""
+    count = len(result.evaluation.get("policies", []))
+    if result.is_p3_family:
+        return f"pool of {count}"
+    key = GRID_FIELDS.get(result.algorithm, (None, None))[1]
+    values = [entry.get(key) for entry in result.pool_entries] if key else []
+    if not values or None in values:
+        return f"{count}: one policy" if count == 1 else str(count)
+    return f"{count}: {key} " + ", ".join(f"{float(value):g}" for value in values)
+
+
+def candidate_budget(result: RunResult) -> tuple[float | None, str]:
+    """Each candidate's wall-clock budget in minutes (``None``: none, or P3, whose budget is its updates) and
+    how it was set: ``20.1 min (x1 P3)`` (compute-matched), ``20 min for the run (shared by 3)`` (the old rule)."""
+    if result.is_p3_family:
+        return None, "its T (updates)"
+    config = result.record.get("config") or {}
+    budget = result.record.get("budget") or {}
+    count = max(len(result.evaluation.get("policies", [])), 1)
+    minutes = [value for value in budget.get("budget_minutes_by_policy") or [] if value is not None]
+    if config.get("budget_scope") == "candidate" and minutes:
+        mean = float(np.mean(minutes))
+        multiple = config.get("budget_p3_multiple")
+        return mean, f"{mean:.1f} min" + (f" (x{multiple:g} P3)" if multiple else "")
+    if config.get("budget_minutes"):
+        total = float(config["budget_minutes"])
+        shared = f" (shared by {count})" if count > 1 else ""
+        return total / count, f"{total:g} min for the run{shared}"
+    return None, "updates only"
+
+
+def candidate_updates(result: RunResult) -> tuple[float | None, float | None]:
+    """A candidate's mean updates and the published count: a baseline's mean ``updates_by_policy`` against
+    :func:`~p3bench.baselines.config.published_updates`; P3's T against Table 4's (the paper preset's)."""
+    from p3bench.data.names import parse_dataset_name
+    from p3bench.p3.config import p3_config
+
+    budget = result.record.get("budget") or {}
+    if result.is_p3_family:
+        try:
+            env = parse_dataset_name(str(result.dataset.get("name"))).env
+        except P3BenchError:  # a record without a known dataset name: no published count to state
+            return _budget_value(result.record, "total_updates"), None
+        return _budget_value(result.record, "total_updates"), float(p3_config(env, "paper").total_updates)
+    made = budget.get("updates_by_policy")
+    mean = float(np.mean(made)) if made else _budget_value(result.record, "total_updates")
+    published = budget.get("published_updates")
+    if published is None and result.algorithm in CONFIG_CLASSES:
+        published = published_updates(result.algorithm)
+    return mean, None if published is None else float(published)
+
+
 def provenance(row: TableRow) -> dict[str, Any]:
     """The row's provenance and budget, averaged over its runs (numbers) or joined (labels)."""
     records = [run.record for run in row.runs]
     datasets = [run.dataset for run in row.runs]
+    budgets = [candidate_budget(run) for run in row.runs]
+    updates = [candidate_updates(run) for run in row.runs]
     return {
+        "protocol": _joined([protocol_label(run) for run in row.runs]),
+        "candidates": _joined([candidates_label(run) for run in row.runs]),
+        "budget_per_candidate": _joined([label for _, label in budgets]),
+        "budget_minutes_per_candidate": _mean_or_none([minutes for minutes, _ in budgets]),
+        "updates_per_candidate": _mean_or_none([made for made, _ in updates]),
+        "published_updates": _mean_or_none([published for _, published in updates]),
         "seeds": ",".join(str(run.seed) for run in row.runs),
         "runs": ",".join(run.run_id for run in row.runs),
         "data": _joined([_data_source(dataset) for dataset in datasets]),
@@ -337,6 +450,10 @@ DISPLAY_COLUMNS = (
     "over",
     "Real steps to select",
     "Seeds",
+    "Protocol",
+    "Candidates",
+    "Budget / candidate",
+    "Updates / candidate",
     "Data",
     "Generator",
     "Behaviour score",
@@ -347,6 +464,15 @@ DISPLAY_COLUMNS = (
     "Model (min)",
     "Wall vs P3",
 )
+
+
+def _updates_label(made: float | None, published: float | None) -> str:
+    """``41k of 3.0M (1.4%)``: the updates a candidate made against the published count."""
+    if made is None:
+        return MISSING
+    if not published:
+        return _count(made)
+    return f"{_count(made)} of {_count(published)} ({made / published:.1%})"
 
 
 def display_record(row: TableRow) -> dict[str, str]:
@@ -368,6 +494,10 @@ def display_record(row: TableRow) -> dict[str, str]:
                 spread.over,
                 _count(info["selection_real_steps"]),
                 info["seeds"],
+                info["protocol"],
+                info["candidates"],
+                info["budget_per_candidate"],
+                _updates_label(info["updates_per_candidate"], info["published_updates"]),
                 info["data"],
                 info["generator"],
                 _fixed(info["behavior_score"]),
@@ -403,6 +533,12 @@ def csv_record(row: TableRow) -> dict[str, str]:
         "selection_real_steps": _exact(info["selection_real_steps"]),
         "seeds": info["seeds"],
         "runs": info["runs"],
+        "protocol": info["protocol"],
+        "candidates": info["candidates"],
+        "budget_per_candidate": info["budget_per_candidate"],
+        "budget_minutes_per_candidate": _exact(info["budget_minutes_per_candidate"]),
+        "updates_per_candidate": _exact(info["updates_per_candidate"]),
+        "published_updates": _exact(info["published_updates"]),
         "data": info["data"],
         "generator_version": info["generator"],
         "behavior_score": _exact(info["behavior_score"]),
@@ -473,12 +609,17 @@ def latex_table(caption: str, label: str, header: Sequence[str], rows: Sequence[
 
 
 def _matrix(rows: Sequence[TableRow], by_setting_rows: bool) -> tuple[list[str], list[list[str]]]:
-    """The paper's layout: settings x methods (Table 1) or variants x settings (Table 2), cells mean ± std."""
+    """The paper's layout: settings x methods (Table 1) or variants x settings (Table 2), cells mean ± std; a
+    column is a method alone when every row has the same selection rule."""
     settings = sorted({row.setting for row in rows}, key=setting_sort_key)
-    columns = list(dict.fromkeys(row.column_label for row in rows))
+    one_rule = len({row.selection for row in rows}) == 1
+
+    def label_of(row: TableRow) -> str:
+        return row.method if one_rule else row.column_label
+
+    columns = list(dict.fromkeys(label_of(row) for row in rows))
     cells = {
-        (row.setting, row.column_label): f"{_fixed(row.spread.mean)} ± {_fixed(row.spread.std)}"
-        for row in rows
+        (row.setting, label_of(row)): f"{_fixed(row.spread.mean)} ± {_fixed(row.spread.std)}" for row in rows
     }
     setting_names = [setting.label for setting in settings]
     if by_setting_rows:
@@ -487,7 +628,7 @@ def _matrix(rows: Sequence[TableRow], by_setting_rows: bool) -> tuple[list[str],
             key=lambda label: next(
                 (method_sort_key(row.method), SELECTION_ORDER.index(row.selection))
                 for row in rows
-                if row.column_label == label
+                if label_of(row) == label
             ),
         )
         header = ["Dataset", *order]
@@ -501,7 +642,7 @@ def _matrix(rows: Sequence[TableRow], by_setting_rows: bool) -> tuple[list[str],
             key=lambda label: next(
                 (variant_sort_key(row.method), SELECTION_ORDER.index(row.selection))
                 for row in rows
-                if row.column_label == label
+                if label_of(row) == label
             ),
         )
         header = ["Variant", *setting_names]
@@ -529,7 +670,14 @@ def render_score_table(
         f"# {title}\n",
         "_Generated by `p3bench report` from stored evaluations; do not edit by hand._\n",
     ]
-    if rows:
+    if rows and by_setting_rows:  # Table 1: one matrix per selection rule, the headline first
+        parts.append("## At a glance (mean ± std)\n")
+        for selection in SELECTION_ORDER:
+            chosen = [row for row in rows if row.selection == selection]
+            if chosen:
+                header, matrix = _matrix(chosen, by_setting_rows)
+                parts += [f"### {SELECTION_TITLES[selection]}\n", markdown_table(header, matrix)]
+    elif rows:
         header, matrix = _matrix(rows, by_setting_rows)
         parts += ["## At a glance (mean ± std)\n", markdown_table(header, matrix)]
     else:
@@ -560,6 +708,12 @@ def _csv_columns() -> list[str]:
         "selection_real_steps",
         "seeds",
         "runs",
+        "protocol",
+        "candidates",
+        "budget_per_candidate",
+        "budget_minutes_per_candidate",
+        "updates_per_candidate",
+        "published_updates",
         "data",
         "generator_version",
         "behavior_score",
