@@ -106,15 +106,21 @@ def test_terminated_trajectories_cost_nothing(benchmark, threads):
     benchmark.pedantic(model.step, args=quarter, rounds=30, iterations=5, warmup_rounds=3)
 
 
-def test_training_epoch_on_a_million_transitions(benchmark, threads):
+def training_problem(seed: int) -> tuple:
+    """The paper ensemble, its optimizer and one random minibatch per member (``seed`` draws the batch)."""
     config = PRESETS["paper"]
     model = ProbabilisticEnsemble(
         OBSERVATION_DIM, ACTION_DIM, config, generator=torch.Generator().manual_seed(0)
     )
     optimizer = make_optimizer(model, config)
-    generator = torch.Generator().manual_seed(2)
+    generator = torch.Generator().manual_seed(seed)
     inputs = torch.randn(config.members, config.batch_size, OBSERVATION_DIM + ACTION_DIM, generator=generator)
     targets = torch.randn(config.members, config.batch_size, OBSERVATION_DIM + 1, generator=generator)
+    return config, model, optimizer, inputs, targets
+
+
+def test_training_epoch_on_a_million_transitions(benchmark, threads):
+    config, model, optimizer, inputs, targets = training_problem(2)
     seconds = best_time(lambda: training_step(model, optimizer, inputs, targets), 10, rounds=4)
     steps = math.ceil(1_000_000 / config.batch_size)
     benchmark.extra_info.update(
@@ -130,14 +136,7 @@ def test_training_epoch_on_a_million_transitions(benchmark, threads):
 
 
 def test_training_step_reaches_gemm_throughput(benchmark, threads):
-    config = PRESETS["paper"]
-    model = ProbabilisticEnsemble(
-        OBSERVATION_DIM, ACTION_DIM, config, generator=torch.Generator().manual_seed(0)
-    )
-    optimizer = make_optimizer(model, config)
-    generator = torch.Generator().manual_seed(3)
-    inputs = torch.randn(config.members, config.batch_size, OBSERVATION_DIM + ACTION_DIM, generator=generator)
-    targets = torch.randn(config.members, config.batch_size, OBSERVATION_DIM + 1, generator=generator)
+    config, model, optimizer, inputs, targets = training_problem(3)
     gemm_rate, step_time = interleaved_against_gemm(
         lambda: training_step(model, optimizer, inputs, targets), 10, GEMM_SIZE
     )
