@@ -306,6 +306,11 @@ def command_model_train(arguments: argparse.Namespace) -> None:
 
     dataset = load_dataset(arguments.dataset, arguments.size, build_if_missing=True)
     config = get_preset(arguments.preset, **_model_caps(arguments))  # the caps used to be dropped here
+    if arguments.continue_from:
+        from p3bench.dynamics.training import continue_training_from
+
+        directory = continue_training_from(arguments.continue_from, dataset, config, arguments.seed)
+        print(f"continuing the training in {arguments.continue_from} as {directory}")
     trained = load_or_train(dataset, config, seed=arguments.seed, device=arguments.device)
     meta = trained.metadata
     print(f"model of {arguments.dataset} ({len(dataset)} transitions): {trained.directory}")
@@ -1127,6 +1132,13 @@ def build_parser() -> argparse.ArgumentParser:
     model_train.add_argument("--seed", type=SEED, default=0)
     model_train.add_argument("--preset", default="paper", help="paper (Table 3), quick or lineage")
     model_train.add_argument("--device", default="cpu")
+    model_train.add_argument(
+        "--continue-from",
+        metavar="DIR",
+        default=None,
+        help="start from the checkpoint of an interrupted training of the same recipe under other stopping "
+        "fields (e.g. the full 10%% holdout before max_holdout); early stopping starts afresh on this holdout",
+    )
     _add_model_caps(model_train)
     model_train.set_defaults(function=command_model_train, writes_home=True)
     model.add_parser("info", help="cached models with holdout metrics").set_defaults(

@@ -36,7 +36,13 @@ from p3bench import paths
 from p3bench.baselines import BASELINES
 from p3bench.baselines.config import GRID_FIELDS, candidate_grid
 from p3bench.common.files import atomic_path, read_json
-from p3bench.common.workers import POLL_SECONDS, check_spawn_allowed, describe_exit, worker_count
+from p3bench.common.workers import (
+    POLL_SECONDS,
+    check_spawn_allowed,
+    describe_exit,
+    start_ignoring_interrupts,
+    worker_count,
+)
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.curves import CURVES_FILE, DEFAULT_CURVE_EPISODES
 from p3bench.evaluation.run import EVALUATION_FILE
@@ -709,7 +715,7 @@ def _run_locally(
                 process = context.Process(
                     target=_chain_process, args=(spec, sender), name=f"p3bench-sweep-{spec.cell}", daemon=True
                 )
-                process.start()
+                start_ignoring_interrupts(process)
                 sender.close()  # the child holds the only sending end: its death is an EOF here
                 running[spec.cell] = (process, receiver)
                 table.update(spec.cell, "starting")

@@ -384,6 +384,65 @@ def test_interrupted_training_resumes_to_the_same_model(monkeypatch: pytest.Monk
     assert [entry.state for entry in list_models()] == ["trained"]
 
 
+def test_the_holdout_is_capped_and_a_smaller_cap_holds_out_a_subset():
+    ratio_only = replace(TINY, max_holdout=None)
+    train_rows, holdout_rows = training._split(4000, ratio_only, seed=3)
+    assert len(holdout_rows) == 400 and len(train_rows) == 3600
+    assert np.union1d(train_rows, holdout_rows).tolist() == list(range(4000))
+    _, capped = training._split(4000, replace(TINY, max_holdout=50), seed=3)
+    assert len(capped) == 50 and np.isin(capped, holdout_rows).all()
+    assert len(training._split(4000, replace(TINY, max_holdout=5000), seed=3)[1]) == 400
+    assert PRESETS["paper"].max_holdout == 5000  # MBPO / MOPO's max_logging
+    with pytest.raises(P3BenchError, match="max_holdout=0"):
+        EnsembleConfig(max_holdout=0)
+
+
+def test_keys_of_trainings_from_before_max_holdout_are_unchanged():
+    import hashlib
+    import json
+
+    fields = replace(TINY, max_holdout=None).to_dict()
+    del fields["max_holdout"]
+    payload = {"dataset": "h", "config": fields, "seed": 0, "version": training.TRAINING_VERSION}
+    old_key = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+    assert training.model_key("h", replace(TINY, max_holdout=None), 0) == old_key
+    assert training.model_key("h", replace(TINY, max_holdout=50), 0) != old_key
+
+
+def test_a_training_continues_under_a_smaller_holdout(monkeypatch: pytest.MonkeyPatch):
+    dataset = linear_dataset(1500)
+    source_config = replace(TINY, max_holdout=None, max_epochs=6, patience=100)
+    original = training._save_checkpoint
+
+    def interrupted(path, payload):
+        original(path, payload)
+        if payload["epoch"] == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(training, "_save_checkpoint", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        load_or_train(dataset, source_config, seed=1, progress=False)
+    monkeypatch.setattr(training, "_save_checkpoint", original)
+    source = training.model_directory(dataset, source_config, 1)
+    config = replace(source_config, max_holdout=50)
+    with pytest.raises(P3BenchError, match="differs from this one in learning_rate"):
+        training.continue_training_from(source, dataset, replace(config, learning_rate=1e-2), seed=1)
+    with pytest.raises(P3BenchError, match="not a training of this dataset at seed 2"):
+        training.continue_training_from(source, dataset, config, seed=2)
+    with pytest.raises(P3BenchError, match="holds no training checkpoint"):
+        training.continue_training_from(source.parent / "missing", dataset, config, seed=1)
+    directory = training.continue_training_from(source, dataset, config, seed=1)
+    assert directory == training.model_directory(dataset, config, 1) != source
+    with pytest.raises(P3BenchError, match="already holds this training"):
+        training.continue_training_from(source, dataset, config, seed=1)
+    continued = load_or_train(dataset, config, seed=1, progress=False)
+    metadata = continued.metadata
+    assert metadata["holdout_size"] == 50 and metadata["epochs"] == 6
+    assert metadata["continued_from"]["epoch"] == 3 and metadata["continued_from"]["holdout_size"] == 150
+    assert metadata["continued_from"]["key"] == training.model_key(dataset.content_hash(), source_config, 1)
+    assert len(metadata["history"]) == 6  # the source's three epochs, then this training's three
+
+
 def test_a_checkpoint_with_one_optimizer_group_per_layer_still_resumes():
     """Checkpoints written when each layer's weight had its own Adam group load into the single group."""
     model = bounded_model()

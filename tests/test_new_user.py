@@ -204,7 +204,8 @@ def test_ctrl_c_during_a_build_prints_one_line_and_no_worker_traceback(tmp_path)
     )
     try:
         _wait_for_children(process.pid, 2)
-        time.sleep(1.5)
+        # at once, while the workers are still importing (before they could ignore SIGINT themselves): the
+        # window in which each used to print a KeyboardInterrupt or BrokenPipeError traceback
         os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C sends: the whole group
         _, err = process.communicate(timeout=30)
     finally:

@@ -103,6 +103,24 @@ def describe_exit(code: int | None) -> str:
     return f"exited with code {code}"
 
 
+def start_ignoring_interrupts(process: multiprocessing.process.BaseProcess) -> None:
+    """``process.start()`` with Ctrl-C blocked in the child from its first instruction.
+
+    A spawned child only reaches its own ``signal.signal(SIGINT, SIG_IGN)`` after importing torch, gymnasium
+    and the rest (seconds on a busy machine); a Ctrl-C in that window, which the terminal sends to the whole
+    process group, printed a ``KeyboardInterrupt`` (or, once the parent had gone, ``BrokenPipeError``)
+    traceback per worker. A blocked signal mask survives ``fork`` and ``exec`` and Python does not unblock it,
+    so the child never takes SIGINT (the parent ends it); the parent blocks SIGINT only while it starts the
+    child and then restores its mask, so a Ctrl-C in that moment is delivered to it then, not lost (ignoring
+    instead of blocking would drop it).
+    """
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        process.start()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 def _serve(
     function: Callable[..., Any],
     initializer: Callable[..., None] | None,
@@ -170,7 +188,7 @@ def run_tasks(
     results: dict[int, Any] = {}
     try:
         for process in processes:
-            process.start()
+            start_ignoring_interrupts(process)
         while len(results) < len(tasks):
             try:
                 index, status, payload = result_queue.get(timeout=POLL_SECONDS)

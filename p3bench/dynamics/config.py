@@ -32,6 +32,12 @@ class EnsembleConfig:
     :param batch_size: minibatch size per member (Table 3: 256).
     :param holdout_ratio: fraction of transitions held out for elite selection and early stopping
         (Table 3: 0.1).
+    :param max_holdout: at most this many transitions are held out (MBPO's and MOPO's ``max_logging``: the
+        holdout is ``min(holdout_ratio * n, 5000)`` in the code the paper's Table 3 comes from; OfflineRL-Kit
+        uses 1000). ``None`` holds out the full ratio. It decides when early stopping fires: on 100k held-out
+        1M-dataset transitions the mean MSE is smooth enough that a steady 0.2%/epoch gain keeps resetting the
+        5-epoch patience for hundreds of epochs (``reports/model_convergence/``); on 5000 the rule stops
+        once the gain is within the holdout's own epoch-to-epoch noise, as in the lineage.
     :param patience: stop after this many epochs in which no member improved its holdout MSE
         (not in the paper; MBPO / MOPO use 5).
     :param improvement_threshold: a relative holdout improvement larger than this counts (MBPO / MOPO: 1%).
@@ -51,6 +57,7 @@ class EnsembleConfig:
     weight_decay: float | tuple[float, ...] = 1e-5
     batch_size: int = 256
     holdout_ratio: float = 0.1
+    max_holdout: int | None = 5000
     patience: int = 5
     improvement_threshold: float = 0.01
     max_epochs: int | None = None
@@ -78,6 +85,11 @@ class EnsembleConfig:
             )
         if not 0.0 < self.holdout_ratio < 1.0:
             raise P3BenchError(f"holdout_ratio={self.holdout_ratio} must lie in (0, 1).", "use e.g. 0.1.")
+        if self.max_holdout is not None and self.max_holdout < 1:
+            raise P3BenchError(
+                f"max_holdout={self.max_holdout} must be a positive number of transitions.",
+                "use e.g. 5000 (MBPO / MOPO), or None for the full holdout_ratio.",
+            )
 
     def layer_weight_decay(self) -> tuple[float, ...]:
         """The weight decay of every layer, input to output."""

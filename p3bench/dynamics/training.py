@@ -2,7 +2,8 @@
 
 Recipe (Table 3, and the MBPO / MOPO lineage where the paper is silent):
 
-1. hold out ``holdout_ratio`` of the transitions (a seeded permutation); inputs ``[s, a]`` and targets
+1. hold out ``holdout_ratio`` of the transitions, at most ``max_holdout`` (a seeded permutation's first rows, so
+   a smaller cap holds out a subset of a larger one's holdout); inputs ``[s, a]`` and targets
    ``[s' - s, r]`` are standardized with the training split's statistics;
 2. each member draws its own bootstrap resample of the training split once, reshuffled every epoch; one epoch
    is one pass of ``ceil(n_train / batch_size)`` minibatches, every member stepping on its own minibatch in the
@@ -29,7 +30,7 @@ import math
 import re
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -95,7 +96,10 @@ def transition_arrays(dataset: OfflineDataset) -> tuple[np.ndarray, np.ndarray]:
 
 def model_key(dataset_hash: str, config: EnsembleConfig, seed: int) -> str:
     """The cache key of a training: SHA-256 of the dataset content hash, the config, the seed and the recipe."""
-    payload = {"dataset": dataset_hash, "config": config.to_dict(), "seed": seed, "version": TRAINING_VERSION}
+    fields = config.to_dict()
+    if fields["max_holdout"] is None:  # trainings from before the field existed held out the full ratio
+        del fields["max_holdout"]
+    payload = {"dataset": dataset_hash, "config": fields, "seed": seed, "version": TRAINING_VERSION}
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
@@ -117,6 +121,8 @@ def _check_dimensions(model: ProbabilisticEnsemble, dataset: OfflineDataset, sou
 
 def _split(length: int, config: EnsembleConfig, seed: int) -> tuple[np.ndarray, np.ndarray]:
     holdout = max(1, int(round(config.holdout_ratio * length)))
+    if config.max_holdout is not None:
+        holdout = min(holdout, config.max_holdout)
     if length - holdout < 2:
         raise P3BenchError(
             f"A dataset of {length} transitions is too small to train a dynamics ensemble.",
@@ -274,6 +280,7 @@ def train_ensemble(
     best = torch.full((config.members,), math.inf)
     shuffle = np.random.default_rng([seed, 3])
     epoch, epochs_since_update, elapsed, history, resumed_from = 0, 0, 0.0, [], []
+    continued_from: dict[str, Any] | None = None
 
     checkpoint_path = directory / CHECKPOINT_FILE if directory is not None else None
     if checkpoint_path is not None and checkpoint_path.exists():
@@ -289,6 +296,7 @@ def train_ensemble(
             epoch, epochs_since_update = state["epoch"], state["epochs_since_update"]
             elapsed, history = state["elapsed"], state["history"]
             resumed_from = [*state["resumed_from"], epoch]
+            continued_from = state.get("continued_from")
 
     steps_per_epoch = math.ceil(len(train_rows) / config.batch_size)
     stopped_by = _stop_reason(config, epoch, epochs_since_update, elapsed)
@@ -329,6 +337,8 @@ def train_ensemble(
                     checkpoint_path,
                     {
                         "key": key,
+                        "config": config.to_dict(),
+                        "continued_from": continued_from,
                         "model": model.checkpoint(),
                         "optimizer": optimizer.state_dict(),
                         "snapshot": [tensor.cpu() for tensor in snapshot],
@@ -370,6 +380,7 @@ def train_ensemble(
         "stopped_by": stopped_by,
         "wall_time_s": elapsed,
         "resumed_from_epoch": resumed_from,
+        "continued_from": continued_from,
         "uncertainty_error_spearman": uncertainty_error_correlation(model, holdout_inputs, holdout_targets),
         "card": model_card(model, dataset, holdout_rows, holdout_inputs, holdout_targets, seed),
         "history": history,
@@ -442,6 +453,101 @@ def load_or_train(
         return load_model(directory, device, dataset)
     directory.mkdir(parents=True, exist_ok=True)
     return train_ensemble(dataset, config, seed, device, directory, progress)
+
+
+#: Fields a training may change when it continues another's checkpoint (:func:`continue_training_from`): they
+#: decide only which rows are held out and when training stops, not what one epoch does to the weights.
+CONTINUABLE_FIELDS = ("max_holdout", "patience", "improvement_threshold", "max_epochs", "max_minutes")
+
+
+def continue_training_from(
+    source: str | Path,
+    dataset: OfflineDataset,
+    config: EnsembleConfig | None = None,
+    seed: int = 0,
+) -> Path:
+    """Seed the training of ``(dataset, config, seed)`` with the weights and optimizer state of the interrupted
+    training in ``source``, which ran the same recipe under other stopping fields (:data:`CONTINUABLE_FIELDS`,
+    e.g. a larger holdout). Returns the new model directory; :func:`load_or_train` then resumes it.
+
+    The new holdout must be a subset of the source's holdout, so that early stopping is judged on rows neither
+    training ever fitted: with the same seed and ratio, a smaller ``max_holdout`` keeps the first rows of the same
+    permutation. The per-member best MSE and the patience counter start afresh on the new holdout; the source's
+    key, epoch and config are recorded as ``continued_from`` in the checkpoint and in the final metadata.
+    """
+    config = config or EnsembleConfig()
+    source = Path(source)
+    source_path = source / CHECKPOINT_FILE if source.is_dir() else source
+    if not source_path.is_file():
+        raise P3BenchError(
+            f"{source} holds no training checkpoint ({CHECKPOINT_FILE}).",
+            "pass the directory of an interrupted training (see 'p3bench model info').",
+        )
+    state = torch.load(source_path, map_location="cpu", weights_only=False)
+    source_config = _source_config(state, dataset, config, seed, source)
+    differing = sorted(
+        name
+        for name, value in config.to_dict().items()
+        if source_config.to_dict().get(name) != value and name not in CONTINUABLE_FIELDS
+    )
+    if differing:
+        raise P3BenchError(
+            f"The training in {source} differs from this one in {', '.join(differing)}, which change the weights.",
+            f"continue only trainings that differ in {', '.join(CONTINUABLE_FIELDS)}; train the others anew.",
+        )
+    source_key = model_key(dataset.content_hash(), source_config, seed)
+    _, old_holdout = _split(len(dataset), source_config, seed)
+    _, new_holdout = _split(len(dataset), config, seed)
+    if not np.isin(new_holdout, old_holdout).all():
+        raise P3BenchError(
+            "This training's holdout is not a subset of the source's, so early stopping would be judged on rows "
+            "the source trained on.",
+            "keep the seed and holdout_ratio, and a max_holdout no larger than the source's holdout.",
+        )
+    directory = model_directory(dataset, config, seed)
+    if (directory / METADATA_FILE).exists() or (directory / CHECKPOINT_FILE).exists():
+        raise P3BenchError(
+            f"{directory} already holds this training.", "resume it with 'p3bench model train' instead."
+        )
+    directory.mkdir(parents=True, exist_ok=True)
+    _save_checkpoint(
+        directory / CHECKPOINT_FILE,
+        {
+            **state,
+            "key": model_key(dataset.content_hash(), config, seed),
+            "best": torch.full((config.members,), math.inf),
+            "epochs_since_update": 0,
+            "continued_from": {
+                "key": source_key,
+                "epoch": state["epoch"],
+                "config": source_config.to_dict(),
+                "holdout_size": len(old_holdout),
+            },
+        },
+    )
+    return directory
+
+
+def _source_config(
+    state: dict[str, Any], dataset: OfflineDataset, config: EnsembleConfig, seed: int, source: Path
+) -> EnsembleConfig:
+    """The config of the checkpointed training: stored in it, or (checkpoints written before configs were
+    stored) ``config`` with the stopping fields at their defaults before :attr:`EnsembleConfig.max_holdout`
+    existed, accepted only if it reproduces the checkpoint's key."""
+    if state.get("config") is not None:
+        candidates = [EnsembleConfig.from_dict(state["config"])]
+    else:
+        candidates = [
+            replace(config, max_holdout=None),
+            replace(config, max_holdout=None, max_epochs=None, max_minutes=None),
+        ]
+    for candidate in candidates:
+        if model_key(dataset.content_hash(), candidate, seed) == state.get("key"):
+            return candidate
+    raise P3BenchError(
+        f"The checkpoint in {source} is not a training of this dataset at seed {seed} with this recipe.",
+        "pass the dataset, seed and preset it was trained with.",
+    )
 
 
 def list_models() -> list[ModelEntry]:

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from p3bench.common.workers import check_spawn_allowed, describe_exit, worker_count
+from p3bench.common.workers import check_spawn_allowed, describe_exit, start_ignoring_interrupts, worker_count
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.rollouts import default_workers
 from p3bench.errors import P3BenchError
@@ -174,7 +174,7 @@ class _WorkerShard:
     def __init__(self, context: multiprocessing.context.SpawnContext, *arguments: Any) -> None:
         self.connection, child = context.Pipe()
         self.process = context.Process(target=serve, args=(child, *arguments), daemon=True)
-        self.process.start()
+        start_ignoring_interrupts(self.process)
         child.close()
 
     def send(self, message: tuple[Any, ...]) -> None:
