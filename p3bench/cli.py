@@ -463,10 +463,12 @@ def _match_p3(arguments: argparse.Namespace, overrides: dict) -> dict | None:
     and sets ``budget_minutes`` in ``overrides``."""
     if arguments.match_p3 is None:
         return None
-    from p3bench.pipeline import matched_minutes, p3_learner_reference
-    from p3bench.runs import run_directory, run_id
+    from p3bench.pipeline import learner_id, matched_minutes, p3_learner_reference
+    from p3bench.runs import run_directory
 
-    p3_run = run_id("p3", arguments.dataset, arguments.preset, arguments.seed, arguments.size)
+    p3_run = learner_id(
+        "p3", arguments.dataset, arguments.preset, arguments.seed, arguments.size, {}, _model_caps(arguments)
+    )
     reference = p3_learner_reference(run_directory(p3_run))
     overrides["budget_minutes"] = matched_minutes(reference, arguments.match_p3)
     return {**reference, "multiple": float(arguments.match_p3)}

@@ -85,7 +85,7 @@ def run_learner(
     """
     overrides = dict(overrides or {})
     check_learner(algorithm, dataset_name, preset, seed, device, overrides)
-    identifier = learner_id(algorithm, dataset_name, preset, seed, dataset_size, overrides)
+    identifier = learner_id(algorithm, dataset_name, preset, seed, dataset_size, overrides, model_overrides)
     directory = run_directory(identifier)
     checkpoint = directory / "checkpoint.pt"
     status = read_record(directory).get("status") if (directory / RUN_RECORD).exists() else None
@@ -110,6 +110,16 @@ def run_learner(
     )
     return learner_stage(
         LearnerInput(
-            algorithm, data, model, preset, seed, device, resume, dataset_size, overrides, budget_reference
+            algorithm,
+            data,
+            model,
+            preset,
+            seed,
+            device,
+            resume,
+            dataset_size,
+            overrides,
+            budget_reference,
+            dict(model_overrides or {}),
         )
     )

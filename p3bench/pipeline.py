@@ -237,14 +237,31 @@ def learner_id(
     seed: int,
     dataset_size: int | None,
     overrides: Mapping[str, Any],
+    model_overrides: Mapping[str, Any] | None = None,
 ) -> str:
-    """The run id of a learner in a chain (a baseline's sweep choice, P3's ablation or step rule is part of it)."""
+    """The run id of a learner in a chain (a baseline's sweep choice, P3's ablation or step rule is part of it,
+    and for a model-based learner a model that is not the preset's: :func:`model_suffix`)."""
     identifier = run_id(algorithm, dataset_name, preset, seed, dataset_size)
-    return identifier + (
+    identifier += (
         variant_suffix(overrides, algorithm, dataset_name)
         if algorithm in BASELINES
         else p3_variant_suffix(overrides)
     )
+    return identifier + (model_suffix(model_overrides or {}) if needs_model(algorithm) else "")
+
+
+def model_suffix(model_overrides: Mapping[str, Any]) -> str:
+    """``-model-e70`` for an ensemble capped at 70 epochs (``-model-m30``: 30 minutes; other fields by name), so
+    that a run on a capped model never resumes, or stands in the table for, the run on the preset's model."""
+    labels = {"max_epochs": "e", "max_minutes": "m"}
+    parts = [
+        f"{labels.get(key, key.replace('_', '-'))}{value:g}"
+        if isinstance(value, int | float) and not isinstance(value, bool)
+        else f"{key.replace('_', '-')}-{value}"
+        for key, value in sorted(model_overrides.items())
+        if value is not None
+    ]
+    return "-model-" + "-".join(parts) if parts else ""
 
 
 def needs_model(algorithm: str) -> bool:
@@ -273,11 +290,18 @@ class LearnerInput:
     dataset_size: int | None = None
     overrides: Mapping[str, Any] = field(default_factory=dict)
     budget_reference: Mapping[str, Any] | None = None
+    model_overrides: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def identifier(self) -> str:
         return learner_id(
-            self.algorithm, self.data.name, self.preset, self.seed, self.dataset_size, self.overrides
+            self.algorithm,
+            self.data.name,
+            self.preset,
+            self.seed,
+            self.dataset_size,
+            self.overrides,
+            self.model_overrides,
         )
 
     @property

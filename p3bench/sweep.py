@@ -144,6 +144,7 @@ class ChainSpec:
                 self.seed,
                 self.size,
                 self.learner_overrides(algorithm),
+                self.model_overrides,
             )
             for algorithm in self.algorithms
         }
@@ -245,6 +246,7 @@ def _run_stages(
             spec.size,
             overrides,
             budget_reference,
+            dict(spec.model_overrides),
         )
         directory = learner_input.directory
         start = _timed(f"{algorithm} learner", report)

@@ -645,7 +645,7 @@ def test_run_dispatches_baselines_with_record_pool_objectives_and_resume(tmp_pat
         model_overrides=caps,
     )
     record = read_json(morel.directory / "run.json")
-    assert morel.directory.name == "morel-hopper-medium_at_d4rl-quick-s0-sweep"
+    assert morel.directory.name == "morel-hopper-medium_at_d4rl-quick-s0-sweep-model-e2"
     assert record["status"] == "complete" and record["config"]["sweep"] == [1.0, 5.0]
     assert record["dataset"]["content_hash"] and record["package_versions"]["stable-baselines3"]
     assert record["budget"]["real_steps"] == 0 and record["budget"]["model_steps"] > 0

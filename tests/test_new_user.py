@@ -287,13 +287,13 @@ def test_a_failed_run_is_recorded_as_failed_and_a_complete_one_points_to_eval(
         patch.setattr(ParetoPolicyPool, "run", broken)
         with pytest.raises(RuntimeError):
             run_learner("p3", "hopper-random", "quick", seed=0, **arguments)
-    record = read_json(p3bench_home / "runs" / "p3-hopper-random-quick-s0-n600" / "run.json")
+    record = read_json(p3bench_home / "runs" / "p3-hopper-random-quick-s0-n600-model-e1" / "run.json")
     assert record["status"] == "failed" and "the learner broke" in record["error"]
     outcome = run_learner("p3", "hopper-random", "quick", seed=0, **arguments)
     assert outcome.record["status"] == "complete"
     with pytest.raises(P3BenchError, match="already complete") as error:
         run_learner("p3", "hopper-random", "quick", seed=0, **arguments)
-    assert "p3bench eval p3-hopper-random-quick-s0-n600" in str(error.value)
+    assert "p3bench eval p3-hopper-random-quick-s0-n600-model-e1" in str(error.value)
 
 
 # --- item 7: model caps --------------------------------------------------------------------------------------

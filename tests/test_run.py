@@ -173,7 +173,8 @@ def test_ablations_and_the_step_rule_reach_the_config_the_record_and_the_run_id(
     # neither resumes nor is refused by the default run: each has its own id, directory and checkpoint
     ablated = tiny_run(**ABLATIONS["no-rank-shaping"], step_rule="ars")
     assert ablated.directory != default.directory
-    assert ablated.record["run_id"] == default.record["run_id"] + "-no-rank-shaping-step-ars"
+    assert default.record["run_id"] == "p3-hopper-random-quick-s0-n600-model-e2"  # the model is capped
+    assert ablated.record["run_id"] == "p3-hopper-random-quick-s0-n600-no-rank-shaping-step-ars-model-e2"
     recorded = read_json(ablated.directory / "run.json")["config"]
     assert recorded["rank_shaping"] is False and recorded["step_rule"] == "ars"
     assert read_json(default.directory / "run.json")["config"]["step_rule"] == "paper"
@@ -187,6 +188,25 @@ def test_every_ablation_and_step_rule_names_its_own_run_id():
     assert variant_suffix({"rank_shaping": True, "pareto_extension": True}) == ""  # defaults name nothing
     assert variant_suffix({"behavior_cloning": False, "step_rule": "ars"}) == "-no-bc-step-ars"
     assert variant_suffix({"guided_candidate_every": 10}) == "-candidates10"
+
+
+def test_a_run_on_a_capped_model_has_its_own_run_id():
+    from p3bench.pipeline import learner_id
+
+    plain = learner_id("p3", "halfcheetah-random", "paper", 0, None, {"step_rule": "ars"})
+    assert plain == "p3-halfcheetah-random-paper-s0-step-ars"
+    capped = learner_id(
+        "p3", "halfcheetah-random", "paper", 0, None, {"step_rule": "ars"}, {"max_epochs": 70}
+    )
+    assert capped == plain + "-model-e70"
+    assert learner_id(
+        "mopo", "hopper-random", "paper", 1, None, {}, {"max_minutes": 30, "max_epochs": None}
+    ) == ("mopo-hopper-random-paper-s1-model-m30")
+    # a model-free learner does not use the model: its id does not change
+    assert (
+        learner_id("td3bc", "hopper-random", "paper", 0, None, {}, {"max_epochs": 70})
+        == "td3bc-hopper-random-paper-s0"
+    )
 
 
 @pytest.mark.parametrize("algorithm", ["mopo", "morel", "td3bc", "bc"])

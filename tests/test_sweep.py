@@ -54,7 +54,8 @@ OVERRIDES = {"p3": TINY, "td3bc": {**BASELINE_TINY, "updates": 30}, "bc": {**BAS
 CELLS = ("hopper-random-s0", "hopper-random-s1")
 P3_MULTIPLE = 30.0
 #: The learners' run ids in a tiny cell: TD3+BC runs its candidate grid, at 30 times P3's wall clock.
-SUFFIXES = {"p3": "", "td3bc": f"-grid-p3x{P3_MULTIPLE:g}", "bc": f"-p3x{P3_MULTIPLE:g}"}
+#: Run-id suffixes: P3's model is capped at 2 epochs (``-model-e2``); the model-free learners' ids ignore the cap.
+SUFFIXES = {"p3": "-model-e2", "td3bc": f"-grid-p3x{P3_MULTIPLE:g}", "bc": f"-p3x{P3_MULTIPLE:g}"}
 requires_ray = pytest.mark.skipif(
     importlib.util.find_spec("ray") is None,
     reason="Ray is not installed (pip install -e '.[ray]'; CI installs it, as the README's set-up line says)",
@@ -220,13 +221,13 @@ def test_a_local_sweep_writes_every_cell_a_rerun_skips_them_and_report_reads_the
         assert len(curves["snapshots"]) == len(
             read_json(local_results / run / "snapshots" / "pool.json")["entries"]
         )
-    p3 = read_json(local_results / "p3-hopper-random-quick-s0-n2000" / "run.json")
+    p3 = read_json(local_results / "p3-hopper-random-quick-s0-n2000-model-e2" / "run.json")
     td3bc = read_json(local_results / f"td3bc-hopper-random-quick-s0-n2000{SUFFIXES['td3bc']}" / "run.json")
     # every candidate of the grid got its own P3_MULTIPLE x P3's learner wall clock on the same data and seed
     assert td3bc["config"]["sweep"] == list(TD3BC_SWEEP) and td3bc["config"]["budget_scope"] == "candidate"
     seconds = p3["budget"]["learner_wall_seconds"]
     assert td3bc["budget"]["budget_minutes_by_policy"] == [pytest.approx(P3_MULTIPLE * seconds / 60)] * 3
-    assert td3bc["budget"]["matched_to"]["run"] == "p3-hopper-random-quick-s0-n2000"
+    assert td3bc["budget"]["matched_to"]["run"] == "p3-hopper-random-quick-s0-n2000-model-e2"
     for cell in CELLS:
         assert "Traceback" not in (local_results / "logs" / f"{cell}.log").read_text()
         rows = read_json(local_results / "cells" / f"{cell}-quick.json")["rows"]
