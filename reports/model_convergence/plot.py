@@ -37,6 +37,10 @@ def main(paths: list[str]) -> None:
         else:
             state = torch.load(path, map_location="cpu", weights_only=False)
             name = path.parent.name
+            if state.get("config", {}).get(
+                "max_holdout"
+            ):  # the holdout of a checkpoint that records its config
+                state["holdout_size"] = state["config"]["max_holdout"]
         mse = [float(row["holdout_mse"]) for row in state["history"]]
         drops = [100 * (a - b) / a for a, b in zip(mse, mse[1:], strict=False)]
         continued = state.get("continued_from")
@@ -55,13 +59,14 @@ def main(paths: list[str]) -> None:
     for name, record in records.items():
         mse = record["holdout_mse"]
         start = record["continued_from"]["epoch"] if record["continued_from"] else 0
-        label = f"{name.rsplit('-', 1)[0]} ({record['stopped_by'] or 'not stopped'})"
+        holdout = f"{record['holdout_size']} rows" if record["holdout_size"] else "10%"
+        label = f"{name.rsplit('-', 1)[0]}: {holdout} holdout, {record['stopped_by'] or 'not stopped'}"
         axis.plot(range(start + 1, len(mse) + 1), mse[start:], label=label)
         if start:
             axis.plot([start + 1], [mse[start]], "o", color=axis.lines[-1].get_color())
     axis.set(xlabel="epoch", ylabel="holdout MSE (standardized, mean over members)", yscale="log")
     axis.set_title("paper ensemble (Table 3, lr 1e-4) towards early stopping")
-    axis.legend()
+    axis.legend(fontsize=7)
     figure.tight_layout()
     figure.savefig(HERE / "holdout_mse.png", dpi=120)
 
