@@ -40,6 +40,7 @@ def write_run(
     generator: int = 1,
     entry_values: list[dict] | None = None,
     curves: list[dict] | None = None,
+    model: dict | None = None,
 ) -> Path:
     """A run directory with run.json, pool.json and evaluation.json of known per-episode scores ``[M][E]``
     (``entry_values``: per-policy entry fields; ``curves``: the snapshot rows of a curves.json)."""
@@ -70,6 +71,7 @@ def write_run(
                 "model_wall_seconds": 30.0,
                 **(budget or {}),
             },
+            **({"model": model} if model is not None else {}),
         },
     )
     entries = [
@@ -213,6 +215,33 @@ def test_every_row_says_whether_it_had_p3s_wall_clock_budget(runs: Path):
     assert verdicts[("TD3+BC", "held-out")] == "matched/no P3 run"
     ablations = {row.method: row.wall_budget for row in table_2_rows(results)}
     assert ablations["P3: no StateNorm"] == "matched"
+
+
+def test_every_row_says_how_its_model_was_trained(tmp_path: Path):
+    runs = tmp_path / "runs"
+    stopped = {
+        "epochs": 107,
+        "stopped_by": "early_stopping",
+        "holdout_mse": [0.01, 0.02, 0.06],
+        "elites": [0, 1],
+    }
+    write_run(
+        runs, "p3-hopper-random-quick-s0", [[1.0] * 4], model={**stopped, "uncertainty_error_spearman": 0.9}
+    )
+    capped = {"epochs": 16, "stopped_by": "max_epochs", "holdout_mse": [0.03], "elites": [0]}
+    write_run(runs, "p3-hopper-random-quick-s1", [[1.0] * 4], seed=1, model=capped)
+    write_run(runs, "td3bc-hopper-random-quick-s0", [[1.0] * 4], algorithm="td3bc", config={})
+    results, _ = collect_results([], runs)
+    write_report(results, tmp_path / "out")
+    rows = {(row["method"], row["selection"]): row for row in _csv_rows(tmp_path / "out" / "table1.csv")}
+    p3 = rows[("P3", "held-out")]
+    # two seeds, one early-stopped and one capped: both labels, the elites' MSE averaged (0.015 and 0.03)
+    assert p3["model_training"] == "107 ep, early stop/16 ep, capped"
+    assert float(p3["model_holdout_mse"]) == pytest.approx(0.0225)
+    assert float(p3["model_u_error_spearman"]) == pytest.approx(0.9)
+    td3bc = rows[("TD3+BC", "held-out")]
+    assert (td3bc["model_training"], td3bc["model_holdout_mse"]) == ("–", "")
+    assert "16 ep, capped" in (tmp_path / "out" / "table1.md").read_text()
 
 
 def test_table_1_rows_numbers_and_provenance_by_hand(runs: Path, tmp_path: Path):

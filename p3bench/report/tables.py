@@ -82,7 +82,10 @@ SCORE_CAPTION = (
     "wall-clock limit (compute-matched xN: N times P3's learner wall clock on the same data and seed; a grid "
     "of 3 at x1 costs 3 P3 runs). Updates / candidate: the mean updates a candidate made, against the published "
     "count (P3: its T against Table 4's). Learner / model: the run's wall time in minutes learning (all its "
-    "candidates), and training (or, cached, loading) its dynamics model. Wall vs P3: each candidate's wall time "
+    "candidates), and training (or, cached, loading) its dynamics model. Model training: the ensemble's epochs "
+    "and what stopped it (early stop: the paper's rule; capped: an epoch or minute cap, so not trained to "
+    "convergence); its elites' holdout MSE (standardized units) and Spearman(u, error) on its holdout (– for a "
+    "model-free learner). Wall vs P3: each candidate's wall time "
     "against P3's learner on the same data and seed: matched (every candidate at least P3's), finished its "
     "updates first (stopped by its own update budget in less time) or unmatched (its share of P3's)."
 )
@@ -395,6 +398,23 @@ def candidate_updates(result: RunResult) -> tuple[float | None, float | None]:
     return mean, None if published is None else float(published)
 
 
+def model_training_label(model: dict[str, Any] | None) -> str | None:
+    """``107 ep, early stop`` or ``70 ep, capped``: how the run's dynamics model was trained (issue 16, item 5:
+    a reader must see which rows stand on a model trained to the paper's early stopping); ``None`` for a
+    model-free learner."""
+    if not model or model.get("epochs") is None:
+        return None
+    stopped = {"early_stopping": "early stop", "max_epochs": "capped", "max_minutes": "capped (min)"}
+    return f"{model['epochs']} ep, {stopped.get(model.get('stopped_by'), str(model.get('stopped_by')))}"
+
+
+def _elite_holdout_mse(model: dict[str, Any] | None) -> float | None:
+    if not model or not model.get("holdout_mse"):
+        return None
+    elites = len(model.get("elites") or []) or len(model["holdout_mse"])
+    return float(np.mean(model["holdout_mse"][:elites]))
+
+
 def provenance(row: TableRow) -> dict[str, Any]:
     """The row's provenance and budget, averaged over its runs (numbers) or joined (labels)."""
     records = [run.record for run in row.runs]
@@ -419,6 +439,11 @@ def provenance(row: TableRow) -> dict[str, Any]:
         "learning_real_steps": _mean_or_none([_budget_value(record, "real_steps") for record in records]),
         "learner_minutes": _mean_or_none([_minutes(record, "learner_wall_seconds") for record in records]),
         "model_minutes": _mean_or_none([_minutes(record, "model_wall_seconds") for record in records]),
+        "model_training": _joined([model_training_label(record.get("model")) for record in records]),
+        "model_holdout_mse": _mean_or_none([_elite_holdout_mse(record.get("model")) for record in records]),
+        "model_u_error_spearman": _mean_or_none(
+            [(record.get("model") or {}).get("uncertainty_error_spearman") for record in records]
+        ),
     }
 
 
@@ -462,6 +487,9 @@ DISPLAY_COLUMNS = (
     "Learning real steps",
     "Learner (min)",
     "Model (min)",
+    "Model training",
+    "Model holdout MSE",
+    "Spearman(u, error)",
     "Wall vs P3",
 )
 
@@ -506,6 +534,9 @@ def display_record(row: TableRow) -> dict[str, str]:
                 _count(info["learning_real_steps"]),
                 _fixed(info["learner_minutes"]),
                 _fixed(info["model_minutes"]),
+                info["model_training"],
+                _fixed(info["model_holdout_mse"], 4),
+                _fixed(info["model_u_error_spearman"], 2),
                 row.wall_budget,
             ),
             strict=True,
@@ -547,6 +578,9 @@ def csv_record(row: TableRow) -> dict[str, str]:
         "learning_real_steps": _exact(info["learning_real_steps"]),
         "learner_minutes": _exact(info["learner_minutes"]),
         "model_minutes": _exact(info["model_minutes"]),
+        "model_training": info["model_training"],
+        "model_holdout_mse": _exact(info["model_holdout_mse"]),
+        "model_u_error_spearman": _exact(info["model_u_error_spearman"]),
         "wall_vs_p3": row.wall_budget,
     }
 
@@ -722,6 +756,9 @@ def _csv_columns() -> list[str]:
         "learning_real_steps",
         "learner_minutes",
         "model_minutes",
+        "model_training",
+        "model_holdout_mse",
+        "model_u_error_spearman",
         "wall_vs_p3",
     ]
 
