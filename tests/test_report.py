@@ -41,6 +41,7 @@ def write_run(
     entry_values: list[dict] | None = None,
     curves: list[dict] | None = None,
     model: dict | None = None,
+    estimators: dict[str, int] | None = None,
 ) -> Path:
     """A run directory with run.json, pool.json and evaluation.json of known per-episode scores ``[M][E]``
     (``entry_values``: per-policy entry fields; ``curves``: the snapshot rows of a curves.json)."""
@@ -124,7 +125,12 @@ def write_run(
                 ),
                 "online": selection(online, everything, 1000 * EPISODES * count),
                 "fqe": selection(fqe, everything, 0),
+                **{
+                    f"offline:{spec}": selection(pick, everything, 0)
+                    for spec, pick in (estimators or {}).items()
+                },
             },
+            "wall_seconds": {"fqe": 96.4, **{f"offline:{spec}": 12.0 for spec in estimators or {}}},
             "fqe": {
                 "config": {"hidden_sizes": [64, 64], "steps": 1000},
                 "values": [p["fqe_value"] for p in policies],
@@ -215,6 +221,32 @@ def test_every_row_says_whether_it_had_p3s_wall_clock_budget(runs: Path):
     assert verdicts[("TD3+BC", "held-out")] == "matched/no P3 run"
     ablations = {row.method: row.wall_budget for row in table_2_rows(results)}
     assert ablations["P3: no StateNorm"] == "matched"
+
+
+def test_every_offline_estimator_is_a_rule_of_its_own_and_names_its_compute(tmp_path: Path):
+    runs = tmp_path / "runs"
+    scores = [[10.0] * 4, [20.0] * 4, [30.0] * 4]
+    write_run(
+        runs, "p3-hopper-random-quick-s0", scores, fqe=0, online=2, estimators={"lstdq-quick": 1, "model": 2}
+    )
+    results, _ = collect_results([], runs)
+    write_report(results, tmp_path / "out")
+    rows = {row["selection"]: row for row in _csv_rows(tmp_path / "out" / "table1.csv")}
+    # FQE first, then the other estimators by name, then the rules that spend real steps
+    assert list(rows) == [
+        OFFLINE,
+        "offline pick (lstdq-quick)",
+        "offline pick (model)",
+        "held-out",
+        "oracle best-of-pool",
+    ]
+    assert [float(rows[rule]["score_mean"]) for rule in rows][:3] == [10.0, 20.0, 30.0]
+    assert rows["offline pick (model)"]["selection_real_steps"] == "0"
+    assert rows[OFFLINE]["selector"] == "FQE 64x64, 1000 steps, 96 s"
+    assert rows["offline pick (lstdq-quick)"]["selector"] == "lstdq-quick, 12 s"
+    assert rows["held-out"]["selector"] == "–"
+    markdown = (tmp_path / "out" / "table1.md").read_text()
+    assert "### Offline pick (lstdq-quick), 0 real steps to select" in markdown
 
 
 def test_every_row_says_how_its_model_was_trained(tmp_path: Path):

@@ -49,6 +49,41 @@ ORACLE = "oracle best-of-pool"
 #: Where each selection rule's record lives in ``evaluation.json``'s ``selections``.
 SELECTION_KEYS = {OFFLINE: "fqe", HELD_OUT: "held_out", ORACLE: "online"}
 SELECTION_ORDER = (OFFLINE, HELD_OUT, DEFAULT_CONFIG, ORACLE)
+#: An evaluation's further offline estimators (``eval --estimators``) store their picks as ``offline:<spec>``;
+#: each is a rule of its own, ``offline pick (<spec>)``, shown after FQE's.
+ESTIMATOR_PREFIX = "offline:"
+
+
+def estimator_selection(spec: str) -> str:
+    """The rule label of the 0-real-step pick of the estimator ``spec`` (``offline pick (lstdq-quick)``)."""
+    return f"offline pick ({spec})"
+
+
+def selection_key(selection: str) -> str:
+    """Where ``selection``'s record lives in ``evaluation.json``'s ``selections``."""
+    if selection in SELECTION_KEYS:
+        return SELECTION_KEYS[selection]
+    if selection.startswith("offline pick (") and selection.endswith(")"):
+        return ESTIMATOR_PREFIX + selection[len("offline pick (") : -1]
+    raise KeyError(selection)
+
+
+def selection_rank(selection: str) -> tuple[int, str]:
+    """Rule order: FQE's offline pick, the other estimators' (by name), held-out, published default, oracle."""
+    if selection in SELECTION_ORDER:
+        position = SELECTION_ORDER.index(selection)
+        return (2 * position + (0 if position == 0 else 1), "")
+    return (1, selection)
+
+
+def estimator_selections(result: RunResult) -> list[str]:
+    """The rule labels of the further offline estimators a run's evaluation holds, by name."""
+    keys = (result.evaluation.get("selections") or {}).keys()
+    return sorted(
+        estimator_selection(key[len(ESTIMATOR_PREFIX) :]) for key in keys if key.startswith(ESTIMATOR_PREFIX)
+    )
+
+
 #: The matrices of Table 1's Markdown, one per rule, the headline first.
 SELECTION_TITLES = {
     OFFLINE: "Offline pick (FQE, 0 real steps to select): the headline",
@@ -85,7 +120,8 @@ SCORE_CAPTION = (
     "candidates), and training (or, cached, loading) its dynamics model. Model training: the ensemble's epochs "
     "and what stopped it (early stop: the paper's rule; capped: an epoch or minute cap, so not trained to "
     "convergence); its elites' holdout MSE (standardized units) and Spearman(u, error) on its holdout (– for a "
-    "model-free learner). Wall vs P3: each candidate's wall time "
+    "model-free learner). Offline selector: the estimator behind a 0-real-step pick, its config and its wall "
+    "seconds for the whole pool. Wall vs P3: each candidate's wall time "
     "against P3's learner on the same data and seed: matched (every candidate at least P3's), finished its "
     "updates first (stopped by its own update budget in less time) or unmatched (its share of P3's)."
 )
@@ -127,7 +163,7 @@ def selected_score(result: RunResult, selection: str) -> SelectedScore | None:
             return None
         policy = evaluation["policies"][index]
         return SelectedScore(DEFAULT_CONFIG, index, float(policy["score_mean"]), list(policy["scores"]), 0)
-    chosen = selections.get(SELECTION_KEYS[selection])
+    chosen = selections.get(selection_key(selection))
     if chosen is None:
         return None
     scores = evaluation["policies"][chosen["policy"]]["scores"]
@@ -222,7 +258,7 @@ def _build_rows(
         key=lambda row: (
             setting_sort_key(row.setting),
             method_rank(row.method),
-            SELECTION_ORDER.index(row.selection),
+            selection_rank(row.selection),
         ),
     )
 
@@ -232,12 +268,13 @@ def table_1_rows(results: Sequence[RunResult]) -> list[TableRow]:
     baseline, oracle best-of-pool), per dataset setting."""
 
     def cells(result: RunResult) -> list[tuple[str, str]]:
+        estimators = estimator_selections(result)
         if result.variant == P3_OWN_VERSION:
-            return [("P3", OFFLINE), ("P3", HELD_OUT), ("P3", ORACLE)]
+            return [("P3", selection) for selection in (OFFLINE, *estimators, HELD_OUT, ORACLE)]
         if result.is_p3_family:  # ablations belong to Table 2
             return []
         name = ALGORITHM_NAMES.get(result.algorithm, result.algorithm)
-        return [(name, selection) for selection in SELECTION_ORDER]
+        return [(name, selection) for selection in (OFFLINE, *estimators, *SELECTION_ORDER[1:])]
 
     return _build_rows(results, cells, method_sort_key)
 
@@ -415,6 +452,26 @@ def _elite_holdout_mse(model: dict[str, Any] | None) -> float | None:
     return float(np.mean(model["holdout_mse"][:elites]))
 
 
+def selector_label(result: RunResult, selection: str) -> str | None:
+    """The offline estimator behind a 0-real-step pick, its preset and its compute: ``FQE 64x64, 1000 steps,
+    96 s``, ``lstdq-quick, 86 s`` (issue 14, item 4); ``None`` for the rules that spend real steps."""
+    evaluation = result.evaluation
+    walls = evaluation.get("wall_seconds") or {}
+    if selection == OFFLINE:
+        fqe = evaluation.get("fqe") or {}
+        config = fqe.get("config") or {}
+        if not config:
+            return "FQE"
+        sizes = "x".join(str(size) for size in config.get("hidden_sizes", []))
+        wall = fqe.get("wall_seconds", walls.get("fqe"))
+        return f"FQE {sizes}, {config.get('steps')} steps" + (f", {wall:.0f} s" if wall is not None else "")
+    if selection in SELECTION_KEYS or selection == DEFAULT_CONFIG:
+        return None
+    key = selection_key(selection)
+    wall = walls.get(key)
+    return key[len(ESTIMATOR_PREFIX) :] + (f", {wall:.0f} s" if wall is not None else "")
+
+
 def provenance(row: TableRow) -> dict[str, Any]:
     """The row's provenance and budget, averaged over its runs (numbers) or joined (labels)."""
     records = [run.record for run in row.runs]
@@ -439,6 +496,7 @@ def provenance(row: TableRow) -> dict[str, Any]:
         "learning_real_steps": _mean_or_none([_budget_value(record, "real_steps") for record in records]),
         "learner_minutes": _mean_or_none([_minutes(record, "learner_wall_seconds") for record in records]),
         "model_minutes": _mean_or_none([_minutes(record, "model_wall_seconds") for record in records]),
+        "selector": _joined([selector_label(run, row.selection) for run in row.runs]),
         "model_training": _joined([model_training_label(record.get("model")) for record in records]),
         "model_holdout_mse": _mean_or_none([_elite_holdout_mse(record.get("model")) for record in records]),
         "model_u_error_spearman": _mean_or_none(
@@ -474,6 +532,7 @@ DISPLAY_COLUMNS = (
     "n",
     "over",
     "Real steps to select",
+    "Offline selector (compute)",
     "Seeds",
     "Protocol",
     "Candidates",
@@ -521,6 +580,7 @@ def display_record(row: TableRow) -> dict[str, str]:
                 str(spread.count),
                 spread.over,
                 _count(info["selection_real_steps"]),
+                info["selector"],
                 info["seeds"],
                 info["protocol"],
                 info["candidates"],
@@ -562,6 +622,7 @@ def csv_record(row: TableRow) -> dict[str, str]:
         "over": spread.over,
         "selected_policies": ",".join(str(score.policy) for score in row.scores),
         "selection_real_steps": _exact(info["selection_real_steps"]),
+        "selector": info["selector"],
         "seeds": info["seeds"],
         "runs": info["runs"],
         "protocol": info["protocol"],
@@ -660,7 +721,7 @@ def _matrix(rows: Sequence[TableRow], by_setting_rows: bool) -> tuple[list[str],
         order = sorted(
             columns,
             key=lambda label: next(
-                (method_sort_key(row.method), SELECTION_ORDER.index(row.selection))
+                (method_sort_key(row.method), selection_rank(row.selection))
                 for row in rows
                 if label_of(row) == label
             ),
@@ -674,7 +735,7 @@ def _matrix(rows: Sequence[TableRow], by_setting_rows: bool) -> tuple[list[str],
         order = sorted(
             columns,
             key=lambda label: next(
-                (variant_sort_key(row.method), SELECTION_ORDER.index(row.selection))
+                (variant_sort_key(row.method), selection_rank(row.selection))
                 for row in rows
                 if label_of(row) == label
             ),
@@ -706,11 +767,14 @@ def render_score_table(
     ]
     if rows and by_setting_rows:  # Table 1: one matrix per selection rule, the headline first
         parts.append("## At a glance (mean ± std)\n")
-        for selection in SELECTION_ORDER:
+        for selection in sorted({row.selection for row in rows}, key=selection_rank):
             chosen = [row for row in rows if row.selection == selection]
-            if chosen:
-                header, matrix = _matrix(chosen, by_setting_rows)
-                parts += [f"### {SELECTION_TITLES[selection]}\n", markdown_table(header, matrix)]
+            header, matrix = _matrix(chosen, by_setting_rows)
+            title = (
+                SELECTION_TITLES.get(selection)
+                or f"{selection[0].upper()}{selection[1:]}, 0 real steps to select"
+            )
+            parts += [f"### {title}\n", markdown_table(header, matrix)]
     elif rows:
         header, matrix = _matrix(rows, by_setting_rows)
         parts += ["## At a glance (mean ± std)\n", markdown_table(header, matrix)]
@@ -740,6 +804,7 @@ def _csv_columns() -> list[str]:
         "over",
         "selected_policies",
         "selection_real_steps",
+        "selector",
         "seeds",
         "runs",
         "protocol",
