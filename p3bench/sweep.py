@@ -414,18 +414,40 @@ class Rates:
             lambda pair: (pair[1] or {}).get("wall_seconds", {}).get("total"),
         )
 
-    def model(self, preset: str, size: int | None) -> Estimate:
-        rates = {}
+    def model(self, preset: str, size: int | None, to_convergence: bool = True) -> Estimate:
+        """Training seconds of a model of ``size`` transitions, scaled by size from the stored runs' models.
+
+        :param to_convergence: the sweep trains without an epoch or minute cap: only models that early-stopped
+            measure that; without any, the capped ones give a floor, and the estimate says so.
+        """
+        rates: dict[bool, dict[Any, float]] = {True: {}, False: {}}
         for record, _ in self.records:
             model = record.get("model") or {}
             transitions = (record.get("dataset") or {}).get("size")
             if record.get("preset") == preset and model.get("wall_time_s") and transitions:
-                rates[model.get("directory")] = model["wall_time_s"] / transitions
-        if not rates or size is None:
+                stopped = model.get("stopped_by") == "early_stopping"
+                rates[stopped][model.get("directory")] = model["wall_time_s"] / transitions
+        if size is None or not (rates[True] or rates[False]):
             return Estimate(None, "no measurement")
+        if not to_convergence:
+            every = {**rates[False], **rates[True]}
+            return Estimate(
+                _mean(list(every.values())) * size, f"scaled by size from {len(every)} trained model(s)"
+            )
+        if rates[True]:
+            return Estimate(
+                _mean(list(rates[True].values())) * size,
+                f"scaled by size from {len(rates[True])} early-stopped model(s)",
+            )
         return Estimate(
-            _mean(list(rates.values())) * size, f"scaled by size from {len(rates)} trained model(s)"
+            _mean(list(rates[False].values())) * size,
+            f"scaled by size from {len(rates[False])} capped model(s): a floor (early stopping takes longer)",
         )
+
+
+def stored_run_folders(reports: Path) -> tuple[Path, ...]:
+    """``reports/runs`` and every ``reports/*/runs`` (runs stored beside an issue's report), sorted."""
+    return tuple(sorted({reports / "runs", *reports.glob("*/runs")}))
 
 
 @dataclass(frozen=True)
@@ -435,7 +457,8 @@ class SweepConfig:
     :param results: where the results are written (``p3bench report --runs-dir`` reads it).
     :param workers: chains at a time (local: capped at the CPUs; ray: the local cluster's CPUs when none runs).
     :param gpus: GPUs each Ray task declares.
-    :param rates_from: directories of stored runs whose measured rates make the estimate (and ``results``).
+    :param rates_from: directories of stored runs whose measured rates make the estimate (and ``results``);
+        by default every ``runs`` folder under ``reports/`` (:func:`stored_run_folders`).
     """
 
     datasets: tuple[str, ...]
@@ -456,7 +479,7 @@ class SweepConfig:
     estimators: tuple[str, ...] = ()
     overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     model_overrides: Mapping[str, Any] = field(default_factory=dict)
-    rates_from: tuple[Path, ...] = (Path("reports") / "runs",)
+    rates_from: tuple[Path, ...] = field(default_factory=lambda: stored_run_folders(Path("reports")))
     refresh_seconds: float = 5.0
     grids: bool = True
     p3_multiple: float = 1.0
@@ -550,7 +573,11 @@ def plan_sweep(config: SweepConfig) -> list[CellPlan]:
                 and model_done(ModelInput(data, config.preset, seed, overrides=dict(config.model_overrides)))
             )
             estimates["model"] = (
-                rates.model(config.preset, size)
+                rates.model(
+                    config.preset,
+                    size,
+                    to_convergence=not {"max_epochs", "max_minutes"} & set(config.model_overrides),
+                )
                 if any(needs_model(algorithm) for algorithm in config.algorithms)
                 else Estimate(0.0, "no model-based learner")
             )

@@ -338,12 +338,36 @@ def test_the_plan_shows_cells_cache_and_core_hours_from_stored_records(monkeypat
         assert cell in plan
     total = float(plan.split("estimate: ")[1].split()[0])
     assert total > 1.0  # the paper-preset learners of the stored runs take tens of minutes each
-    assert "p3 learner: measured on this dataset (2 run(s)) for 2 cell(s)" in plan  # hopper-random's
+    assert "p3 learner: measured on this dataset (" in plan  # hopper-random's stored runs
+    # the sweep trains to early stopping: its model cost comes from the stored early-stopped model
+    # (hopper-random's, reports/issue15/runs), not from the epoch-capped ones
+    assert "model: scaled by size from 1 early-stopped model(s)" in plan
     assert "measured on other datasets" in plan  # walker2d-medium has no stored P3 run
     # each baseline candidate gets P3's wall clock: a grid of 3 costs (at most) 3 P3 learners
     assert "td3bc learner: at most 3 candidate(s) x 1 x P3's learner" in plan
     assert "bc learner: at most 1 candidate(s) x 1 x P3's learner" in plan and "data: no measurement" in plan
     assert not (tmp_path / "results" / "logs").exists()  # a plan runs nothing
+
+
+def test_model_cost_comes_from_early_stopped_models_and_capped_ones_are_a_floor():
+    from p3bench.sweep import Rates
+
+    def record(directory: str, seconds: float, stopped_by: str) -> tuple[dict, None]:
+        model = {"directory": directory, "wall_time_s": seconds, "stopped_by": stopped_by}
+        return {"preset": "paper", "dataset": {"size": 1000}, "model": model}, None
+
+    rates = Rates([])
+    rates.records = [record("a", 100.0, "max_epochs"), record("b", 300.0, "max_epochs")]
+    floor = rates.model("paper", 2000)
+    assert floor.seconds == pytest.approx(400.0) and "capped model(s): a floor" in floor.source
+    rates.records.append(record("c", 900.0, "early_stopping"))
+    converged = rates.model("paper", 2000)
+    assert converged.seconds == pytest.approx(1800.0) and "1 early-stopped model(s)" in converged.source
+    # a capped sweep is measured by every model
+    assert rates.model("paper", 2000, to_convergence=False).seconds == pytest.approx(
+        2 * (100 + 300 + 900) / 3
+    )
+    assert rates.model("quick", 2000).source == "no measurement"
 
 
 # --- Ray ---------------------------------------------------------------------------------------------------
