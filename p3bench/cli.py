@@ -693,6 +693,7 @@ def command_eval(arguments: argparse.Namespace) -> None:
         arguments.workers,
         estimators=tuple(filter(None, arguments.estimators.split(";"))),
         curve_episodes=arguments.curve_episodes,
+        fresh=arguments.fresh,
     )
     _print_evaluation(payload)
     print(f"written to {directory / 'evaluation.json'}")
@@ -1234,6 +1235,12 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("run", help="a run id (see 'p3bench run' output) or a run directory")
     evaluate.add_argument("--device", default="cpu")
     evaluate.add_argument("--seed", type=SEED, default=0)
+    evaluate.add_argument(
+        "--fresh",
+        action="store_true",
+        help="recompute everything (default: reuse the stored evaluation's real episodes, FQE and estimators "
+        "when the pool and settings are the same, so adding an estimator costs that estimator alone)",
+    )
     _add_evaluation_options(evaluate)
     evaluate.set_defaults(function=command_eval, writes_home=True)
 

@@ -282,6 +282,58 @@ def test_evaluate_run_adds_an_offline_pick_per_estimator_and_discounted_agreemen
         )
 
 
+def test_a_second_evaluation_reuses_what_matches_and_computes_only_the_new_estimator(
+    p3bench_home, monkeypatch
+):
+    import p3bench.evaluation.run as run_module
+
+    directory, result = fake_run(p3bench_home)
+    save_pool(directory, result)
+    config = fqe_config("quick", steps=20, hidden_sizes=(16,), batch_size=32)
+    first_spec, second_spec = "lstdq:features=16,transitions=none", "lstdq:features=32,transitions=none"
+    options = dict(episodes=3, selection_episodes=1, fqe_config=config, workers=1, progress=False)
+    first = evaluate_run(directory, estimators=(first_spec,), **options)
+    assert first["reused"] == {"real_environment": False, "fqe": False, "offline": [], "curves": False}
+
+    def refused(*arguments, **keywords):
+        raise AssertionError("recomputed a part the stored evaluation holds")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(run_module, "evaluate_in_real_env", refused)
+        patch.setattr(run_module, "fitted_q_evaluation", refused)
+        second = evaluate_run(directory, estimators=(first_spec, second_spec), **options)
+    assert second["reused"] == {
+        "real_environment": True,
+        "fqe": True,
+        "offline": [first_spec],
+        "curves": False,
+    }
+    for key in ("selections", "metrics", "policies", "real_environment"):
+        kept = (
+            {name: value for name, value in second[key].items() if name != f"offline:{second_spec}"}
+            if (isinstance(second[key], dict))
+            else second[key]
+        )
+        assert kept == first[key], key
+    assert second["offline"][first_spec]["values"] == first["offline"][first_spec]["values"]
+    assert second["wall_seconds"]["real_environment"] == first["wall_seconds"]["real_environment"]
+    assert second["selections"][f"offline:{second_spec}"]["selection_real_steps"] == 0
+    # another seed, a changed pool or --fresh: the real episodes are run again
+    calls = []
+
+    def counted(*arguments, **keywords):
+        calls.append(1)
+        return real_evaluate(*arguments, **keywords)
+
+    real_evaluate = run_module.evaluate_in_real_env
+    monkeypatch.setattr(run_module, "evaluate_in_real_env", counted)
+    evaluate_run(directory, estimators=(first_spec,), fresh=True, **options)
+    evaluate_run(directory, estimators=(first_spec,), seed=1, **options)
+    save_pool(directory, replace(result, parameters=result.parameters * 0.5))
+    changed = evaluate_run(directory, estimators=(first_spec,), **options)
+    assert len(calls) == 3 and changed["reused"]["real_environment"] is False
+
+
 def test_fqe_tradeoff_milestones_equal_shorter_runs(p3bench_home):
     directory, result = fake_run(p3bench_home)
     save_pool(directory, result)

@@ -14,14 +14,19 @@ orders only, so the two scales need not agree.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 
-from p3bench.common.files import write_json
+from p3bench.common.files import read_json, write_json
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.names import parse_dataset_name
 from p3bench.data.registry import dataset_path, load_dataset
@@ -34,7 +39,7 @@ from p3bench.evaluation.curves import (
     has_snapshots,
 )
 from p3bench.evaluation.estimators import check_estimators, estimate_values
-from p3bench.evaluation.fqe import FQEConfig, fitted_q_evaluation
+from p3bench.evaluation.fqe import FQEConfig, FQEResult, fitted_q_evaluation
 from p3bench.evaluation.fqe import fqe_config as preset_config
 from p3bench.evaluation.metrics import (
     agreement,
@@ -43,9 +48,9 @@ from p3bench.evaluation.metrics import (
     rank_correlations,
     regret_at_k,
 )
-from p3bench.evaluation.real_env import evaluate_in_real_env
+from p3bench.evaluation.real_env import RealEvaluation, episode_seeds, evaluate_in_real_env
 from p3bench.evaluation.selection import held_out_selection, offline_selection, online_selection
-from p3bench.pools import load_pool_actor
+from p3bench.pools import FLAT_MLP_WEIGHTS, load_pool_actor
 from p3bench.runs import RUN_RECORD, read_record
 from p3bench.tasks import get_task
 
@@ -103,6 +108,115 @@ def _hypervolumes(entries: list[dict[str, Any]]) -> dict[str, Any]:
     return result
 
 
+def pool_fingerprint(directory: Path) -> str:
+    """SHA-256 of the pool's files (``pool.json`` and its weights): an evaluation is reused only for this pool."""
+    digest = hashlib.sha256()
+    for name in ("pool.json", FLAT_MLP_WEIGHTS):
+        path = directory / name
+        if path.exists():
+            digest.update(name.encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+_IDENTITY = ("policy", "phase", "update", "reference")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Previous:
+    """What a stored ``evaluation.json`` of the same pool and settings lets a new evaluation skip."""
+
+    real: RealEvaluation
+    fqe: dict[str, Any] | None
+    offline: dict[str, dict[str, Any]]
+    curves: dict[str, Any] | None
+
+
+def _as_stored(value: Any) -> Any:
+    """``value`` as it reads back from JSON (tuples become lists), to compare a config with a stored one."""
+    return json.loads(json.dumps(value))
+
+
+def _nan_for_none(values: list[Any]) -> np.ndarray:
+    return np.array([np.nan if value is None else value for value in values], dtype=np.float64)
+
+
+def _previous_evaluation(
+    directory: Path,
+    entries: list[dict[str, Any]],
+    env: str,
+    dataset_hash: str,
+    episodes: int,
+    selection_episodes: int,
+    seed: int,
+    config: FQEConfig,
+    fingerprint: str,
+) -> _Previous | None:
+    """The parts of the stored evaluation that a new one with these settings would recompute identically.
+
+    The real episodes are reused when the pool (its files' hash; for a file written before the hash was
+    stored: the same policies, and an evaluation newer than the weights), E, K, the seed, the dataset and the
+    discount are the same; FQE's values also need the same FQE config; an offline estimator's values the same
+    spec and config; the curves the same episodes per snapshot (and ``curves.json`` still there).
+    """
+    path = directory / EVALUATION_FILE
+    if not path.exists():
+        return None
+    before = read_json(path)
+    settings = (
+        before.get("episodes"),
+        before.get("selection_episodes"),
+        before.get("seed"),
+        (before.get("dataset") or {}).get("content_hash"),
+        before.get("pool_size"),
+        before.get("discount"),
+        before.get("env"),
+    )
+    if settings != (episodes, selection_episodes, seed, dataset_hash, len(entries), config.gamma, env):
+        return None
+    policies = before.get("policies") or []
+    if before.get("pool_sha256") is not None:
+        if before["pool_sha256"] != fingerprint:
+            return None
+    else:
+        weights = [
+            directory / name for name in ("pool.json", FLAT_MLP_WEIGHTS) if (directory / name).exists()
+        ]
+        same_policies = len(policies) == len(entries) and all(
+            {key: old.get(key) for key in _IDENTITY} == {key: new.get(key) for key in _IDENTITY}
+            for old, new in zip(policies, entries, strict=True)
+        )
+        newer_pool = any(file.stat().st_mtime > path.stat().st_mtime for file in weights)
+        if not same_policies or newer_pool:
+            return None
+    if any(policy.get("discounted_returns") is None for policy in policies):
+        return None
+    lengths = np.array([policy["lengths"] for policy in policies], dtype=np.int64)
+    stored_terminated = [policy.get("terminated") for policy in policies]
+    real = RealEvaluation(
+        env=env,
+        returns=np.array([policy["returns"] for policy in policies], dtype=np.float64),
+        lengths=lengths,
+        # older files did not store it: an episode shorter than the task's time limit ended by termination
+        terminated=np.array(stored_terminated, dtype=bool)
+        if all(value is not None for value in stored_terminated)
+        else lengths < gym.spec(get_task(env).gym_id).max_episode_steps,
+        seeds=np.asarray(before.get("episode_seeds") or episode_seeds(seed, episodes)),
+        wall_seconds=float(before["real_environment"]["wall_seconds"]),
+        startup_seconds=0.0,
+        workers=int(before["real_environment"]["workers"]),
+        discounted_returns=np.array([policy["discounted_returns"] for policy in policies], dtype=np.float64),
+        discount=config.gamma,
+    )
+    fqe = before.get("fqe")
+    if not fqe or fqe.get("config") != _as_stored(config.as_dict()):
+        fqe = None
+    else:
+        fqe = {**fqe, "final_loss": [policy.get("fqe_final_loss") for policy in policies]}
+    curves = before.get("curves")
+    return _Previous(real, fqe, dict(before.get("offline") or {}), curves)
+
+
 def check_episodes(episodes: int, selection_episodes: int) -> None:
     """Held-out selection chooses on K episodes and reports E - K fresh ones: ``E >= 2`` and ``1 <= K < E``
     (checked by ``p3bench run`` before training, so a bad value never costs a run)."""
@@ -126,6 +240,7 @@ def evaluate_run(
     progress: bool = True,
     estimators: tuple[str, ...] = (),
     curve_episodes: int = DEFAULT_CURVE_EPISODES,
+    fresh: bool = False,
 ) -> dict[str, Any]:
     """Score a run's pool (real env, selections, FQE, metrics) and write ``evaluation.json`` atomically.
 
@@ -141,6 +256,9 @@ def evaluate_run(
         ``lstdq``), each with its own offline pick (0 real steps) and agreement, stored under ``offline``.
     :param curve_episodes: real episodes per learning-curve snapshot, written to ``curves.json`` first (0: the
         snapshots are not scored); ``evaluation.json`` says how many under ``curves``.
+    :param fresh: recompute everything; by default the parts of a stored ``evaluation.json`` of the same pool
+        and settings are reused (its real episodes, FQE, each estimator already run, the curves), so adding an
+        estimator to a scored pool costs that estimator alone; ``reused`` in the file says which parts were.
     :return: what was written to ``evaluation.json``.
     """
     directory = Path(directory)
@@ -176,11 +294,57 @@ def evaluate_run(
             "evaluate the pool on the environment it was trained for.",
         )
     started = time.perf_counter()
-
-    real = evaluate_in_real_env(
-        env, actor, episodes, seed=seed, workers=workers, progress=progress, discount=config.gamma
-    )
-    estimate = fitted_q_evaluation(dataset, actor, config, device=device, seed=seed, progress=progress)
+    fingerprint = pool_fingerprint(directory)
+    previous = None
+    if not fresh:
+        previous = _previous_evaluation(
+            directory,
+            entries,
+            task.name,
+            dataset.content_hash(),
+            episodes,
+            selection_episodes,
+            seed,
+            config,
+            fingerprint,
+        )
+    reused: dict[str, Any] = {
+        "real_environment": previous is not None,
+        "fqe": False,
+        "offline": [],
+        "curves": False,
+    }
+    if previous is not None:
+        real = previous.real
+        if progress:
+            print(
+                f"p3bench: reusing the real episodes (and what else matches) of {directory / EVALUATION_FILE}; "
+                "--fresh recomputes them",
+                file=sys.stderr,
+            )
+    else:
+        real = evaluate_in_real_env(
+            env, actor, episodes, seed=seed, workers=workers, progress=progress, discount=config.gamma
+        )
+    if previous is not None and previous.fqe is not None:
+        stored = previous.fqe
+        fqe_values, fqe_final_loss = _nan_for_none(stored["values"]), _nan_for_none(stored["final_loss"])
+        fqe_history, fqe_states, fqe_wall = (
+            stored["loss_history"],
+            stored["initial_states"],
+            stored["wall_seconds"],
+        )
+        reused["fqe"] = True
+    else:
+        estimate: FQEResult = fitted_q_evaluation(
+            dataset, actor, config, device=device, seed=seed, progress=progress
+        )
+        fqe_values, fqe_final_loss = estimate.values, estimate.final_loss
+        fqe_history, fqe_states, fqe_wall = (
+            estimate.loss_history,
+            estimate.initial_states,
+            estimate.wall_seconds,
+        )
 
     truths = real.returns.mean(1)
     assert real.discounted_returns is not None
@@ -189,28 +353,29 @@ def evaluate_run(
     selections = {
         "online": online_selection(real).as_dict(),
         "held_out": held_out_selection(real, selection_episodes).as_dict(),
-        "fqe": offline_selection(real, estimate.values, "fqe").as_dict(),
+        "fqe": offline_selection(real, fqe_values, "fqe").as_dict(),
     }
-    correlations = rank_correlations(estimate.values, truths)
+    correlations = rank_correlations(fqe_values, truths)
     metrics = {
         "true_value": "mean undiscounted real return over all episodes",
         "spearman_rho": finite_or_none(correlations["spearman_rho"]),
         "kendall_tau": finite_or_none(correlations["kendall_tau"]),
-        "regret_at_1": finite_or_none(regret_at_k(estimate.values, truths, 1, "best")),
-        "regret_at_1_range": finite_or_none(regret_at_k(estimate.values, truths, 1, "range")),
+        "regret_at_1": finite_or_none(regret_at_k(fqe_values, truths, 1, "best")),
+        "regret_at_1_range": finite_or_none(regret_at_k(fqe_values, truths, 1, "range")),
         # against what FQE estimates: the discounted return at its gamma (issue 14: both are reported)
-        "discounted": agreement(estimate.values, discounted_truths, truths),
+        "discounted": agreement(fqe_values, discounted_truths, truths),
     }
     offline: dict[str, Any] = {}
     for estimator in extra:
-        other = estimate_values(estimator, dataset, actor, seed=seed, progress=progress, env=task.name)
-        selections[f"offline:{estimator.spec}"] = offline_selection(
-            real, other.values, estimator.spec
-        ).as_dict()
-        offline[estimator.spec] = {
-            **other.as_dict(),
-            "agreement": agreement(other.values, discounted_truths, truths),
-        }
+        kept = previous.offline.get(estimator.spec) if previous is not None else None
+        if kept is not None and kept.get("config") == _as_stored(dataclasses.asdict(estimator.config)):
+            entry, values = dict(kept), _nan_for_none(kept["values"])
+            reused["offline"].append(estimator.spec)
+        else:
+            other = estimate_values(estimator, dataset, actor, seed=seed, progress=progress, env=task.name)
+            entry, values = other.as_dict(), other.values
+        selections[f"offline:{estimator.spec}"] = offline_selection(real, values, estimator.spec).as_dict()
+        offline[estimator.spec] = {**entry, "agreement": agreement(values, discounted_truths, truths)}
     policies = [
         {
             "index": index,
@@ -218,17 +383,26 @@ def evaluate_run(
             "returns": real.returns[index].tolist(),
             "discounted_returns": real.discounted_returns[index].tolist(),
             "lengths": real.lengths[index].tolist(),
+            "terminated": real.terminated[index].tolist(),
             "scores": real.scores[index].tolist(),
             "return_mean": float(summary["return_mean"][index]),
             "score_mean": float(summary["score_mean"][index]),
             "score_std": float(summary["score_std"][index]),
-            "fqe_value": finite_or_none(float(estimate.values[index])),
-            "fqe_final_loss": finite_or_none(float(estimate.final_loss[index])),
+            "fqe_value": finite_or_none(float(fqe_values[index])),
+            "fqe_final_loss": finite_or_none(float(fqe_final_loss[index])),
         }
         for index, entry in enumerate(entries)
     ]
     curves = None
-    if curve_episodes and has_snapshots(directory):
+    kept_curves = previous.curves if previous is not None else None
+    if (
+        curve_episodes
+        and kept_curves
+        and kept_curves.get("episodes") == curve_episodes
+        and (directory / CURVES_FILE).exists()
+    ):
+        curves, reused["curves"] = kept_curves, True
+    elif curve_episodes and has_snapshots(directory):
         unit = (record.get("budget") or {}).get("unit") or P3_UPDATE_UNIT
         written = evaluate_curves(directory, env, unit, curve_episodes, seed, device, workers, progress)
         if written is not None:
@@ -244,6 +418,7 @@ def evaluate_run(
         "gym_id": task.gym_id,
         "dataset": {"name": dataset_name, "content_hash": dataset.content_hash(), "size": len(dataset)},
         "pool_size": len(entries),
+        "pool_sha256": fingerprint,
         "episodes": episodes,
         "selection_episodes": selection_episodes,
         "seed": seed,
@@ -265,19 +440,22 @@ def evaluate_run(
         "selections": selections,
         "fqe": {
             "config": config.as_dict(),
-            "values": [finite_or_none(float(value)) for value in estimate.values],
-            "initial_states": estimate.initial_states,
-            "loss_history": estimate.loss_history,
-            "wall_seconds": estimate.wall_seconds,
+            "values": [finite_or_none(float(value)) for value in fqe_values],
+            "initial_states": fqe_states,
+            "loss_history": fqe_history,
+            "wall_seconds": fqe_wall,
         },
         "metrics": metrics,
         "offline": offline,
         "discount": config.gamma,
         "hypervolume": _hypervolumes(entries),
         "curves": curves,
+        # parts taken from the evaluation.json this one replaces (same pool and settings); their wall seconds
+        # below are those of the evaluation that computed them
+        "reused": reused,
         "wall_seconds": {
             "real_environment": real.wall_seconds,
-            "fqe": estimate.wall_seconds,
+            "fqe": fqe_wall,
             **{f"offline:{spec}": entry["wall_seconds"] for spec, entry in offline.items()},
             **({"curves": curves["wall_seconds"]} if curves else {}),
             "total": time.perf_counter() - started,
