@@ -277,12 +277,19 @@ def test_model_based_estimator_recovers_a_constant_reward_and_uses_another_seed(
         "model-quick:gamma=0.9,horizon=40,rollouts=4,model_seed_offset=0,model_max_epochs=8"
     )
     other = parse_estimator("model-quick:gamma=0.9,horizon=40,rollouts=4,model_max_epochs=8")
+    held_out = parse_estimator(
+        "model-quick:gamma=0.9,horizon=40,rollouts=4,model_seed_offset=0,model_max_epochs=8,members=non-elites"
+    )
     first = estimate_values(own, dataset, actor, seed=0, progress=False)
     second = estimate_values(other, dataset, actor, seed=0, progress=False)
+    third = estimate_values(held_out, dataset, actor, seed=0, progress=False)
     expected = 2.0 * (1 - 0.9**40) / (1 - 0.9)
-    np.testing.assert_allclose(first.values, expected, rtol=0.1)
-    np.testing.assert_allclose(second.values, expected, rtol=0.1)
+    for estimate in (first, second, third):
+        np.testing.assert_allclose(estimate.values, expected, rtol=0.1)
     assert first.details["model_directory"] != second.details["model_directory"]  # seed + 1: another ensemble
+    # the non-elite members of the same ensemble: no second training, other members, so other numbers
+    assert third.details["model_directory"] == first.details["model_directory"]
+    assert not np.array_equal(third.values, first.values)
     row = second.as_dict()
     assert row["family"] == "model" and row["model_steps"] == 2 * 4 * 40 and row["flops"] > 0
 
@@ -293,8 +300,30 @@ def test_model_based_settings_are_checked_in_one_line():
         ("model:rollouts=0", "rollouts, horizon and lanes_per_batch must be >= 1"),
         ("model:gamma=1.5", "gamma=1.5 must lie in (0, 1]"),
         ("model:model_seed_offset=-1", "model_seed_offset=-1 must be >= 0"),
+        ("model:members=all", "members='all' is not one of elites, non-elites"),
     ]:
         with pytest.raises(
             P3BenchError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")
         ):
             parse_estimator(spec)
+
+
+def test_with_elites_makes_the_chosen_members_the_ones_that_step():
+    from p3bench.dynamics.config import EnsembleConfig
+    from p3bench.dynamics.ensemble import ProbabilisticEnsemble
+
+    ensemble = ProbabilisticEnsemble(
+        11, 3, EnsembleConfig(hidden_sizes=(8,)), generator=torch.Generator().manual_seed(2)
+    )
+    copy = ensemble.with_elites(range(ensemble.elites, ensemble.members))
+    assert (copy.members, copy.elites) == (7, 2) and (ensemble.members, ensemble.elites) == (7, 5)
+    inputs = torch.randn(4, 14)
+    mean, logvar = ensemble(inputs)
+    copied_mean, copied_logvar = copy(inputs)
+    order = [5, 6, 0, 1, 2, 3, 4]  # the chosen first, then the rest in their order
+    torch.testing.assert_close(copied_mean, mean[order])
+    torch.testing.assert_close(copied_logvar, logvar[order])
+    torch.testing.assert_close(ensemble(inputs)[0], mean)  # the original is untouched
+    for members in ([], [0, 0], [7]):
+        with pytest.raises(ValueError, match="distinct indices below 7"):
+            ensemble.with_elites(members)

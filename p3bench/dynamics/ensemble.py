@@ -169,6 +169,20 @@ class ProbabilisticEnsemble(nn.Module):
             for parameter in (*self.weights, *self.biases, self.max_logvar, self.min_logvar):
                 parameter.copy_(parameter.index_select(0, index))
 
+    def with_elites(self, members: Sequence[int]) -> ProbabilisticEnsemble:
+        """A copy whose elites, the members that :meth:`step` samples, are ``members`` (in that order; the
+        others follow). ``with_elites(range(model.elites, model.members))`` steps only the members past the
+        elites, which no rollout of a learner on this model ever sampled (the model-based estimator's
+        ``members="non-elites"``)."""
+        chosen = [int(member) for member in members]
+        if not chosen or len(set(chosen)) != len(chosen) or not all(0 <= m < self.members for m in chosen):
+            raise ValueError(f"members {chosen} are not distinct indices below {self.members}")
+        payload = self.checkpoint()
+        payload["config"] = {**payload["config"], "elites": len(chosen)}
+        copy = type(self).from_checkpoint(payload, device=self.device)
+        copy.reorder_members([*chosen, *(m for m in range(self.members) if m not in chosen)])
+        return copy
+
     # -------------------------------------------------------------------------------------------- training
     def _network(
         self, hidden: torch.Tensor, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor]

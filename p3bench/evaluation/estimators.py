@@ -3,7 +3,8 @@ steps, with its wall time, FLOPs and settings (what an offline pick and ``p3benc
 
 Names: ``fqe-paper`` / ``fqe-quick`` (Algorithm 3, :mod:`~p3bench.evaluation.fqe`), ``lstdq`` /
 ``lstdq-quick`` (:mod:`~p3bench.evaluation.lstdq`) and ``model`` / ``model-quick`` (model-based rollouts in an
-ensemble of another seed, :mod:`~p3bench.evaluation.model_based`). A spec may override fields:
+ensemble of another seed, :mod:`~p3bench.evaluation.model_based`) / ``model-heldout`` (rollouts in the non-elite
+members of the learner's own ensemble). A spec may override fields:
 ``lstdq:features=2048,ridge=0.01``, ``fqe-paper:steps=50000,learning_rate=0.001`` or ``model:rollouts=50``.
 """
 
@@ -32,6 +33,7 @@ ESTIMATORS: dict[str, tuple[str, EstimatorConfig]] = {
     "lstdq-quick": ("lstdq", LSTDQ_PRESETS["quick"]),
     "model": ("model", MODEL_BASED_PRESETS["default"]),
     "model-quick": ("model", MODEL_BASED_PRESETS["quick"]),
+    "model-heldout": ("model", MODEL_BASED_PRESETS["heldout"]),
 }
 
 

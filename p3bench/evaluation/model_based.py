@@ -26,6 +26,9 @@ from p3bench.envs.rollouts import policy_returns
 from p3bench.errors import P3BenchError
 from p3bench.pools import BatchedActor
 
+#: which members of the ensemble step the rollouts (see :class:`ModelBasedConfig`)
+MEMBER_CHOICES = ("elites", "non-elites")
+
 
 @dataclass(frozen=True)
 class ModelBasedConfig:
@@ -39,6 +42,10 @@ class ModelBasedConfig:
     :param model_max_epochs: an epoch cap for the ensemble (``None``: the preset's, i.e. early stopping for
         ``paper``).
     :param lanes_per_batch: lanes stepped together at most (memory; the result does not depend on it).
+    :param members: which members step the rollouts: ``elites`` (as the model environments do) or
+        ``non-elites`` (the members past the elites, 2 of Table 3's 7, which a learner's rollouts in the same
+        ensemble never sampled: with ``model_seed_offset=0`` an estimate from the learner's own ensemble that
+        costs no second training; preset ``model-heldout``).
     """
 
     gamma: float = 0.99
@@ -48,6 +55,7 @@ class ModelBasedConfig:
     model_seed_offset: int = 1
     model_max_epochs: int | None = None
     lanes_per_batch: int = 8192
+    members: str = "elites"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.gamma <= 1.0:
@@ -62,6 +70,11 @@ class ModelBasedConfig:
                 f"model_preset={self.model_preset!r} is not an ensemble preset.",
                 f"use one of: {', '.join(sorted(PRESETS))}.",
             )
+        if self.members not in MEMBER_CHOICES:
+            raise P3BenchError(
+                f"model: members={self.members!r} is not one of {', '.join(MEMBER_CHOICES)}.",
+                "e.g. model:members=non-elites.",
+            )
         if self.model_seed_offset < 0:
             raise P3BenchError(
                 f"model_seed_offset={self.model_seed_offset} must be >= 0.", "e.g. model:model_seed_offset=1."
@@ -69,10 +82,12 @@ class ModelBasedConfig:
 
 
 #: Named settings: ``model`` is the default above; ``model-quick`` trains the quick ensemble preset (for smoke
-#: runs and tests, not results) and uses fewer rollouts.
+#: runs and tests, not results) and uses fewer rollouts; ``model-heldout`` rolls out in the non-elite members
+#: of the learner's own ensemble (seed offset 0).
 MODEL_BASED_PRESETS: dict[str, ModelBasedConfig] = {
     "default": ModelBasedConfig(),
     "quick": ModelBasedConfig(rollouts=5, horizon=200, model_preset="quick"),
+    "heldout": ModelBasedConfig(model_seed_offset=0, members="non-elites"),
 }
 
 
@@ -110,6 +125,14 @@ def model_based_values(
     )
     model_wall = time.perf_counter() - started
     model = trained.model
+    if config.members == "non-elites":
+        if model.members <= model.elites:
+            raise P3BenchError(
+                f"model: members=non-elites needs an ensemble with more members than elites; "
+                f"{trained.directory} has {model.members} members and {model.elites} elites.",
+                "use members=elites, or an ensemble preset with members > elites (Table 3: 7 / 5).",
+            )
+        model = model.with_elites(range(model.elites, model.members))
     started = time.perf_counter()
     outcome = policy_returns(
         model,
