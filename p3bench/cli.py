@@ -322,7 +322,11 @@ def command_model_train(arguments: argparse.Namespace) -> None:
 
 
 def _model_caps(arguments: argparse.Namespace) -> dict:
-    caps = {"max_minutes": arguments.model_max_minutes, "max_epochs": arguments.model_max_epochs}
+    caps = {
+        "max_minutes": arguments.model_max_minutes,
+        "max_epochs": arguments.model_max_epochs,
+        "training_precision": arguments.model_precision,
+    }
     return {key: value for key, value in caps.items() if value is not None}
 
 
@@ -1045,6 +1049,13 @@ def _add_model_caps(parser: argparse.ArgumentParser) -> None:
         "--model-max-minutes", type=AMOUNT, default=None, help="cap ensemble training (minutes)"
     )
     parser.add_argument("--model-max-epochs", type=COUNT, default=None, help="cap ensemble training (epochs)")
+    parser.add_argument(
+        "--model-precision",
+        choices=("float32", "bfloat16"),
+        default=None,
+        help="dtype of the ensemble training step's products (default: float32; bfloat16 is mixed precision, "
+        "faster on CPUs with AMX / AVX-512 BF16; README: 'Dynamics models')",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

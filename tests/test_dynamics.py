@@ -186,6 +186,27 @@ def test_explicit_gradients_equal_autograd_on_the_plain_loss():
         torch.testing.assert_close(parameter.grad, gradient, rtol=1e-4, atol=1e-6)
 
 
+def test_bfloat16_training_gradients_stay_within_a_percent_of_the_exact_ones():
+    """Mixed precision rounds the products' operands to bfloat16 (8 bits of mantissa, relative 2^-9): the
+    gradient of every parameter stays within 2% of the float32 one (measured 0.3-0.7% on the paper preset),
+    the loss within 0.1%, and the parameters, their gradients and Adam's state stay float32."""
+    exact = bounded_model(replace(TINY, weight_decay=(1e-2, 0.0, 3e-2)))
+    low = bounded_model(replace(TINY, weight_decay=(1e-2, 0.0, 3e-2), training_precision="bfloat16"))
+    low.load_state_dict(exact.state_dict())
+    inputs, targets = training_batch(exact)
+    assert low.loss_and_gradients(inputs, targets) == pytest.approx(
+        exact.loss_and_gradients(inputs, targets), rel=1e-3
+    )
+    for mine, reference in zip(low.parameters(), exact.parameters(), strict=True):
+        assert mine.dtype == mine.grad.dtype == torch.float32
+        relative = float((mine.grad - reference.grad).norm() / reference.grad.norm())
+        assert relative < 0.02, (tuple(mine.shape), relative)
+    # and the products did run in bfloat16: the weight gradients are not the float32 ones
+    assert not any(torch.equal(a.grad, b.grad) for a, b in zip(low.weights, exact.weights, strict=True))
+    with pytest.raises(P3BenchError, match="training_precision='float16' is not one of float32, bfloat16"):
+        replace(TINY, training_precision="float16")
+
+
 def test_training_steps_equal_plain_autograd_and_adam():
     config = replace(TINY, weight_decay=(1e-3, 0.0, 2e-3))
     model, reference = bounded_model(config), bounded_model(config)
@@ -278,9 +299,11 @@ def test_invalid_predictions_are_flagged_and_never_propagate():
     assert torch.isfinite(broken.uncertainty).all() and torch.isfinite(broken.disagreement).all()
 
 
-def test_training_recovers_known_dynamics_and_noise():
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_training_recovers_known_dynamics_and_noise(precision):
     dataset = linear_dataset()
     config = EnsembleConfig(
+        training_precision=precision,
         members=3,
         elites=2,
         hidden_sizes=(64, 64),
@@ -397,16 +420,23 @@ def test_the_holdout_is_capped_and_a_smaller_cap_holds_out_a_subset():
         EnsembleConfig(max_holdout=0)
 
 
-def test_keys_of_trainings_from_before_max_holdout_are_unchanged():
+def test_keys_of_trainings_from_before_max_holdout_and_training_precision_are_unchanged():
     import hashlib
     import json
 
-    fields = replace(TINY, max_holdout=None).to_dict()
-    del fields["max_holdout"]
-    payload = {"dataset": "h", "config": fields, "seed": 0, "version": training.TRAINING_VERSION}
-    old_key = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+    def key_without(config, *names):
+        fields = config.to_dict()
+        for name in names:
+            del fields[name]
+        payload = {"dataset": "h", "config": fields, "seed": 0, "version": training.TRAINING_VERSION}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+    old_key = key_without(replace(TINY, max_holdout=None), "max_holdout", "training_precision")
     assert training.model_key("h", replace(TINY, max_holdout=None), 0) == old_key
     assert training.model_key("h", replace(TINY, max_holdout=50), 0) != old_key
+    capped = key_without(replace(TINY, max_holdout=50), "training_precision")
+    assert training.model_key("h", replace(TINY, max_holdout=50), 0) == capped
+    assert training.model_key("h", replace(TINY, max_holdout=50, training_precision="bfloat16"), 0) != capped
 
 
 def test_a_training_continues_under_a_smaller_holdout(monkeypatch: pytest.MonkeyPatch):

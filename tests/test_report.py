@@ -260,7 +260,13 @@ def test_every_row_says_how_its_model_was_trained(tmp_path: Path):
     write_run(
         runs, "p3-hopper-random-quick-s0", [[1.0] * 4], model={**stopped, "uncertainty_error_spearman": 0.9}
     )
-    capped = {"epochs": 16, "stopped_by": "max_epochs", "holdout_mse": [0.03], "elites": [0]}
+    capped = {
+        "epochs": 16,
+        "stopped_by": "max_epochs",
+        "holdout_mse": [0.03],
+        "elites": [0],
+        "config": {"training_precision": "bfloat16"},
+    }
     write_run(runs, "p3-hopper-random-quick-s1", [[1.0] * 4], seed=1, model=capped)
     write_run(runs, "td3bc-hopper-random-quick-s0", [[1.0] * 4], algorithm="td3bc", config={})
     results, _ = collect_results([], runs)
@@ -268,7 +274,7 @@ def test_every_row_says_how_its_model_was_trained(tmp_path: Path):
     rows = {(row["method"], row["selection"]): row for row in _csv_rows(tmp_path / "out" / "table1.csv")}
     p3 = rows[("P3", "held-out")]
     # two seeds, one early-stopped and one capped: both labels, the elites' MSE averaged (0.015 and 0.03)
-    assert p3["model_training"] == "107 ep, early stop/16 ep, capped"
+    assert p3["model_training"] == "107 ep, early stop/16 ep, capped, bfloat16"
     assert float(p3["model_holdout_mse"]) == pytest.approx(0.0225)
     assert float(p3["model_u_error_spearman"]) == pytest.approx(0.9)
     td3bc = rows[("TD3+BC", "held-out")]

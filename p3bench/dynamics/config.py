@@ -18,6 +18,10 @@ from p3bench.tasks import unknown_name_error
 LINEAGE_WEIGHT_DECAY: tuple[float, ...] = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
 
 
+#: dtypes a training step may compute its products in (:attr:`EnsembleConfig.training_precision`)
+TRAINING_PRECISIONS = ("float32", "bfloat16")
+
+
 @dataclass(frozen=True)
 class EnsembleConfig:
     """A bootstrap ensemble of Gaussian MLPs predicting ``[delta observation, reward]``.
@@ -47,6 +51,10 @@ class EnsembleConfig:
     :param bootstrap: resample each member's training set with replacement (Section 4.1: "bootstrap ensemble").
     :param standardize_targets: fit the network to standardized targets; predictions are still returned in raw
         units (not in the paper; keeps the reward and the velocities on one scale for the NLL and the MSE).
+    :param training_precision: the dtype of the training step's matrix products and hidden activations:
+        ``float32`` (the reference), or ``bfloat16`` (mixed precision: parameters, gradients, Adam and the loss
+        stay float32; on CPUs with AMX or AVX-512 BF16 the products run several times faster). Not in the
+        paper; see the README ("Dynamics models") for what it changes, measured.
     """
 
     members: int = 7
@@ -65,6 +73,7 @@ class EnsembleConfig:
     logvar_bound_coefficient: float = 0.01
     bootstrap: bool = True
     standardize_targets: bool = True
+    training_precision: str = "float32"
 
     def __post_init__(self) -> None:
         if not 1 <= self.elites <= self.members:
@@ -85,6 +94,11 @@ class EnsembleConfig:
             )
         if not 0.0 < self.holdout_ratio < 1.0:
             raise P3BenchError(f"holdout_ratio={self.holdout_ratio} must lie in (0, 1).", "use e.g. 0.1.")
+        if self.training_precision not in TRAINING_PRECISIONS:
+            raise P3BenchError(
+                f"training_precision={self.training_precision!r} is not one of {', '.join(TRAINING_PRECISIONS)}.",
+                "use float32 (the reference) or bfloat16.",
+            )
         if self.max_holdout is not None and self.max_holdout < 1:
             raise P3BenchError(
                 f"max_holdout={self.max_holdout} must be a positive number of transitions.",

@@ -61,6 +61,25 @@ class StepResult:
     invalid: torch.Tensor
 
 
+#: :attr:`EnsembleConfig.training_precision` -> the dtype of the training step's products
+TRAINING_DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+@dataclass
+class _TrainingWorkspace:
+    """A training step's preallocated buffers (:meth:`ProbabilisticEnsemble.loss_and_gradients`):
+    pre-activations, activations and the output layer in the training dtype; ``head`` is the output layer in
+    float32 (the same tensor as ``output`` in float32 training); ``weights`` and ``weight_grads`` are the
+    step's low-precision weight copies and weight gradients (``None`` in float32 training)."""
+
+    pre: list[torch.Tensor]
+    post: list[torch.Tensor]
+    output: torch.Tensor
+    head: torch.Tensor
+    weights: list[torch.Tensor] | None
+    weight_grads: list[torch.Tensor] | None
+
+
 def live_rows(live: torch.Tensor, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Compact a batch to its live trajectories before a model step, so terminated ones cost nothing.
 
@@ -132,8 +151,8 @@ class ProbabilisticEnsemble(nn.Module):
         self._folded: tuple[torch.Tensor, torch.Tensor] | None = None
         self._workspace: list[torch.Tensor] = []
         self._workspace_rows = 0
-        self._training_key: tuple[int, int, str] | None = None
-        self._training_buffers: tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor] | None = None
+        self._training_key: tuple[int, int, str, str] | None = None
+        self._training_buffers: _TrainingWorkspace | None = None
 
     @property
     def device(self) -> torch.device:
@@ -216,17 +235,23 @@ class ProbabilisticEnsemble(nn.Module):
         mean, logvar = output.split(self.target_dim, dim=-1)
         return mean, self._bounded_logvar(logvar, slice(None))
 
-    def _training_workspace(self, batch: int) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
-        """Preallocated ``(pre-activations, activations, output)`` of a training step on ``batch`` rows per
-        member, feature-major (``[members, width, batch]``), reused across steps (fresh activations every step
-        cost page faults and cache misses)."""
-        key = (self.members, batch, str(self.device))
+    def _training_workspace(self, batch: int) -> _TrainingWorkspace:
+        """Preallocated buffers of a training step on ``batch`` rows per member, feature-major
+        (``[members, width, batch]``), reused across steps (fresh activations every step cost page faults and
+        cache misses); in the training precision's dtype, plus float32 copies where that is not float32."""
+        dtype = TRAINING_DTYPES[self.config.training_precision]
+        key = (self.members, batch, str(self.device), str(dtype))
         if self._training_key != key:
             shapes = [(self.members, width, batch) for width in self.config.hidden_sizes]
-            self._training_buffers = (
-                [torch.empty(shape, device=self.device) for shape in shapes],
-                [torch.empty(shape, device=self.device) for shape in shapes],
-                torch.empty(self.members, 2 * self.target_dim, batch, device=self.device),
+            output = torch.empty(self.members, 2 * self.target_dim, batch, device=self.device, dtype=dtype)
+            low = dtype != torch.float32
+            self._training_buffers = _TrainingWorkspace(
+                pre=[torch.empty(shape, device=self.device, dtype=dtype) for shape in shapes],
+                post=[torch.empty(shape, device=self.device, dtype=dtype) for shape in shapes],
+                output=output,
+                head=torch.empty(output.shape, device=self.device) if low else output,
+                weights=[torch.empty_like(w, dtype=dtype) for w in self.weights] if low else None,
+                weight_grads=[torch.empty_like(w, dtype=dtype) for w in self.weights] if low else None,
             )
             self._training_key = key
         assert self._training_buffers is not None
@@ -253,7 +278,9 @@ class ProbabilisticEnsemble(nn.Module):
         Every product is one batched ``bmm`` over the members into preallocated buffers, computed feature-major
         (``h^T = W^T z^T``: the batch is the GEMM's contiguous dimension, which suits the vector kernels better
         than a width of 200), and each activation buffer is overwritten by its own gradient once it is no longer
-        needed.
+        needed. With ``training_precision="bfloat16"`` the products, the hidden activations and their gradients
+        are bfloat16 (the weights are rounded to it for the step); the parameters, their gradients, Adam's
+        state, the loss and the output head stay float32 (mixed precision).
 
         :param inputs: raw ``[members, batch, in]``.
         :param targets: raw ``[members, batch, obs_dim + 1]``.
@@ -261,7 +288,9 @@ class ProbabilisticEnsemble(nn.Module):
         """
         members, batch, _ = inputs.shape
         target_dim = self.target_dim
-        pre, post, output = self._training_workspace(batch)
+        workspace = self._training_workspace(batch)
+        pre, post, output, head = workspace.pre, workspace.post, workspace.output, workspace.head
+        dtype = output.dtype
         weights, biases = list(self.weights), list(self.biases)
         decays = self.config.layer_weight_decay()
         for parameter in (*weights, *biases, self.max_logvar, self.min_logvar):
@@ -271,16 +300,24 @@ class ProbabilisticEnsemble(nn.Module):
             # (x - m) / s as one pass: x * (1 / s) + (-m / s); then read feature-major as a transposed view
             scale_in = self.input_std.reciprocal()
             standardized = torch.addcmul(-self.input_mean * scale_in, inputs, scale_in).transpose(1, 2)
+            products = weights
+            if workspace.weights is not None:  # the step's low-precision copies of the weights
+                for copy, weight in zip(workspace.weights, weights, strict=True):
+                    copy.copy_(weight)
+                products = workspace.weights
+                standardized = standardized.to(dtype)
             # forward, keeping each hidden layer's pre-activation h and activation z = silu(h)
             hidden = standardized
-            for layer, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
+            for layer, (weight, bias) in enumerate(zip(products, biases, strict=True)):
                 result = pre[layer] if layer < len(pre) else output
-                torch.baddbmm(bias.transpose(1, 2), weight.transpose(1, 2), hidden, out=result)
+                torch.baddbmm(bias.transpose(1, 2).to(dtype), weight.transpose(1, 2), hidden, out=result)
                 if layer < len(pre):
                     torch.ops.aten.silu.out(result, out=post[layer])
                     hidden = post[layer]
-            # the head, [members, T, batch]: each member's block is contiguous
-            mean, raw = output[:, :target_dim], output[:, target_dim:]
+            if head is not output:
+                head.copy_(output)
+            # the head, [members, T, batch], float32: each member's block is contiguous
+            mean, raw = head[:, :target_dim], head[:, target_dim:]
             high, low = self.max_logvar.transpose(1, 2), self.min_logvar.transpose(1, 2)
             target = self.standardize_targets(targets).transpose(1, 2).contiguous()
             upper_gap = high - raw
@@ -305,16 +342,25 @@ class ProbabilisticEnsemble(nn.Module):
             torch.sum(grad_upper.sub_(raw), dim=2, out=self.max_logvar.grad.view(bound_shape))
             self.max_logvar.grad.add_(coefficient)
             torch.mul(error.mul_(precision), 2.0 * scale, out=mean)
-            # backward through the layers; output now holds dL/dh of the output layer, feature-major
+            # backward through the layers; head now holds dL/dh of the output layer, feature-major
+            if head is not output:
+                output.copy_(head)
             grad = output
             for layer in range(len(weights) - 1, -1, -1):
                 below = post[layer - 1] if layer > 0 else standardized
-                torch.bmm(below, grad.transpose(1, 2), out=weights[layer].grad)
+                if workspace.weight_grads is None:
+                    torch.bmm(below, grad.transpose(1, 2), out=weights[layer].grad)
+                else:
+                    torch.bmm(below, grad.transpose(1, 2), out=workspace.weight_grads[layer])
+                    weights[layer].grad.copy_(workspace.weight_grads[layer])
                 if decays[layer]:
                     weights[layer].grad.add_(weights[layer], alpha=decays[layer])
-                torch.sum(grad, dim=2, out=biases[layer].grad.view(members, -1))
+                if workspace.weight_grads is None:
+                    torch.sum(grad, dim=2, out=biases[layer].grad.view(members, -1))
+                else:  # summed in the low dtype (float32 accumulation inside), then widened: no float32 copy
+                    biases[layer].grad.view(members, -1).copy_(grad.sum(dim=2))
                 if layer > 0:
-                    torch.bmm(weights[layer], grad, out=post[layer - 1])
+                    torch.bmm(products[layer], grad, out=post[layer - 1])
                     torch.ops.aten.silu_backward.grad_input(
                         post[layer - 1], pre[layer - 1], grad_input=pre[layer - 1]
                     )

@@ -99,6 +99,8 @@ def model_key(dataset_hash: str, config: EnsembleConfig, seed: int) -> str:
     fields = config.to_dict()
     if fields["max_holdout"] is None:  # trainings from before the field existed held out the full ratio
         del fields["max_holdout"]
+    if fields["training_precision"] == "float32":  # and trained in float32
+        del fields["training_precision"]
     payload = {"dataset": dataset_hash, "config": fields, "seed": seed, "version": TRAINING_VERSION}
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 

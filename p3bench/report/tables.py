@@ -436,13 +436,15 @@ def candidate_updates(result: RunResult) -> tuple[float | None, float | None]:
 
 
 def model_training_label(model: dict[str, Any] | None) -> str | None:
-    """``107 ep, early stop`` or ``70 ep, capped``: how the run's dynamics model was trained (issue 16, item 5:
-    a reader must see which rows stand on a model trained to the paper's early stopping); ``None`` for a
-    model-free learner."""
+    """``107 ep, early stop``, ``70 ep, capped`` (``, bfloat16`` for a mixed-precision training): how the run's
+    dynamics model was trained (issue 16, item 5: a reader must see which rows stand on a model trained to the
+    paper's early stopping); ``None`` for a model-free learner."""
     if not model or model.get("epochs") is None:
         return None
     stopped = {"early_stopping": "early stop", "max_epochs": "capped", "max_minutes": "capped (min)"}
-    return f"{model['epochs']} ep, {stopped.get(model.get('stopped_by'), str(model.get('stopped_by')))}"
+    label = f"{model['epochs']} ep, {stopped.get(model.get('stopped_by'), str(model.get('stopped_by')))}"
+    precision = (model.get("config") or {}).get("training_precision", "float32")
+    return label if precision == "float32" else f"{label}, {precision}"
 
 
 def _elite_holdout_mse(model: dict[str, Any] | None) -> float | None:

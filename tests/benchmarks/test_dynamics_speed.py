@@ -13,12 +13,18 @@ Run: ``python -m pytest tests/benchmarks/test_dynamics_speed.py -q --benchmark-o
 (d) training throughput: one training step (forward, Gaussian NLL, backward, Adam) of the paper preset's 7 x 256
     minibatch, as the ratio of its counted FLOP/s (:func:`training_step_flops`) to the same-run GEMM, interleaved
     as in (a). Target: >= 0.6.
+(e) mixed precision: the same step with ``training_precision="bfloat16"``, timed in alternation with the float32
+    step (its speed-up) and against a bfloat16 GEMM of the same run (its throughput ratio). Skipped on a CPU
+    without bfloat16 matrix units, where bfloat16 products are not faster.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
+from pathlib import Path
 
+import pytest
 import torch
 
 from p3bench.dynamics.config import PRESETS
@@ -106,9 +112,9 @@ def test_terminated_trajectories_cost_nothing(benchmark, threads):
     benchmark.pedantic(model.step, args=quarter, rounds=30, iterations=5, warmup_rounds=3)
 
 
-def training_problem(seed: int) -> tuple:
+def training_problem(seed: int, precision: str = "float32") -> tuple:
     """The paper ensemble, its optimizer and one random minibatch per member (``seed`` draws the batch)."""
-    config = PRESETS["paper"]
+    config = replace(PRESETS["paper"], training_precision=precision)
     model = ProbabilisticEnsemble(
         OBSERVATION_DIM, ACTION_DIM, config, generator=torch.Generator().manual_seed(0)
     )
@@ -157,4 +163,45 @@ def test_training_step_reaches_gemm_throughput(benchmark, threads):
     )
     benchmark.pedantic(
         training_step, args=(model, optimizer, inputs, targets), rounds=10, iterations=1, warmup_rounds=1
+    )
+
+
+def _has_bfloat16_units() -> bool:
+    info = Path("/proc/cpuinfo")
+    flags = info.read_text() if info.exists() else ""
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+@pytest.mark.skipif(not _has_bfloat16_units(), reason="no AMX / AVX-512 BF16 on this CPU")
+def test_bfloat16_training_step_speedup(benchmark, threads):
+    config, exact, exact_optimizer, inputs, targets = training_problem(3)
+    _, low, low_optimizer, _, _ = training_problem(3, "bfloat16")
+    exact_times, low_times = [], []
+    for _ in range(6):  # alternated, so that both see the same load
+        exact_times.append(
+            best_time(lambda: training_step(exact, exact_optimizer, inputs, targets), 10, rounds=2)
+        )
+        low_times.append(best_time(lambda: training_step(low, low_optimizer, inputs, targets), 10, rounds=2))
+    speedup = min(exact_times) / min(low_times)
+    size = GEMM_SIZE
+    left = torch.randn(size, size, dtype=torch.bfloat16)
+    right = torch.randn(size, size, dtype=torch.bfloat16)
+    gemm_rate = 2 * size**3 / best_time(lambda: torch.matmul(left, right), 10, rounds=4)
+    step_rate = training_step_flops(low, config.batch_size) / min(low_times)
+    benchmark.extra_info.update(
+        threads=threads,
+        float32_step_ms=min(exact_times) * 1e3,
+        bfloat16_step_ms=min(low_times) * 1e3,
+        speedup=speedup,
+        bfloat16_gemm_gflops=gemm_rate / 1e9,
+        ratio_to_bfloat16_gemm=step_rate / gemm_rate,
+    )
+    print(
+        f"\n(e) training step {config.members} x {config.batch_size}, {threads} threads: float32 "
+        f"{min(exact_times) * 1e3:.2f} ms, bfloat16 {min(low_times) * 1e3:.2f} ms: {speedup:.2f}x; "
+        f"{step_rate / 1e9:.0f} GFLOP/s, {step_rate / gemm_rate:.3f} of a bfloat16 GEMM ({gemm_rate / 1e9:.0f} GFLOP/s)"
+    )
+    assert speedup > 1.0
+    benchmark.pedantic(
+        training_step, args=(low, low_optimizer, inputs, targets), rounds=10, iterations=1, warmup_rounds=1
     )
