@@ -325,7 +325,8 @@ def _model_caps(arguments: argparse.Namespace) -> dict:
     caps = {
         "max_minutes": arguments.model_max_minutes,
         "max_epochs": arguments.model_max_epochs,
-        "training_precision": arguments.model_precision,
+        # float32 is the default: naming it must not rename the run (the model's key is the same)
+        "training_precision": None if arguments.model_precision == "float32" else arguments.model_precision,
     }
     return {key: value for key, value in caps.items() if value is not None}
 

@@ -334,6 +334,40 @@ def test_a_second_evaluation_reuses_what_matches_and_computes_only_the_new_estim
     assert len(calls) == 3 and changed["reused"]["real_environment"] is False
 
 
+def test_the_pool_fingerprint_covers_every_weights_file_and_the_snapshots(tmp_path):
+    from p3bench.evaluation.run import pool_fingerprint
+
+    (tmp_path / "pool.json").write_text("{}")
+    seen = {pool_fingerprint(tmp_path)}
+    for name in ("policies.pt", "pool.pt", "snapshots/pool.json", "snapshots/policies.pt"):
+        (tmp_path / name).parent.mkdir(exist_ok=True)
+        (tmp_path / name).write_bytes(b"weights")
+        seen.add(pool_fingerprint(tmp_path))
+    (tmp_path / "policies.pt").write_bytes(b"other weights")
+    seen.add(pool_fingerprint(tmp_path))
+    assert len(seen) == 6  # every file, and every change of one, is another pool
+
+
+def test_the_learners_own_ensemble_is_checked_against_the_run_record_before_any_work(p3bench_home):
+    directory, result = fake_run(p3bench_home)
+    save_pool(directory, result)
+    record = read_json(directory / "run.json")
+    record["model"] = {"directory": str(p3bench_home / "models" / "hopper-random-0123456789abcdef")}
+    (directory / "run.json").write_text(__import__("json").dumps(record))
+    config = fqe_config("quick", steps=20, hidden_sizes=(16,), batch_size=32)
+    with pytest.raises(P3BenchError, match="not the run's own ensemble hopper-random-0123456789abcdef"):
+        evaluate_run(
+            directory,
+            episodes=3,
+            selection_episodes=1,
+            fqe_config=config,
+            workers=1,
+            progress=False,
+            estimators=("model-heldout",),
+        )
+    assert not (directory / "evaluation.json").exists()
+
+
 def test_fqe_tradeoff_milestones_equal_shorter_runs(p3bench_home):
     directory, result = fake_run(p3bench_home)
     save_pool(directory, result)

@@ -279,8 +279,9 @@ class ProbabilisticEnsemble(nn.Module):
         (``h^T = W^T z^T``: the batch is the GEMM's contiguous dimension, which suits the vector kernels better
         than a width of 200), and each activation buffer is overwritten by its own gradient once it is no longer
         needed. With ``training_precision="bfloat16"`` the products, the hidden activations and their gradients
-        are bfloat16 (the weights are rounded to it for the step); the parameters, their gradients, Adam's
-        state, the loss and the output head stay float32 (mixed precision).
+        are bfloat16 (the weights are rounded to it for the step); the parameters, Adam's state, the loss and
+        the output head stay float32, and so do the gradient buffers, but the weight and bias gradients carry
+        only bfloat16's precision (computed in it, then widened).
 
         :param inputs: raw ``[members, batch, in]``.
         :param targets: raw ``[members, batch, obs_dim + 1]``.

@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from p3bench.data.dataset import OfflineDataset
-from p3bench.dynamics.config import PRESETS, get_preset
-from p3bench.dynamics.training import load_or_train
+from p3bench.dynamics.config import PRESETS, TRAINING_PRECISIONS, EnsembleConfig, get_preset
+from p3bench.dynamics.training import load_or_train, model_directory
 from p3bench.envs.rollouts import policy_returns
 from p3bench.errors import P3BenchError
 from p3bench.pools import BatchedActor
@@ -41,6 +42,8 @@ class ModelBasedConfig:
     :param model_seed_offset: the ensemble's seed is the evaluation's seed plus this (see the module docstring).
     :param model_max_epochs: an epoch cap for the ensemble (``None``: the preset's, i.e. early stopping for
         ``paper``).
+    :param model_precision: the ensemble's ``training_precision`` (``float32``, or ``bfloat16`` for a model
+        trained in mixed precision).
     :param lanes_per_batch: lanes stepped together at most (memory; the result does not depend on it).
     :param members: which members step the rollouts: ``elites`` (as the model environments do) or
         ``non-elites`` (the members past the elites, 2 of Table 3's 7, which a learner's rollouts in the same
@@ -56,6 +59,7 @@ class ModelBasedConfig:
     model_max_epochs: int | None = None
     lanes_per_batch: int = 8192
     members: str = "elites"
+    model_precision: str = "float32"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.gamma <= 1.0:
@@ -74,6 +78,11 @@ class ModelBasedConfig:
             raise P3BenchError(
                 f"model: members={self.members!r} is not one of {', '.join(MEMBER_CHOICES)}.",
                 "e.g. model:members=non-elites.",
+            )
+        if self.model_precision not in TRAINING_PRECISIONS:
+            raise P3BenchError(
+                f"model: model_precision={self.model_precision!r} is not one of {', '.join(TRAINING_PRECISIONS)}.",
+                "e.g. model:model_precision=bfloat16.",
             )
         if self.model_seed_offset < 0:
             raise P3BenchError(
@@ -105,6 +114,21 @@ class ModelBasedResult:
     model_wall_seconds: float
 
 
+def ensemble_config(config: ModelBasedConfig) -> EnsembleConfig:
+    """The ensemble preset with the estimator's cap and precision."""
+    overrides: dict[str, object] = {}
+    if config.model_max_epochs is not None:
+        overrides["max_epochs"] = config.model_max_epochs
+    if config.model_precision != "float32":
+        overrides["training_precision"] = config.model_precision
+    return get_preset(config.model_preset, **overrides)
+
+
+def ensemble_directory(dataset: OfflineDataset, config: ModelBasedConfig, seed: int) -> Path:
+    """Where the ensemble this estimator rolls out in is (or will be) cached; nothing is trained."""
+    return model_directory(dataset, ensemble_config(config), seed + config.model_seed_offset)
+
+
 def model_based_values(
     dataset: OfflineDataset,
     env: str,
@@ -117,11 +141,13 @@ def model_based_values(
 
     Trains (or loads the cached) ensemble of ``(dataset, model_preset, seed + model_seed_offset)`` first.
     """
-    overrides = {} if config.model_max_epochs is None else {"max_epochs": config.model_max_epochs}
-    ensemble_config = get_preset(config.model_preset, **overrides)
     started = time.perf_counter()
     trained = load_or_train(
-        dataset, ensemble_config, seed=seed + config.model_seed_offset, device=actor.device, progress=progress
+        dataset,
+        ensemble_config(config),
+        seed=seed + config.model_seed_offset,
+        device=actor.device,
+        progress=progress,
     )
     model_wall = time.perf_counter() - started
     model = trained.model

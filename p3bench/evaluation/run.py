@@ -38,7 +38,7 @@ from p3bench.evaluation.curves import (
     evaluate_curves,
     has_snapshots,
 )
-from p3bench.evaluation.estimators import check_estimators, estimate_values
+from p3bench.evaluation.estimators import Estimator, check_estimators, estimate_values
 from p3bench.evaluation.fqe import FQEConfig, FQEResult, fitted_q_evaluation
 from p3bench.evaluation.fqe import fqe_config as preset_config
 from p3bench.evaluation.metrics import (
@@ -48,10 +48,12 @@ from p3bench.evaluation.metrics import (
     rank_correlations,
     regret_at_k,
 )
+from p3bench.evaluation.model_based import ensemble_directory
 from p3bench.evaluation.real_env import RealEvaluation, episode_seeds, evaluate_in_real_env
 from p3bench.evaluation.selection import held_out_selection, offline_selection, online_selection
-from p3bench.pools import FLAT_MLP_WEIGHTS, load_pool_actor
+from p3bench.pools import FLAT_MLP_WEIGHTS, MODULE_WEIGHTS, POOL_FILE, load_pool_actor
 from p3bench.runs import RUN_RECORD, read_record
+from p3bench.snapshots import SNAPSHOT_DIRECTORY
 from p3bench.tasks import get_task
 
 EVALUATION_FILE = "evaluation.json"
@@ -108,14 +110,25 @@ def _hypervolumes(entries: list[dict[str, Any]]) -> dict[str, Any]:
     return result
 
 
+#: The pool's files, and its learning-curve snapshots' (whatever kind of weights a learner stores).
+POOL_FILES = (POOL_FILE, FLAT_MLP_WEIGHTS, MODULE_WEIGHTS)
+
+#: Bumped when a change to the evaluation's code changes what it computes, so that no stored part is reused.
+EVALUATION_VERSION = 1
+
+
+def _pool_paths(directory: Path) -> list[Path]:
+    folders = (directory, directory / SNAPSHOT_DIRECTORY)
+    return [folder / name for folder in folders for name in POOL_FILES if (folder / name).exists()]
+
+
 def pool_fingerprint(directory: Path) -> str:
-    """SHA-256 of the pool's files (``pool.json`` and its weights): an evaluation is reused only for this pool."""
+    """SHA-256 of the pool's files and its snapshots' (``pool.json`` and the weights): an evaluation is reused
+    only for this pool."""
     digest = hashlib.sha256()
-    for name in ("pool.json", FLAT_MLP_WEIGHTS):
-        path = directory / name
-        if path.exists():
-            digest.update(name.encode())
-            digest.update(path.read_bytes())
+    for path in _pool_paths(directory):
+        digest.update(str(path.relative_to(directory)).encode())
+        digest.update(path.read_bytes())
     return digest.hexdigest()
 
 
@@ -135,6 +148,53 @@ class _Previous:
 def _as_stored(value: Any) -> Any:
     """``value`` as it reads back from JSON (tuples become lists), to compare a config with a stored one."""
     return json.loads(json.dumps(value))
+
+
+def _check_own_ensemble(
+    estimators: list[Estimator], record: dict[str, Any], dataset: OfflineDataset, seed: int
+) -> None:
+    """A model-based estimator with seed offset 0 means "the learner's own ensemble" (``model-heldout``): it
+    must find the model the run's record names, or it would train another one (core-hours) and call it that."""
+    learned = (record.get("model") or {}).get("directory")
+    if not learned:
+        return
+    for estimator in estimators:
+        config = estimator.config
+        if estimator.family != "model" or getattr(config, "model_seed_offset", 1) != 0:
+            continue
+        wanted = ensemble_directory(dataset, config, seed)
+        if wanted.name != Path(learned).name:
+            source = (
+                read_json(Path(learned) / "metadata.json")
+                if (Path(learned) / "metadata.json").exists()
+                else {}
+            )
+            fields = source.get("config") or {}
+            settings = [f"model_max_epochs={fields['max_epochs']}"] if fields.get("max_epochs") else []
+            if fields.get("training_precision", "float32") != "float32":
+                settings.append(f"model_precision={fields['training_precision']}")
+            hint = (
+                f"add {','.join(settings)} to the spec"
+                if settings
+                else "match the run's model preset and caps"
+            )
+            raise P3BenchError(
+                f"Estimator '{estimator.spec}' would roll out in {wanted.name}, not the run's own ensemble "
+                f"{Path(learned).name}.",
+                f"{hint}, or use model_seed_offset=1 for an ensemble of another seed.",
+            )
+
+
+def _same_estimate(kept: dict[str, Any], estimator: Estimator, dataset: OfflineDataset, seed: int) -> bool:
+    """A stored estimate is what this estimator would compute now: the same config, finite values, and for a
+    model-based one the same ensemble (a preset's meaning can change, e.g. its holdout)."""
+    if kept.get("config") != _as_stored(dataclasses.asdict(estimator.config)) or None in kept.get(
+        "values", [None]
+    ):
+        return False
+    if estimator.family == "model":
+        return kept.get("model_directory") == str(ensemble_directory(dataset, estimator.config, seed))
+    return True
 
 
 def _nan_for_none(values: list[Any]) -> np.ndarray:
@@ -162,7 +222,16 @@ def _previous_evaluation(
     path = directory / EVALUATION_FILE
     if not path.exists():
         return None
-    before = read_json(path)
+    try:
+        before = read_json(path)
+    except (OSError, ValueError):  # unreadable: computed afresh and overwritten
+        return None
+    if not isinstance(before, dict) or before.get("evaluation_version", 1) != EVALUATION_VERSION:
+        return None
+    if before.get("episode_seeds") is not None and list(before["episode_seeds"]) != list(
+        episode_seeds(seed, episodes)
+    ):
+        return None
     settings = (
         before.get("episodes"),
         before.get("selection_episodes"),
@@ -179,9 +248,7 @@ def _previous_evaluation(
         if before["pool_sha256"] != fingerprint:
             return None
     else:
-        weights = [
-            directory / name for name in ("pool.json", FLAT_MLP_WEIGHTS) if (directory / name).exists()
-        ]
+        weights = _pool_paths(directory)
         same_policies = len(policies) == len(entries) and all(
             {key: old.get(key) for key in _IDENTITY} == {key: new.get(key) for key in _IDENTITY}
             for old, new in zip(policies, entries, strict=True)
@@ -197,11 +264,12 @@ def _previous_evaluation(
         env=env,
         returns=np.array([policy["returns"] for policy in policies], dtype=np.float64),
         lengths=lengths,
-        # older files did not store it: an episode shorter than the task's time limit ended by termination
+        # older files did not store it (nothing reads it but the file): an episode shorter than the task's time
+        # limit ended by termination; one that terminated exactly at the limit is counted as truncated
         terminated=np.array(stored_terminated, dtype=bool)
         if all(value is not None for value in stored_terminated)
         else lengths < gym.spec(get_task(env).gym_id).max_episode_steps,
-        seeds=np.asarray(before.get("episode_seeds") or episode_seeds(seed, episodes)),
+        seeds=episode_seeds(seed, episodes),
         wall_seconds=float(before["real_environment"]["wall_seconds"]),
         startup_seconds=0.0,
         workers=int(before["real_environment"]["workers"]),
@@ -209,7 +277,8 @@ def _previous_evaluation(
         discount=config.gamma,
     )
     fqe = before.get("fqe")
-    if not fqe or fqe.get("config") != _as_stored(config.as_dict()):
+    # a value stored as null (non-finite) would come back as NaN and could move the pick: recomputed instead
+    if not fqe or fqe.get("config") != _as_stored(config.as_dict()) or None in fqe.get("values", [None]):
         fqe = None
     else:
         fqe = {**fqe, "final_loss": [policy.get("fqe_final_loss") for policy in policies]}
@@ -278,6 +347,7 @@ def evaluate_run(
     if env is None:
         raise P3BenchError(f"Cannot tell the environment of run {directory}.", "pass a dataset with an env.")
     task = get_task(env)
+    _check_own_ensemble(extra, record, dataset, seed)
     actor, entries = load_pool_actor(directory, device)
     if actor.policy_count == 0:
         raise P3BenchError(f"Run {directory} has an empty pool.", "rerun it: the learner stored no policies.")
@@ -368,7 +438,7 @@ def evaluate_run(
     offline: dict[str, Any] = {}
     for estimator in extra:
         kept = previous.offline.get(estimator.spec) if previous is not None else None
-        if kept is not None and kept.get("config") == _as_stored(dataclasses.asdict(estimator.config)):
+        if kept is not None and _same_estimate(kept, estimator, dataset, seed):
             entry, values = dict(kept), _nan_for_none(kept["values"])
             reused["offline"].append(estimator.spec)
         else:
@@ -399,6 +469,7 @@ def evaluate_run(
         curve_episodes
         and kept_curves
         and kept_curves.get("episodes") == curve_episodes
+        and has_snapshots(directory)
         and (directory / CURVES_FILE).exists()
     ):
         curves, reused["curves"] = kept_curves, True
@@ -419,6 +490,7 @@ def evaluate_run(
         "dataset": {"name": dataset_name, "content_hash": dataset.content_hash(), "size": len(dataset)},
         "pool_size": len(entries),
         "pool_sha256": fingerprint,
+        "evaluation_version": EVALUATION_VERSION,
         "episodes": episodes,
         "selection_episodes": selection_episodes,
         "seed": seed,
