@@ -354,17 +354,9 @@ def test_the_learners_own_ensemble_is_checked_against_the_run_record_before_any_
     record = read_json(directory / "run.json")
     record["model"] = {"directory": str(p3bench_home / "models" / "hopper-random-0123456789abcdef")}
     (directory / "run.json").write_text(__import__("json").dumps(record))
-    config = fqe_config("quick", steps=20, hidden_sizes=(16,), batch_size=32)
+    options = dict(episodes=3, selection_episodes=1, workers=1, progress=False)
     with pytest.raises(P3BenchError, match="not the run's own ensemble hopper-random-0123456789abcdef"):
-        evaluate_run(
-            directory,
-            episodes=3,
-            selection_episodes=1,
-            fqe_config=config,
-            workers=1,
-            progress=False,
-            estimators=("model-heldout",),
-        )
+        evaluate_run(directory, fqe_config="quick", estimators=("model-heldout",), **options)
     assert not (directory / "evaluation.json").exists()
 
 
