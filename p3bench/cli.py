@@ -815,9 +815,18 @@ def _check_writable_directory(directory: object, option: str) -> None:
 
 def command_ope_check(arguments: argparse.Namespace) -> None:
     import shutil
+    from pathlib import Path
 
     from p3bench.evaluation.ope_check import bench_path, ope_check
 
+    output = Path(arguments.output) if arguments.output else None
+    # checked before any work: a folder (existing, or named with a trailing '/') gets the stored file's name
+    into_folder = output is not None and (output.is_dir() or arguments.output.endswith(("/", os.sep)))
+    if output is not None and not into_folder and not output.parent.is_dir():
+        raise P3BenchError(
+            f"-o {arguments.output}: the folder {output.parent} does not exist.",
+            "create it, or pass an existing folder (e.g. reports/ope/).",
+        )
     payload = ope_check(
         arguments.env,
         arguments.dataset,
@@ -890,9 +899,11 @@ def command_ope_check(arguments: argparse.Namespace) -> None:
     )
     path = bench_path(payload["env"], payload["dataset"]["name"], truth["gamma"])
     print(f"written to {path}")
-    if arguments.output:
-        shutil.copyfile(path, arguments.output)
-        print(f"copied to {arguments.output}")
+    if output is not None:
+        target = output / path.name if into_folder else output
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, target)
+        print(f"copied to {target}")
 
 
 def command_report(arguments: argparse.Namespace) -> None:

@@ -171,8 +171,11 @@ def test_ope_check_end_to_end_and_rows_accumulate(capsys, p3bench_home):
     assert main([*common, "--estimators", "lstdq:features=32,transitions=1000"]) == 0
     out = capsys.readouterr().out
     assert "lstdq:features=32,transitions=1000" in out and "regret@1" in out
-    assert main([*common, "--estimators", "fqe-quick:steps=20,hidden_sizes=8x8"]) == 0
+    folder = p3bench_home / "copies"
+    folder.mkdir()
+    assert main([*common, "--estimators", "fqe-quick:steps=20,hidden_sizes=8x8", "-o", str(folder)]) == 0
     payload = read_json(bench_path("hopper", "hopper-random", 0.99))
+    assert read_json(folder / bench_path("hopper", "hopper-random", 0.99).name) == payload  # -o FOLDER
     assert [row["estimator"] for row in payload["estimators"]] == [
         "lstdq:features=32,transitions=1000",
         "fqe-quick:steps=20,hidden_sizes=8x8",
@@ -188,6 +191,8 @@ def test_ope_check_end_to_end_and_rows_accumulate(capsys, p3bench_home):
 def test_ope_check_refuses_bad_input_before_work(capsys, p3bench_home):
     assert main(["ope-check", "hopper", "--dataset", "walker2d-random"]) == 1
     assert "not a hopper dataset" in capsys.readouterr().err
+    assert main(["ope-check", "hopper", "-o", str(p3bench_home / "missing" / "bench.json")]) == 1
+    assert "the folder" in capsys.readouterr().err and not (p3bench_home / "ope-check").exists()
     assert main(["ope-check", "hopper", "--estimators", "lstdq;fqe-quick:gamma=0.9"]) == 1
     assert "different discounts" in capsys.readouterr().err
     assert not (p3bench_home / "ope-check").exists()
