@@ -13,6 +13,7 @@ import io
 import json
 import multiprocessing
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -339,9 +340,10 @@ def test_the_plan_shows_cells_cache_and_core_hours_from_stored_records(monkeypat
     total = float(plan.split("estimate: ")[1].split()[0])
     assert total > 1.0  # the paper-preset learners of the stored runs take tens of minutes each
     assert "p3 learner: measured on this dataset (" in plan  # hopper-random's stored runs
-    # the sweep trains to early stopping: its model cost comes from the stored early-stopped model
-    # (hopper-random's, reports/issue15/runs), not from the epoch-capped ones
-    assert "model: scaled by size from 1 early-stopped model(s)" in plan
+    # the sweep trains to early stopping: its model cost comes from the stored early-stopped models
+    # (reports/issue15/runs: hopper-random's, halfcheetah-medium-replay's, ...), not from the epoch-capped ones
+    stored = re.search(r"model: scaled by size from (\d+) early-stopped model\(s\)", plan)
+    assert stored is not None and int(stored.group(1)) >= 1, plan
     assert "measured on other datasets" in plan  # walker2d-medium has no stored P3 run
     # each baseline candidate gets P3's wall clock: a grid of 3 costs (at most) 3 P3 learners
     assert "td3bc learner: at most 3 candidate(s) x 1 x P3's learner" in plan
