@@ -226,8 +226,11 @@ def test_training_steps_equal_plain_autograd_and_adam():
         expected.backward()
         plain.step()
         assert loss == pytest.approx(float(expected.detach()), rel=1e-5)
+    # Adam divides by sqrt(v): where a gradient element is tiny (cancellation), the float rounding by which the
+    # explicit gradient differs from autograd's is amplified up to ~1e-5 in 5 steps (2 of 40 global seeds hit
+    # 2.6e-5 with atol 1e-6); 1e-4 is still under 1% of the 5 steps' movement (lr 3e-3 each)
     for name, value in reference.state_dict().items():
-        torch.testing.assert_close(model.state_dict()[name], value, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(model.state_dict()[name], value, rtol=1e-4, atol=1e-4)
     assert not torch.equal(model.weights[0], bounded_model(config).weights[0])
 
 
