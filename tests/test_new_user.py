@@ -207,7 +207,9 @@ def test_ctrl_c_during_a_build_prints_one_line_and_no_worker_traceback(tmp_path)
         # at once, while the workers are still importing (before they could ignore SIGINT themselves): the
         # window in which each used to print a KeyboardInterrupt or BrokenPipeError traceback
         os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C sends: the whole group
-        _, err = process.communicate(timeout=30)
+        # what is checked is the output, not the latency: at a load of ~4 (session 22's CI check beside three
+        # trainings) the interrupted build exited after more than 30 s, its spawned workers still importing
+        _, err = process.communicate(timeout=120)
     finally:
         process.kill()
     assert process.returncode == 130
