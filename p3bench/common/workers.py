@@ -17,6 +17,7 @@ import os
 import queue
 import signal
 import sys
+import threading
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -114,11 +115,31 @@ def start_ignoring_interrupts(process: multiprocessing.process.BaseProcess) -> N
     child and then restores its mask, so a Ctrl-C in that moment is delivered to it then, not lost (ignoring
     instead of blocking would drop it).
     """
+    if threading.current_thread() is not threading.main_thread():  # Python handlers live in the main thread
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            process.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        return
+    # The mask is per thread: a Ctrl-C in this window can still reach another thread of this process (a progress
+    # bar's monitor, a queue's feeder), and CPython then raises KeyboardInterrupt in the main thread at its next
+    # bytecode, inside ``start()`` after the child was spawned and before its bootstrap data was written (the
+    # child died with "EOFError: Ran out of input", measured in session 22). So the interrupt is deferred by a
+    # handler that only records it, and raised once the child is started and registered.
+    interrupted: list[int] = []
+    handler = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum))
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         process.start()
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)  # a Ctrl-C held back arrives here: recorded
+        signal.signal(signal.SIGINT, handler if handler is not None else signal.SIG_DFL)
+    if interrupted:
+        if callable(handler):
+            handler(signal.SIGINT, None)  # what the Ctrl-C would have done: KeyboardInterrupt by default
+        elif handler == signal.SIG_DFL:
+            raise KeyboardInterrupt
 
 
 def _serve(
@@ -216,6 +237,9 @@ def run_tasks(
             if on_wait is not None:
                 on_wait()
     finally:
+        processes = [
+            process for process in processes if process.pid is not None
+        ]  # a Ctrl-C can precede a start
         for process in processes:
             if process.is_alive():
                 process.terminate()
