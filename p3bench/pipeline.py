@@ -30,7 +30,7 @@ import torch
 
 from p3bench.baselines import BASELINES, MODEL_BASED, BaselineResult, baseline_config, train_baseline
 from p3bench.baselines.config import candidate_grid, default_candidate, published_updates
-from p3bench.common.files import read_json, write_json
+from p3bench.common.files import as_json_values, read_json, write_json
 from p3bench.data.build import build_dataset, is_built, plan_build
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.names import parse_dataset_name
@@ -547,7 +547,7 @@ def evaluation_done(spec: EvaluationInput) -> bool:
         entries = read_json(spec.directory / POOL_FILE).get("entries", [])
     except (OSError, json.JSONDecodeError):
         return False
-    wanted = json.loads(json.dumps(fqe_config(spec.fqe_preset).as_dict()))
+    wanted = as_json_values(fqe_config(spec.fqe_preset).as_dict())
     curves = spec.curve_episodes if spec.curve_episodes and has_snapshots(spec.directory) else None
     return (
         payload.get("run") == spec.directory.name

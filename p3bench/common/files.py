@@ -43,6 +43,11 @@ def write_json(destination: str | os.PathLike[str], payload: Any) -> None:
         temporary.write_text(json.dumps(payload, indent=2, sort_keys=True, default=str) + "\n")
 
 
+def as_json_values(value: Any) -> Any:
+    """``value`` as :func:`read_json` gives it back (tuples become lists, ...), to compare with a stored one."""
+    return json.loads(json.dumps(value))
+
+
 def read_json(path: str | os.PathLike[str]) -> Any:
     """Read a JSON file written by :func:`write_json`."""
     return json.loads(Path(path).read_text())

@@ -115,30 +115,28 @@ def start_ignoring_interrupts(process: multiprocessing.process.BaseProcess) -> N
     child and then restores its mask, so a Ctrl-C in that moment is delivered to it then, not lost (ignoring
     instead of blocking would drop it).
     """
-    if threading.current_thread() is not threading.main_thread():  # Python handlers live in the main thread
-        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-        try:
-            process.start()
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-        return
     # The mask is per thread: a Ctrl-C in this window can still reach another thread of this process (a progress
     # bar's monitor, a queue's feeder), and CPython then raises KeyboardInterrupt in the main thread at its next
     # bytecode, inside ``start()`` after the child was spawned and before its bootstrap data was written (the
-    # child died with "EOFError: Ran out of input", measured in session 22). So the interrupt is deferred by a
-    # handler that only records it, and raised once the child is started and registered.
+    # child died with "EOFError: Ran out of input", measured in session 22). So, in the main thread (where
+    # Python handlers live), the interrupt is deferred by a handler that only records it, and raised once the
+    # child is started and registered.
+    on_main = threading.current_thread() is threading.main_thread()
     interrupted: list[int] = []
-    handler = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum))
+    handler = (
+        signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum)) if on_main else None
+    )
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         process.start()
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)  # a Ctrl-C held back arrives here: recorded
-        signal.signal(signal.SIGINT, handler if handler is not None else signal.SIG_DFL)
+        if on_main:
+            signal.signal(signal.SIGINT, handler if handler is not None else signal.SIG_DFL)
     if interrupted:
         if callable(handler):
             handler(signal.SIGINT, None)  # what the Ctrl-C would have done: KeyboardInterrupt by default
-        elif handler == signal.SIG_DFL:
+        elif handler in (signal.SIG_DFL, None):
             raise KeyboardInterrupt
 
 

@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 from p3bench import paths
 from p3bench.common.checks import check_seed
-from p3bench.common.files import atomic_path, read_json, write_json
+from p3bench.common.files import as_json_values, atomic_path, read_json, write_json
 from p3bench.common.provenance import package_versions
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.card import model_card, prediction_errors
@@ -389,7 +389,7 @@ def train_ensemble(
         "device": str(device),
         "package_versions": package_versions(),
     }
-    metadata = json.loads(json.dumps(metadata))  # the same plain-JSON values a cache hit reads back
+    metadata = as_json_values(metadata)  # the same plain-JSON values a cache hit reads back
     if directory is not None:
         _store(model, metadata, directory)
     return TrainedModel(model, directory, metadata)

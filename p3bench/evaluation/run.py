@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import sys
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from p3bench.common.files import read_json, write_json
+from p3bench.common.files import as_json_values, read_json, write_json
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.names import parse_dataset_name
 from p3bench.data.registry import dataset_path, load_dataset
@@ -145,11 +144,6 @@ class _Previous:
     curves: dict[str, Any] | None
 
 
-def _as_stored(value: Any) -> Any:
-    """``value`` as it reads back from JSON (tuples become lists), to compare a config with a stored one."""
-    return json.loads(json.dumps(value))
-
-
 def _check_own_ensemble(
     estimators: list[Estimator], record: dict[str, Any], dataset: OfflineDataset, seed: int
 ) -> None:
@@ -188,7 +182,7 @@ def _check_own_ensemble(
 def _same_estimate(kept: dict[str, Any], estimator: Estimator, dataset: OfflineDataset, seed: int) -> bool:
     """A stored estimate is what this estimator would compute now: the same config, finite values, and for a
     model-based one the same ensemble (a preset's meaning can change, e.g. its holdout)."""
-    if kept.get("config") != _as_stored(dataclasses.asdict(estimator.config)) or None in kept.get(
+    if kept.get("config") != as_json_values(dataclasses.asdict(estimator.config)) or None in kept.get(
         "values", [None]
     ):
         return False
@@ -278,7 +272,7 @@ def _previous_evaluation(
     )
     fqe = before.get("fqe")
     # a value stored as null (non-finite) would come back as NaN and could move the pick: recomputed instead
-    if not fqe or fqe.get("config") != _as_stored(config.as_dict()) or None in fqe.get("values", [None]):
+    if not fqe or fqe.get("config") != as_json_values(config.as_dict()) or None in fqe.get("values", [None]):
         fqe = None
     else:
         fqe = {**fqe, "final_loss": [policy.get("fqe_final_loss") for policy in policies]}
