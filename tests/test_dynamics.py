@@ -340,6 +340,20 @@ def test_training_recovers_known_dynamics_and_noise(precision):
     assert max(metadata["holdout_mse"]) < 0.1
 
 
+@pytest.mark.parametrize("fast", [False, True])
+def test_bfloat16_training_says_when_this_device_would_emulate_it(monkeypatch, capsys, fast):
+    """Without bfloat16 matrix units bfloat16 is emulated (14x slower than float32 on an AMD EPYC here): the
+    training says so in one line before its first epoch, and says nothing where the units exist."""
+    monkeypatch.setattr(training, "has_fast_bfloat16", lambda device: fast)
+    config = replace(TINY, training_precision="bfloat16", max_epochs=1)
+    train_ensemble(linear_dataset(300), config, seed=0, progress=False)
+    lines = [line for line in capsys.readouterr().err.splitlines() if "bfloat16" in line]
+    if fast:
+        assert lines == []
+    else:
+        assert len(lines) == 1 and "no bfloat16 matrix units" in lines[0] and "float32 is faster" in lines[0]
+
+
 def test_std_is_in_raw_target_units():
     small = train_ensemble(linear_dataset(1500), TINY, seed=0, progress=False).model
     large = train_ensemble(linear_dataset(1500, scale=10.0), TINY, seed=0, progress=False).model

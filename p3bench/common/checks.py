@@ -64,6 +64,22 @@ def check_device(device: str) -> str:
     return device
 
 
+def has_fast_bfloat16(device: str) -> bool:
+    """Whether bfloat16 matrix products beat float32 ones on ``device``: a CUDA GPU that supports bfloat16, or a
+    CPU with AMX or AVX-512 BF16 units. Without them oneDNN emulates bfloat16 (measured on an AMD EPYC without
+    either: a training step 14x slower than in float32)."""
+    import torch
+
+    parsed = torch.device(device)
+    if parsed.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if parsed.type != "cpu":
+        return False
+    info = Path("/proc/cpuinfo")
+    flags = info.read_text() if info.exists() else ""
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
 def check_writable_home() -> Path:
     """Create ``$P3BENCH_HOME`` if needed and prove it writable (a file is written and removed), before work.
 

@@ -29,6 +29,7 @@ import json
 import math
 import re
 import shutil
+import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -40,7 +41,7 @@ from scipy.stats import spearmanr
 from tqdm import tqdm
 
 from p3bench import paths
-from p3bench.common.checks import check_seed
+from p3bench.common.checks import check_seed, has_fast_bfloat16
 from p3bench.common.files import as_json_values, atomic_path, read_json, write_json
 from p3bench.common.provenance import package_versions
 from p3bench.data.dataset import OfflineDataset
@@ -262,6 +263,12 @@ def train_ensemble(
     """
     config = config or EnsembleConfig()
     device = torch.device(device)
+    if config.training_precision == "bfloat16" and not has_fast_bfloat16(str(device)):
+        print(
+            f"p3bench: {device} has no bfloat16 matrix units (AMX, AVX-512 BF16 or a bfloat16 GPU), so bfloat16 "
+            "training is emulated and slower than float32 here; --model-precision float32 is faster.",
+            file=sys.stderr,
+        )
     dataset_hash = dataset.content_hash()
     key = model_key(dataset_hash, config, seed)
     inputs_array, targets_array = transition_arrays(dataset)

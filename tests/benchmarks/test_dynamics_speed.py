@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 import torch
 
+from p3bench.common.checks import has_fast_bfloat16
 from p3bench.dynamics.config import PRESETS
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.dynamics.training import make_optimizer, training_step
@@ -166,13 +166,7 @@ def test_training_step_reaches_gemm_throughput(benchmark, threads):
     )
 
 
-def _has_bfloat16_units() -> bool:
-    info = Path("/proc/cpuinfo")
-    flags = info.read_text() if info.exists() else ""
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
-@pytest.mark.skipif(not _has_bfloat16_units(), reason="no AMX / AVX-512 BF16 on this CPU")
+@pytest.mark.skipif(not has_fast_bfloat16("cpu"), reason="no AMX / AVX-512 BF16 on this CPU")
 def test_bfloat16_training_step_speedup(benchmark, threads):
     config, exact, exact_optimizer, inputs, targets = training_problem(3)
     _, low, low_optimizer, _, _ = training_problem(3, "bfloat16")
