@@ -7,7 +7,6 @@ result: ``pool.pt`` (weights) and ``pool.json`` (every policy's metadata).
 
 from __future__ import annotations
 
-import platform
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,7 +15,7 @@ from typing import Any
 
 from p3bench import paths
 from p3bench.common.files import read_json, write_json
-from p3bench.common.provenance import package_versions
+from p3bench.common.provenance import machine_record, package_versions
 from p3bench.errors import P3BenchError
 
 RUN_RECORD = "run.json"
@@ -59,7 +58,7 @@ def start_record(directory: Path, payload: dict[str, Any]) -> dict[str, Any]:
         "status": "running",
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "package_versions": package_versions(),
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine()},
+        "machine": machine_record(),
     }
     write_json(directory / RUN_RECORD, record)
     return record

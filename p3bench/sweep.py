@@ -35,6 +35,7 @@ from typing import Any, TextIO
 from p3bench import paths
 from p3bench.baselines import BASELINES
 from p3bench.baselines.config import GRID_FIELDS, candidate_grid
+from p3bench.common import provenance
 from p3bench.common.files import atomic_path, read_json
 from p3bench.common.workers import (
     POLL_SECONDS,
@@ -371,8 +372,41 @@ class Rates:
     transition, scaled to the dataset's size.
     """
 
-    def __init__(self, directories: Sequence[Path]) -> None:
+    def __init__(self, directories: Sequence[Path], gemm_gflops: float | None = None) -> None:
+        """:param gemm_gflops: this machine's one-thread GEMM speed (default: measured, about 20 ms); a record
+        that states its machine's speed has its seconds rescaled by the ratio, one that does not is taken as
+        measured here (the sources say how many were rescaled)."""
         self.records = _stored_records(directories)
+        self.gemm_gflops = gemm_gflops if gemm_gflops is not None else provenance.gemm_gflops()
+
+    def _speed_ratio(self, *holders: Mapping[str, Any]) -> float | None:
+        """Seconds there x this = seconds here: the recorded machine's GEMM speed over this one's (the first
+        holder that records one: a model's own record, then its run's); ``None`` when none records it."""
+        for holder in holders:
+            speed = (holder.get("machine") or {}).get("gemm_gflops_1_thread")
+            if speed:
+                return float(speed) / self.gemm_gflops
+        return None
+
+    def _rescaled(self, values: list[tuple[float, float | None]], source: str) -> Estimate:
+        """The mean of ``(seconds, speed ratio)`` pairs, each rescaled to this machine where its ratio is known."""
+        return Estimate(_mean([value * (ratio or 1.0) for value, ratio in values]), source)
+
+    def speed_note(self) -> str:
+        """One line: how many stored records were rescaled to this machine's speed, and by how much."""
+        ratios = [self._speed_ratio(record) for record, _ in self.records]
+        known = [ratio for ratio in ratios if ratio is not None]
+        note = (
+            f"machine: {len(known)} of {len(ratios)} stored run(s) record their machine's GEMM speed and are "
+            f"rescaled to this one's ({self.gemm_gflops:.0f} GFLOP/s on one thread)"
+        )
+        if known:
+            note += f"; they ran at x{_mean(known):.2f} of it"
+        if len(known) < len(ratios):
+            note += (
+                "; the others' seconds are taken as measured here (records before session 23 state no speed)"
+            )
+        return note
 
     def _matching(self, algorithm: str, preset: str) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
         return [
@@ -384,18 +418,19 @@ class Rates:
     def _per_dataset(
         self, pairs: list[tuple[Any, Any]], dataset: str, size: int | None, value: Callable[[Any], Any]
     ) -> Estimate:
+        measured = [(pair, value(pair)) for pair in pairs]
+        measured = [(pair[0], number) for pair, number in measured if number is not None]
         same = [
-            value(pair)
-            for pair in pairs
-            if (pair[0].get("dataset") or {}).get("name") == dataset
-            and (size is None or (pair[0].get("dataset") or {}).get("size") == size)
+            (number, self._speed_ratio(record))
+            for record, number in measured
+            if (record.get("dataset") or {}).get("name") == dataset
+            and (size is None or (record.get("dataset") or {}).get("size") == size)
         ]
-        same = [number for number in same if number is not None]
         if same:
-            return Estimate(_mean(same), f"measured on this dataset ({len(same)} run(s))")
-        other = [number for number in (value(pair) for pair in pairs) if number is not None]
-        if other:
-            return Estimate(_mean(other), f"measured on other datasets ({len(other)} run(s))")
+            return self._rescaled(same, f"measured on this dataset ({len(same)} run(s))")
+        if measured:
+            other = [(number, self._speed_ratio(record)) for record, number in measured]
+            return self._rescaled(other, f"measured on other datasets ({len(other)} run(s))")
         return Estimate(None, "no measurement")
 
     def learner(self, algorithm: str, preset: str, dataset: str, size: int | None) -> Estimate:
@@ -420,27 +455,27 @@ class Rates:
         :param to_convergence: the sweep trains without an epoch or minute cap: only models that early-stopped
             measure that; without any, the capped ones give a floor, and the estimate says so.
         """
-        rates: dict[bool, dict[Any, float]] = {True: {}, False: {}}
+        rates: dict[bool, dict[Any, tuple[float, float | None]]] = {True: {}, False: {}}
         for record, _ in self.records:
             model = record.get("model") or {}
             transitions = (record.get("dataset") or {}).get("size")
             if record.get("preset") == preset and model.get("wall_time_s") and transitions:
                 stopped = model.get("stopped_by") == "early_stopping"
-                rates[stopped][model.get("directory")] = model["wall_time_s"] / transitions
+                rates[stopped][model.get("directory")] = (
+                    model["wall_time_s"] / transitions * size if size else 0.0,
+                    self._speed_ratio(model, record),
+                )
         if size is None or not (rates[True] or rates[False]):
             return Estimate(None, "no measurement")
         if not to_convergence:
             every = {**rates[False], **rates[True]}
-            return Estimate(
-                _mean(list(every.values())) * size, f"scaled by size from {len(every)} trained model(s)"
-            )
+            return self._rescaled(list(every.values()), f"scaled by size from {len(every)} trained model(s)")
         if rates[True]:
-            return Estimate(
-                _mean(list(rates[True].values())) * size,
-                f"scaled by size from {len(rates[True])} early-stopped model(s)",
+            return self._rescaled(
+                list(rates[True].values()), f"scaled by size from {len(rates[True])} early-stopped model(s)"
             )
-        return Estimate(
-            _mean(list(rates[False].values())) * size,
+        return self._rescaled(
+            list(rates[False].values()),
             f"scaled by size from {len(rates[False])} capped model(s): a floor (early stopping takes longer)",
         )
 
@@ -643,6 +678,7 @@ def print_plan(plans: Sequence[CellPlan], config: SweepConfig, stream: TextIO) -
             for source, cells in by_source.items()
         )
         print(f"  {stage}: {described}", file=stream)
+    print(f"  {Rates([*config.rates_from, config.results]).speed_note()}", file=stream)
 
 
 # --- the live table --------------------------------------------------------------------------------------

@@ -345,6 +345,7 @@ def test_the_plan_shows_cells_cache_and_core_hours_from_stored_records(monkeypat
     stored = re.search(r"model: scaled by size from (\d+) early-stopped model\(s\)", plan)
     assert stored is not None and int(stored.group(1)) >= 1, plan
     assert "measured on other datasets" in plan  # walker2d-medium has no stored P3 run
+    assert "stored run(s) record their machine's GEMM speed" in plan  # how seconds from other CPUs carry over
     # each baseline candidate gets P3's wall clock: a grid of 3 costs (at most) 3 P3 learners
     assert "td3bc learner: at most 3 candidate(s) x 1 x P3's learner" in plan
     assert "bc learner: at most 1 candidate(s) x 1 x P3's learner" in plan and "data: no measurement" in plan
@@ -370,6 +371,49 @@ def test_model_cost_comes_from_early_stopped_models_and_capped_ones_are_a_floor(
         2 * (100 + 300 + 900) / 3
     )
     assert rates.model("quick", 2000).source == "no measurement"
+
+
+def test_measured_seconds_are_rescaled_by_the_recorded_machine_speed():
+    """Seconds measured on another CPU carry over as a ratio of GEMM speeds (the machines vary here): a run
+    from a machine twice as fast as this one costs twice its seconds here; a record with no machine speed is
+    taken as it is, and the plan says how many were rescaled."""
+    from p3bench.sweep import Rates
+
+    def record(seconds: float, gemm: float | None, model_gemm: float | None = None) -> tuple[dict, None]:
+        machine = {"gemm_gflops_1_thread": gemm} if gemm else {}
+        model = {"directory": f"m{seconds}", "wall_time_s": seconds, "stopped_by": "early_stopping"}
+        if model_gemm:
+            model["machine"] = {"gemm_gflops_1_thread": model_gemm}
+        run = {"algorithm": "p3", "preset": "paper", "dataset": {"name": "hopper-random", "size": 1000}}
+        return {**run, "machine": machine, "model": model, "budget": {"learner_wall_seconds": seconds}}, None
+
+    rates = Rates([], gemm_gflops=50.0)
+    rates.records = [record(100.0, 100.0)]
+    learner = rates.learner("p3", "paper", "hopper-random", 1000)
+    assert learner.seconds == pytest.approx(200.0)
+    assert (
+        rates.speed_note().startswith("machine: 1 of 1 stored run(s)") and "x2.00 of it" in rates.speed_note()
+    )
+    rates.records.append(record(300.0, None))  # an old record: no machine speed, taken as measured here
+    assert rates.learner("p3", "paper", "hopper-random", 1000).seconds == pytest.approx((200.0 + 300.0) / 2)
+    assert "1 of 2 stored run(s)" in rates.speed_note() and "taken as measured here" in rates.speed_note()
+    # a model states the machine that trained it, which may not be its run's: the model's own speed wins
+    rates.records = [record(100.0, 100.0, model_gemm=25.0)]
+    assert rates.model("paper", 2000).seconds == pytest.approx(100.0 * 2 * 0.5)
+    rates.records = [record(300.0, None)]
+    assert rates.model("paper", 1000).seconds == pytest.approx(300.0)
+
+
+def test_run_records_state_the_machine_speed(tmp_path):
+    from p3bench.common.provenance import gemm_gflops
+    from p3bench.runs import start_record
+
+    record = start_record(tmp_path, {"algorithm": "p3"})
+    machine = read_json(tmp_path / "run.json")["machine"]
+    assert machine == record["machine"] and machine["cpu"] and machine["processor"]
+    # measured once per process, so every record of a process states the same speed
+    assert machine["gemm_gflops_1_thread"] == pytest.approx(gemm_gflops(), rel=0.01)
+    assert machine["gemm_gflops_1_thread"] > 0.1
 
 
 # --- Ray ---------------------------------------------------------------------------------------------------

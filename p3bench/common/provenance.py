@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import functools
+import math
 import platform
+import time
 from importlib import metadata
 
 #: Distributions whose versions change results.
@@ -30,3 +33,50 @@ def package_versions() -> dict[str, str]:
             versions[name] = "absent"
     versions["python"] = platform.python_version()
     return versions
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            for line in info:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+@functools.cache
+def gemm_gflops(size: int = 512, repeats: int = 7) -> float:
+    """This machine's float32 GEMM speed on one torch thread (GFLOP/s, best of ``repeats``; about 20 ms).
+
+    Recorded beside every run and model, so that wall times measured on one machine can be rescaled to another
+    (the CPU varies between machines here: a ratio of GEMM speeds carries over, seconds do not). Measured once
+    per process.
+    """
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        left, right = torch.randn(size, size), torch.randn(size, size)
+        torch.matmul(left, right)  # warm-up
+        best = math.inf
+        for _ in range(repeats):
+            start = time.perf_counter()
+            torch.matmul(left, right)
+            best = min(best, time.perf_counter() - start)
+    finally:
+        torch.set_num_threads(threads)
+    return 2 * size**3 / best / 1e9
+
+
+def machine_record() -> dict[str, object]:
+    """What a result records about the machine it was measured on (:func:`gemm_gflops` rescales its times)."""
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu": cpu_name(),
+        "gemm_gflops_1_thread": round(gemm_gflops(), 2),
+    }

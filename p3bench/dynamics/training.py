@@ -43,7 +43,7 @@ from tqdm import tqdm
 from p3bench import paths
 from p3bench.common.checks import check_seed, has_fast_bfloat16
 from p3bench.common.files import as_json_values, atomic_path, read_json, write_json
-from p3bench.common.provenance import package_versions
+from p3bench.common.provenance import machine_record, package_versions
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.card import model_card, prediction_errors
 from p3bench.dynamics.config import EnsembleConfig
@@ -395,6 +395,7 @@ def train_ensemble(
         "history": history,
         "device": str(device),
         "package_versions": package_versions(),
+        "machine": machine_record(),  # the finishing machine's GEMM speed rescales wall_time_s (sweep plans)
     }
     metadata = as_json_values(metadata)  # the same plain-JSON values a cache hit reads back
     if directory is not None:
