@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from p3bench.cli import main
-from p3bench.data.build import GENERATOR_VERSION, build_dataset, plan_build
+from p3bench.data.build import GENERATOR_VERSION, REFERENCE_MUJOCO, build_dataset, plan_build
 from p3bench.data.registry import list_datasets, load_dataset
 from p3bench.errors import P3BenchError
 
@@ -27,6 +27,35 @@ def test_random_build_is_deterministic_and_keyed(p3bench_home: Path):
     assert plan_build("hopper-random").path != path and not plan_build("hopper-random").path.exists()
     for key in ("n400", "s3", f"g{GENERATOR_VERSION}", "uniform"):
         assert key in path.name
+
+
+def test_a_build_reproduces_its_known_hash_under_the_pinned_mujoco(p3bench_home: Path):
+    """Known answer: this build's SHA-256 under mujoco 4.0.1 (the pinned release; measured in session 23 on an
+    AMD EPYC, where 4.0.1 also rebuilt the README table's 1M halfcheetah-random bit for bit, first built on a
+    Xeon). mujoco 4.1.0 gives 437a02ae540ed315... for this build and changed 14 of the 15 published hashes, so
+    a MuJoCo that is not the pinned one fails here rather than silently changing every dataset and score."""
+    import mujoco
+
+    assert mujoco.__version__ == REFERENCE_MUJOCO, "pyproject.toml pins mujoco; install it as the README says"
+    build_dataset("halfcheetah-random", size=2000, seed=1, workers=1)
+    digest = load_dataset("halfcheetah-random", size=2000, seed=1).content_hash()
+    assert digest.startswith("267dd3ac1c548cb9"), digest
+
+
+@pytest.mark.parametrize("version", [REFERENCE_MUJOCO, "9.9.9"])
+def test_a_build_under_another_mujoco_says_it_will_not_reproduce_the_hashes(
+    p3bench_home: Path, monkeypatch, capsys, version
+):
+    import mujoco
+
+    monkeypatch.setattr(mujoco, "__version__", version)
+    build_dataset("hopper-random", size=200, seed=5, workers=1)
+    lines = [line for line in capsys.readouterr().err.splitlines() if "mujoco" in line]
+    if version == REFERENCE_MUJOCO:
+        assert lines == []
+    else:
+        assert len(lines) == 1 and "mujoco 9.9.9 is installed" in lines[0]
+        assert f"pip install mujoco=={REFERENCE_MUJOCO}" in lines[0]
 
 
 def test_build_content_is_a_consistent_d4rl_dataset():

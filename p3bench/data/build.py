@@ -37,6 +37,10 @@ from p3bench.tasks import normalized_score
 #: collection job runs in fewer lanes, so that its episodes complete (see :mod:`p3bench.data.rollouts`).
 GENERATOR_VERSION = 2
 DEFAULT_SIZE = 1_000_000
+#: The MuJoCo that built and scored the generator-2 datasets of the README's table and every committed result;
+#: ``pyproject.toml`` pins it. Another release simulates differently in the last bits, so a build gives other
+#: content and hashes (measured in session 23: mujoco 4.1.0 changed 14 of the 15 hashes; 4.0.1 reproduces them).
+REFERENCE_MUJOCO = "4.0.1"
 
 
 @dataclass(frozen=True)
@@ -155,6 +159,19 @@ def is_built(plan: BuildPlan) -> bool:
     return True
 
 
+def _note_other_mujoco() -> None:
+    """One line before a build under another MuJoCo than :data:`REFERENCE_MUJOCO`: its content will not hash
+    as the README's table says (the build itself is valid)."""
+    import mujoco
+
+    if mujoco.__version__ != REFERENCE_MUJOCO:
+        print(
+            f"p3bench: mujoco {mujoco.__version__} is installed, not the {REFERENCE_MUJOCO} the suite pins: this "
+            f"build will not reproduce the published hashes; pip install mujoco=={REFERENCE_MUJOCO} does.",
+            file=sys.stderr,
+        )
+
+
 def build_dataset(
     reference: str | DatasetName,
     size: int | None = None,
@@ -170,6 +187,7 @@ def build_dataset(
     plan = plan_build(reference, size, seed)
     if not force and is_built(plan):
         return plan.path
+    _note_other_mujoco()
     if plan.name.dataset_type == "medium-expert":
         parts = [
             read_hdf5(build_dataset(f"{plan.name.env}-{level}", count, seed, workers, force))
