@@ -156,9 +156,17 @@ def command_data_info(arguments: argparse.Namespace) -> None:
         "seed": meta.get("seed", "?"),
         "generator version": meta.get("generator_version", "?"),
         "content hash": dataset.content_hash(),
+        "built with": _built_with(meta),
     }
     for key, value in lines.items():
         print(f"{key + ':':<20}{value}")
+
+
+def _built_with(meta: dict) -> str:
+    """The MuJoCo and CPU a dataset was built with: both decide its bits (README, "The 15 datasets")."""
+    mujoco = (meta.get("package_versions") or {}).get("mujoco", "?")
+    cpu = (meta.get("machine") or {}).get("cpu", "an unrecorded CPU (built before session 23)")
+    return f"mujoco {mujoco}, {cpu}"
 
 
 def command_data_build(arguments: argparse.Namespace) -> None:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from p3bench.cli import main
+from p3bench.common.provenance import cpu_name
 from p3bench.data.build import GENERATOR_VERSION, REFERENCE_MUJOCO, build_dataset, plan_build
 from p3bench.data.registry import list_datasets, load_dataset
 from p3bench.errors import P3BenchError
@@ -29,7 +30,7 @@ def test_random_build_is_deterministic_and_keyed(p3bench_home: Path):
         assert key in path.name
 
 
-def test_a_build_reproduces_its_known_hash_under_the_pinned_mujoco(p3bench_home: Path):
+def test_a_build_reproduces_its_known_hash_under_the_pinned_mujoco(p3bench_home: Path, capsys):
     """Known answer: this build's SHA-256 under mujoco 4.0.1 (the pinned release; measured in session 23 on an
     AMD EPYC, where 4.0.1 also rebuilt the README table's 1M halfcheetah-random bit for bit, first built on a
     Xeon). mujoco 4.1.0 gives 437a02ae540ed315... for this build and changed 14 of the 15 published hashes, so
@@ -40,6 +41,10 @@ def test_a_build_reproduces_its_known_hash_under_the_pinned_mujoco(p3bench_home:
     build_dataset("halfcheetah-random", size=2000, seed=1, workers=1)
     digest = load_dataset("halfcheetah-random", size=2000, seed=1).content_hash()
     assert digest.startswith("267dd3ac1c548cb9"), digest
+    # the file says what made its bits: the MuJoCo release and the CPU
+    assert main(["data", "info", "halfcheetah-random", "--size", "2000", "--seed", "1"]) == 0
+    built_with = [line for line in capsys.readouterr().out.splitlines() if line.startswith("built with:")]
+    assert built_with == [f"built with:         mujoco {REFERENCE_MUJOCO}, {cpu_name()}"]
 
 
 @pytest.mark.parametrize("version", [REFERENCE_MUJOCO, "9.9.9"])

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from p3bench import __version__, paths
-from p3bench.common.provenance import package_versions
+from p3bench.common.provenance import machine_record, package_versions
 from p3bench.data.behavior import checkpoint_entry, load_manifest, replay_checkpoints
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.hdf5 import read_hdf5, write_hdf5
@@ -223,5 +223,7 @@ def build_dataset(
         "content_hash": dataset.content_hash(),
         "p3bench_version": __version__,
         "package_versions": package_versions(),
+        # a policy dataset's bits depend on the CPU's matrix kernels (README, "The 15 datasets"): say which
+        "machine": machine_record(),
     }
     return write_hdf5(dataset, plan.path)
