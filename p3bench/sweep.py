@@ -375,7 +375,7 @@ class Rates:
     def __init__(self, directories: Sequence[Path], gemm_gflops: float | None = None) -> None:
         """:param gemm_gflops: this machine's one-thread GEMM speed (default: measured, about 20 ms); a record
         that states its machine's speed has its seconds rescaled by the ratio, one that does not is taken as
-        measured here (the sources say how many were rescaled)."""
+        measured here (:meth:`speed_note` says how many were rescaled)."""
         self.records = _stored_records(directories)
         self.gemm_gflops = gemm_gflops if gemm_gflops is not None else provenance.gemm_gflops()
 
