@@ -33,7 +33,7 @@ def test_random_build_is_deterministic_and_keyed(p3bench_home: Path):
 def test_a_build_reproduces_its_known_hash_under_the_pinned_mujoco(p3bench_home: Path, capsys):
     """Known answer: this build's SHA-256 under mujoco 4.0.1 (the pinned release; measured in session 23 on an
     AMD EPYC, where 4.0.1 also rebuilt the README table's 1M halfcheetah-random bit for bit, first built on a
-    Xeon). mujoco 4.1.0 gives 437a02ae540ed315... for this build and changed 14 of the 15 published hashes, so
+    Xeon). mujoco 4.1.0 gives 437a02ae540ed315... for this build and changed halfcheetah-random's published 1M hash, so
     a MuJoCo that is not the pinned one fails here rather than silently changing every dataset and score."""
     import mujoco
 

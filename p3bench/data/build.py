@@ -39,7 +39,7 @@ GENERATOR_VERSION = 2
 DEFAULT_SIZE = 1_000_000
 #: The MuJoCo that built and scored the generator-2 datasets of the README's table and every committed result;
 #: ``pyproject.toml`` pins it. Another release simulates differently in the last bits, so a build gives other
-#: content and hashes (measured in session 23: mujoco 4.1.0 changed 14 of the 15 hashes; 4.0.1 reproduces them).
+#: content and hashes (measured in session 23: under mujoco 4.1.0 halfcheetah-random's 1M hash changed; 4.0.1 reproduces it).
 REFERENCE_MUJOCO = "4.0.1"
 
 
