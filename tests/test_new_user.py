@@ -201,6 +201,10 @@ def test_ctrl_c_during_a_build_prints_one_line_and_no_worker_traceback(tmp_path)
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,  # its own process group, as a terminal's foreground job
+        # and with Ctrl-C's default action, as a terminal gives it: a suite started in the background by a
+        # non-interactive shell (`nohup ... &`) ignores SIGINT, the child would inherit that, and Python then
+        # keeps ignoring it (session 23: this test failed 2 of 2 that way, 0 of 12 in the foreground)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         _wait_for_children(process.pid, 2)
