@@ -418,8 +418,11 @@ class Rates:
     def _per_dataset(
         self, pairs: list[tuple[Any, Any]], dataset: str, size: int | None, value: Callable[[Any], Any]
     ) -> Estimate:
-        measured = [(pair, value(pair)) for pair in pairs]
-        measured = [(pair[0], number) for pair, number in measured if number is not None]
+        measured = [
+            (record, number)
+            for record, number in ((pair[0], value(pair)) for pair in pairs)
+            if number is not None
+        ]
         same = [
             (number, self._speed_ratio(record))
             for record, number in measured
@@ -459,13 +462,18 @@ class Rates:
         for record, _ in self.records:
             model = record.get("model") or {}
             transitions = (record.get("dataset") or {}).get("size")
-            if record.get("preset") == preset and model.get("wall_time_s") and transitions:
+            if (
+                size is not None
+                and record.get("preset") == preset
+                and model.get("wall_time_s")
+                and transitions
+            ):
                 stopped = model.get("stopped_by") == "early_stopping"
                 rates[stopped][model.get("directory")] = (
-                    model["wall_time_s"] / transitions * size if size else 0.0,
+                    model["wall_time_s"] / transitions * size,
                     self._speed_ratio(model, record),
                 )
-        if size is None or not (rates[True] or rates[False]):
+        if not (rates[True] or rates[False]):
             return Estimate(None, "no measurement")
         if not to_convergence:
             every = {**rates[False], **rates[True]}
@@ -564,11 +572,11 @@ def _learner_estimate(
     )
 
 
-def plan_sweep(config: SweepConfig) -> list[CellPlan]:
+def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan]:
     """Every cell, what is already done (results held, data and model cached here) and the estimated cost."""
     from p3bench.data.build import plan_build
 
-    rates = Rates([*config.rates_from, config.results])
+    rates = rates or Rates([*config.rates_from, config.results])
     plans = []
     for dataset in config.datasets:
         data_input = DataInput(dataset, config.preset, config.size)
@@ -637,7 +645,9 @@ def _table(rows: list[list[str]]) -> str:
     )
 
 
-def print_plan(plans: Sequence[CellPlan], config: SweepConfig, stream: TextIO) -> None:
+def print_plan(
+    plans: Sequence[CellPlan], config: SweepConfig, stream: TextIO, rates: Rates | None = None
+) -> None:
     """The plan: one row per cell (what is cached, what is left, its measured core-hours and the stages that
     have no measurement), the total, and where each rate comes from."""
     print(
@@ -678,7 +688,8 @@ def print_plan(plans: Sequence[CellPlan], config: SweepConfig, stream: TextIO) -
             for source, cells in by_source.items()
         )
         print(f"  {stage}: {described}", file=stream)
-    print(f"  {Rates([*config.rates_from, config.results]).speed_note()}", file=stream)
+    rates = rates or Rates([*config.rates_from, config.results])
+    print(f"  {rates.speed_note()}", file=stream)
 
 
 # --- the live table --------------------------------------------------------------------------------------
@@ -921,8 +932,9 @@ def run_sweep(config: SweepConfig, stream: TextIO | None = None, plan_only: bool
     stream = stream or sys.stderr
     check_executor(config.executor, config.address, config.gpus)
     check_baseline_budget(config.algorithms, config.baseline_budget)
-    plans = plan_sweep(config)
-    print_plan(plans, config, stream)
+    rates = Rates([*config.rates_from, config.results])  # the stored records, read once for plan and print
+    plans = plan_sweep(config, rates)
+    print_plan(plans, config, stream, rates)
     if plan_only:
         return SweepOutcome(tuple(plans), ())
     todo = [plan.spec for plan in plans if not plan.done]

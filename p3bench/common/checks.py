@@ -75,9 +75,9 @@ def has_fast_bfloat16(device: str) -> bool:
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
     if parsed.type != "cpu":
         return False
-    info = Path("/proc/cpuinfo")
-    flags = info.read_text() if info.exists() else ""
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+    from p3bench.common.provenance import cpu_flags
+
+    return bool({"amx_bf16", "avx512_bf16"} & cpu_flags())
 
 
 def check_writable_home() -> Path:
