@@ -1,5 +1,6 @@
 """Local dataset builds: deterministic, keyed by their inputs, physically consistent, and never half-written."""
 
+import os
 from pathlib import Path
 
 import h5py
@@ -45,6 +46,18 @@ def test_a_build_reproduces_its_known_hash_under_the_pinned_mujoco(p3bench_home:
     assert main(["data", "info", "halfcheetah-random", "--size", "2000", "--seed", "1"]) == 0
     built_with = [line for line in capsys.readouterr().out.splitlines() if line.startswith("built with:")]
     assert built_with == [f"built with:         mujoco {REFERENCE_MUJOCO}, {cpu_name()}"]
+
+
+def test_a_policy_build_has_the_same_bits_on_every_cpu(p3bench_home: Path, monkeypatch):
+    """Known answer for a behaviour-policy build (generator 3): this hash was measured with MKL's reproducible
+    kernels on an AMD EPYC (AVX2, session 23) and an Intel Xeon (AVX-512 and AMX, session 24); without them the
+    same build hashed 705f1a93ee97a7fd and 9faf7c1e05cffa2e on those two. ``workers=1`` still collects in a spawned
+    worker, started in that mode, and this process's own MKL setting does not leak into it or stay changed."""
+    monkeypatch.delenv("MKL_CBWR", raising=False)
+    build_dataset("hopper-medium-replay", size=5000, seed=1, workers=1)
+    digest = load_dataset("hopper-medium-replay", size=5000, seed=1).content_hash()
+    assert digest.startswith("b60a86a0277bad9a"), digest
+    assert "MKL_CBWR" not in os.environ
 
 
 @pytest.mark.parametrize("version", [REFERENCE_MUJOCO, "9.9.9"])

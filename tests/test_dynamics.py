@@ -2,6 +2,7 @@
 recovers known dynamics and noise, elites, resume, cache, failure handling, and termination functions that agree
 with the real environments."""
 
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -456,9 +457,10 @@ def test_keys_of_trainings_from_before_max_holdout_and_training_precision_are_un
     assert training.model_key("h", replace(TINY, max_holdout=50, training_precision="bfloat16"), 0) != capped
 
 
-def test_a_training_continues_under_a_smaller_holdout(monkeypatch: pytest.MonkeyPatch):
-    dataset = linear_dataset(1500)
-    source_config = replace(TINY, max_holdout=None, max_epochs=6, patience=100)
+def _interrupt_after_epoch_3(
+    monkeypatch: pytest.MonkeyPatch, dataset: OfflineDataset, config: EnsembleConfig, seed: int
+) -> None:
+    """Train until the checkpoint of epoch 3 is written, then stop as a Ctrl-C would."""
     original = training._save_checkpoint
 
     def interrupted(path, payload):
@@ -468,8 +470,14 @@ def test_a_training_continues_under_a_smaller_holdout(monkeypatch: pytest.Monkey
 
     monkeypatch.setattr(training, "_save_checkpoint", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        load_or_train(dataset, source_config, seed=1, progress=False)
+        load_or_train(dataset, config, seed=seed, progress=False)
     monkeypatch.setattr(training, "_save_checkpoint", original)
+
+
+def test_a_training_continues_under_a_smaller_holdout(monkeypatch: pytest.MonkeyPatch):
+    dataset = linear_dataset(1500)
+    source_config = replace(TINY, max_holdout=None, max_epochs=6, patience=100)
+    _interrupt_after_epoch_3(monkeypatch, dataset, source_config, seed=1)
     source = training.model_directory(dataset, source_config, 1)
     config = replace(source_config, max_holdout=50)
     with pytest.raises(P3BenchError, match="differs from this one in learning_rate"):
@@ -488,6 +496,37 @@ def test_a_training_continues_under_a_smaller_holdout(monkeypatch: pytest.Monkey
     assert metadata["continued_from"]["epoch"] == 3 and metadata["continued_from"]["holdout_size"] == 150
     assert metadata["continued_from"]["key"] == training.model_key(dataset.content_hash(), source_config, 1)
     assert len(metadata["history"]) == 6  # the source's three epochs, then this training's three
+
+
+def test_another_machines_checkpoint_of_this_training_resumes_exactly(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+):
+    """A committed (or copied) checkpoint of the same key resumes where it stopped, patience and all, and ends
+    with the weights of an uninterrupted training; a finished model is taken as the cached one."""
+    dataset = linear_dataset(1500)
+    config = replace(TINY, max_epochs=6, patience=100)
+    whole = load_or_train(dataset, config, seed=1, progress=False)
+    whole_state = {name: value.clone() for name, value in whole.model.state_dict().items()}
+    shutil.rmtree(whole.directory)
+    _interrupt_after_epoch_3(monkeypatch, dataset, config, seed=1)
+    committed = tmp_path / "committed"
+    shutil.move(training.model_directory(dataset, config, 1), committed)  # the cache of another machine
+    with pytest.raises(P3BenchError, match="not a training of this dataset at seed 2"):
+        training.continue_training_from(committed, dataset, config, seed=2)
+    directory = training.continue_training_from(committed, dataset, config, seed=1)
+    assert directory == training.model_directory(dataset, config, 1)
+    resumed = load_or_train(dataset, config, seed=1, progress=False)
+    assert resumed.metadata["resumed_from_epoch"] == [3] and resumed.metadata["continued_from"] is None
+    for name, value in resumed.model.state_dict().items():
+        assert torch.equal(value, whole_state[name]), name
+    finished = tmp_path / "finished"
+    shutil.move(directory, finished)
+    assert training.continue_training_from(finished, dataset, config, seed=1) == directory
+    assert load_or_train(dataset, config, seed=1, progress=False).metadata["key"] == resumed.metadata["key"]
+    with pytest.raises(P3BenchError, match="already holds this training"):
+        training.continue_training_from(finished, dataset, config, seed=1)
+    with pytest.raises(P3BenchError, match="not a training of this dataset at seed 0"):
+        training.continue_training_from(finished, dataset, config, seed=0)
 
 
 def test_a_checkpoint_with_one_optimizer_group_per_layer_still_resumes():

@@ -106,6 +106,28 @@ def test_run_tasks_returns_results_in_order():
     assert run_tasks(_fail_on_one, [(0,), (2,), (3,)], workers=2, description="test") == [0, 2, 3]
 
 
+def _environment_value(name: str) -> tuple[str | None, int]:
+    return os.environ.get(name), os.getpid()
+
+
+def test_run_tasks_starts_its_workers_with_the_asked_environment_and_restores_its_own(monkeypatch):
+    monkeypatch.setenv("P3BENCH_TEST_VARIABLE", "parent")
+    ((value, pid),) = run_tasks(
+        _environment_value,
+        [("P3BENCH_TEST_VARIABLE",)],
+        workers=1,
+        description="test",
+        environment={"P3BENCH_TEST_VARIABLE": "child"},
+    )
+    # one worker, but spawned: a library that reads the variable when it loads sees it from the start
+    assert (value, pid != os.getpid()) == ("child", True)
+    assert os.environ["P3BENCH_TEST_VARIABLE"] == "parent"
+    assert run_tasks(_environment_value, [("P3BENCH_TEST_VARIABLE",)], 1, "test")[0] == (
+        "parent",
+        os.getpid(),
+    )
+
+
 def test_a_worker_killed_by_sigkill_is_a_one_line_error_within_seconds():
     started = time.monotonic()
     with pytest.raises(P3BenchError, match="killed by SIGKILL") as error:

@@ -12,6 +12,7 @@ safely), so a script that reaches a spawning call must guard it with ``if __name
 from __future__ import annotations
 
 import ast
+import contextlib
 import multiprocessing
 import os
 import queue
@@ -19,7 +20,7 @@ import signal
 import sys
 import threading
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -165,6 +166,22 @@ def _serve(
             return
 
 
+@contextlib.contextmanager
+def _environment_of_children(variables: Mapping[str, str]) -> Iterator[None]:
+    """Set ``variables`` in this process's environment while children are started (a spawned child inherits
+    it at ``exec``), then restore the previous values."""
+    previous = {name: os.environ.get(name) for name in variables}
+    os.environ.update(variables)
+    try:
+        yield
+    finally:
+        for name, value in previous.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 def run_tasks(
     function: Callable[..., Any],
     tasks: Sequence[tuple[Any, ...]],
@@ -173,21 +190,25 @@ def run_tasks(
     initializer: Callable[..., None] | None = None,
     initargs: tuple[Any, ...] = (),
     on_wait: Callable[[], None] | None = None,
+    environment: Mapping[str, str] | None = None,
 ) -> list[Any]:
     """``[function(*task) for task in tasks]``, computed by ``workers`` spawned processes (in this process
-    when ``workers`` is 1), in task order.
+    when ``workers`` is 1 and no ``environment`` is asked), in task order.
 
     :param function: a module-level function (it is pickled by name).
     :param description: what the workers do, for error messages (``data build``).
     :param initializer: run once in every worker before its first task (and here, for ``workers == 1``).
     :param on_wait: called about every :data:`POLL_SECONDS` while the parent waits (a progress bar).
+    :param environment: variables every worker starts with (a library that reads its settings once, when it
+        loads, such as MKL's ``MKL_CBWR``, sees them from the start); with them, even one worker is spawned.
     :raises P3BenchError: when a task raises one (as it is) or a worker dies (its signal or exit code); a task's
         other exception is a :class:`RuntimeError` with the worker's traceback. Every worker is ended first.
     """
-    if workers <= 1:
+    if workers <= 1 and not environment:
         if initializer is not None:
             initializer(*initargs)
         return [function(*task) for task in tasks]
+    workers = max(1, workers)
     check_spawn_allowed(description)
     context = multiprocessing.get_context("spawn")
     task_queue, result_queue = context.Queue(), context.Queue()
@@ -206,8 +227,9 @@ def run_tasks(
     ]
     results: dict[int, Any] = {}
     try:
-        for process in processes:
-            start_ignoring_interrupts(process)
+        with _environment_of_children(environment or {}):
+            for process in processes:
+                start_ignoring_interrupts(process)
         while len(results) < len(tasks):
             try:
                 index, status, payload = result_queue.get(timeout=POLL_SECONDS)

@@ -34,8 +34,10 @@ from p3bench.errors import DatasetError, P3BenchError
 from p3bench.tasks import normalized_score
 
 #: Bump when a change to the recipes or the rollout machinery changes what a build produces. 2: a short
-#: collection job runs in fewer lanes, so that its episodes complete (see :mod:`p3bench.data.rollouts`).
-GENERATOR_VERSION = 2
+#: collection job runs in fewer lanes, so that its episodes complete; 3: behaviour policies run under MKL's
+#: reproducible kernels, so a policy dataset has the same bits on every x86 CPU (uniform-random datasets keep
+#: generator 2's content; see :mod:`p3bench.data.rollouts`).
+GENERATOR_VERSION = 3
 DEFAULT_SIZE = 1_000_000
 #: The MuJoCo that built and scored the generator-2 datasets of the README's table and every committed result;
 #: ``pyproject.toml`` pins it. Another release simulates differently in the last bits, so a build gives other

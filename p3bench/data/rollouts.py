@@ -11,6 +11,15 @@ short job (one medium-replay checkpoint's 10k steps) still completes whole episo
 runs in one lane. Generator 1 always used 16 lanes, which cut every 1,000-step HalfCheetah episode of a
 10k-step job. Jobs of at least 16 x 3,000 steps (every 1M build) get the 16 lanes of generator 1, with the
 same seeds, so their content is unchanged.
+
+Reproducible kernels (generator version 3): a policy job's groups always run in spawned workers that start with
+:data:`REPRODUCIBLE_KERNELS`, MKL's conditional numerical reproducibility mode. MKL otherwise picks its float32
+matrix kernels by CPU, the behaviour network's actions then differ in their last bits, and MuJoCo turns that
+into other trajectories: under generator 2 a policy dataset rebuilt on another CPU hashed differently (measured
+in session 23). A 5,000-transition ``hopper-medium-replay`` build (seed 1) hashes ``b60a86a0277bad9a`` under
+this mode on an AMD EPYC (AVX2) and on an Intel Xeon (AVX-512, AMX), and otherwise ``705f1a93ee97a7fd`` and
+``9faf7c1e05cffa2e`` (session 24). Only build workers run in this mode: it slows a training process's GEMMs.
+Uniform-random jobs use no matrix kernel and run wherever ``workers`` says.
 """
 
 from __future__ import annotations
@@ -182,6 +191,11 @@ def _collect_group(job: CollectionJob, group: int) -> dict[str, np.ndarray]:
     }
 
 
+#: The environment of a worker that runs a behaviour policy: MKL's reproducible mode, the same bits on every
+#: x86 CPU (see the module docstring). MKL reads it once, when it loads, so it is set before the worker starts.
+REPRODUCIBLE_KERNELS = {"MKL_CBWR": "COMPATIBLE"}
+
+
 def _empty_transitions(observation_dim: int, action_dim: int) -> dict[str, np.ndarray]:
     """The arrays of a group without lanes: no transitions, the right dtypes and widths."""
     return {
@@ -207,14 +221,16 @@ def collect_transitions(
     The bar advances by transitions as they are collected, in this process or in the workers.
 
     :param workers: processes to use (default: :func:`default_workers`, capped at the number of groups and
-        CPUs); 1 runs in this process. A worker that dies ends the call within a second with a one-line
+        CPUs); 1 runs in this process, unless a job runs a policy: those always run in workers started with
+        :data:`REPRODUCIBLE_KERNELS` (one, for ``workers=1``). A worker that dies ends the call within a second with a one-line
         :class:`~p3bench.errors.P3BenchError` (:func:`p3bench.common.workers.run_tasks`).
     """
     tasks = [(job, group) for job in jobs for group in range(GROUPS_PER_JOB)]
     workers = worker_count(workers, len(tasks), default_workers())
     total = sum(job.steps for job in jobs)
+    reproducible = any(job.policy_path is not None for job in jobs)
     with tqdm(total=total, desc=description, unit="step", unit_scale=True, mininterval=1.0) as bar:
-        if workers == 1:
+        if workers == 1 and not reproducible:
             _report_to(bar.update)
             try:
                 results = [_collect_group(*task) for task in tasks]
@@ -230,6 +246,7 @@ def collect_transitions(
                 initializer=_initialize_worker,
                 initargs=(counter,),
                 on_wait=lambda: bar.update(counter.value - bar.n),
+                environment=REPRODUCIBLE_KERNELS if reproducible else None,
             )
         bar.update(total - bar.n)
     datasets = []

@@ -484,16 +484,30 @@ def continue_training_from(
     training ever fitted: with the same seed and ratio, a smaller ``max_holdout`` keeps the first rows of the same
     permutation. The per-member best MSE and the patience counter start afresh on the new holdout; the source's
     key, epoch and config are recorded as ``continued_from`` in the checkpoint and in the final metadata.
+
+    A ``source`` that is this very training (the same key: another machine's cache, or a directory committed
+    under ``reports/models/``) is copied as it is: an interrupted one resumes at its epoch with its best MSE and
+    patience counter, exactly as it would have on its own machine; a finished one is the cached model. Its key
+    hashes the dataset's content, so a checkpoint of other bits (another generator, MuJoCo or CPU kernels) is
+    refused here rather than silently trained anew.
     """
     config = config or EnsembleConfig()
     source = Path(source)
     source_path = source / CHECKPOINT_FILE if source.is_dir() else source
+    key = model_key(dataset.content_hash(), config, seed)
+    directory = model_directory(dataset, config, seed)
+    if not source_path.is_file() and (source / METADATA_FILE).is_file() and (source / MODEL_FILE).is_file():
+        if read_json(source / METADATA_FILE).get("key") != key:
+            raise _not_this_training(source, dataset, seed)
+        return _copy_training(source, directory, (MODEL_FILE, CONFIG_FILE, METADATA_FILE))
     if not source_path.is_file():
         raise P3BenchError(
             f"{source} holds no training checkpoint ({CHECKPOINT_FILE}).",
             "pass the directory of an interrupted training (see 'p3bench model info').",
         )
     state = torch.load(source_path, map_location="cpu", weights_only=False)
+    if state.get("key") == key:
+        return _copy_training(source_path.parent, directory, (CHECKPOINT_FILE,))
     source_config = _source_config(state, dataset, config, seed, source)
     differing = sorted(
         name
@@ -514,17 +528,13 @@ def continue_training_from(
             "the source trained on.",
             "keep the seed and holdout_ratio, and a max_holdout no larger than the source's holdout.",
         )
-    directory = model_directory(dataset, config, seed)
-    if (directory / METADATA_FILE).exists() or (directory / CHECKPOINT_FILE).exists():
-        raise P3BenchError(
-            f"{directory} already holds this training.", "resume it with 'p3bench model train' instead."
-        )
+    _refuse_existing(directory)
     directory.mkdir(parents=True, exist_ok=True)
     _save_checkpoint(
         directory / CHECKPOINT_FILE,
         {
             **state,
-            "key": model_key(dataset.content_hash(), config, seed),
+            "key": key,
             "best": torch.full((config.members,), math.inf),
             "epochs_since_update": 0,
             "continued_from": {
@@ -536,6 +546,35 @@ def continue_training_from(
         },
     )
     return directory
+
+
+def _refuse_existing(directory: Path) -> None:
+    if (directory / METADATA_FILE).exists() or (directory / CHECKPOINT_FILE).exists():
+        raise P3BenchError(
+            f"{directory} already holds this training.", "resume it with 'p3bench model train' instead."
+        )
+
+
+def _copy_training(source: Path, directory: Path, names: tuple[str, ...]) -> Path:
+    """Copy this training's files from ``source`` into its cache directory (metadata last: it marks a complete
+    model), refusing to overwrite a training already there."""
+    if source.resolve() == directory.resolve():
+        return directory
+    _refuse_existing(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        with atomic_path(directory / name) as temporary:
+            shutil.copyfile(source / name, temporary)
+    return directory
+
+
+def _not_this_training(source: Path, dataset: OfflineDataset, seed: int) -> P3BenchError:
+    return P3BenchError(
+        f"The checkpoint in {source} is not a training of this dataset at seed {seed} with this recipe (this "
+        f"dataset's content hash: {dataset.content_hash()[:12]}).",
+        "pass the dataset, seed and preset it was trained with; data built under another generator or MuJoCo "
+        "have other bits ('p3bench data info' shows the hash).",
+    )
 
 
 def _source_config(
@@ -554,10 +593,7 @@ def _source_config(
     for candidate in candidates:
         if model_key(dataset.content_hash(), candidate, seed) == state.get("key"):
             return candidate
-    raise P3BenchError(
-        f"The checkpoint in {source} is not a training of this dataset at seed {seed} with this recipe.",
-        "pass the dataset, seed and preset it was trained with.",
-    )
+    raise _not_this_training(source, dataset, seed)
 
 
 def list_models() -> list[ModelEntry]:

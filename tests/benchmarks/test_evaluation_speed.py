@@ -11,6 +11,12 @@ Run: ``python -m pytest tests/benchmarks/test_evaluation_speed.py -q --benchmark
     processes, and Gymnasium's ``AsyncVectorEnv`` (one process per environment) for comparison; env steps/s,
     extrapolated to a 250-policy x 10-episode evaluation with every episode at the 1000-step limit
     (2.5M real steps; target under 15 minutes on 2 cores).
+(c) LSTD-Q on 8 policies against a same-run GEMM, extrapolated to a 250-policy pool.
+(d) the model-based estimator as ``model-heldout`` runs it (issue 14's best-ranking estimator): a whole 250-policy
+    pool of P3's MLP(32, 32) policies, 20 rollouts of 500 steps each (5,000 lanes, 2.5M lane-steps) in the two
+    non-elite members of a paper-size ensemble with HalfCheetah's dimensions (no termination: every lane runs
+    the full horizon, the worst case), timed whole (no extrapolation) against a GEMM of the same run.
+    Target: <= 30 minutes on 2 cores.
 """
 
 from __future__ import annotations
@@ -226,3 +232,65 @@ def test_lstdq_against_gemm_and_a_250_policy_pool(benchmark, threads):
         f"ratio {rate / gemm_rate:.2f}; a 250-policy pool: {pool_minutes:.1f} min at {threads} thread(s)"
     )
     assert np.isfinite(run.values).all()
+
+
+def test_model_heldout_scores_a_250_policy_pool(benchmark, threads):
+    """(d) ``model-heldout`` on a whole 250-policy pool (issue 14: <= 30 minutes on 2 cores), its counted FLOP/s
+    (the ensemble's products, :meth:`~p3bench.dynamics.ensemble.ProbabilisticEnsemble.step_flops`, plus the
+    policies' forward passes) against a GEMM of the same run."""
+    from p3bench.dynamics.config import PRESETS
+    from p3bench.dynamics.ensemble import ProbabilisticEnsemble
+    from p3bench.envs.rollouts import policy_returns
+    from p3bench.evaluation.model_based import MODEL_BASED_PRESETS
+
+    observation_dim, action_dim, policies = 17, 6, 250  # HalfCheetah
+    config = MODEL_BASED_PRESETS["heldout"]
+    model = ProbabilisticEnsemble(
+        observation_dim, action_dim, PRESETS["paper"], generator=torch.Generator().manual_seed(0)
+    )
+    with torch.no_grad():
+        model.weights[-1].mul_(
+            1e-3
+        )  # small predicted changes: 500 steps stay finite, as a trained model's do
+    heldout = model.with_elites(range(model.elites, model.members)).eval()
+    actor = pool_actor(observation_dim, action_dim, policies, device=torch.device("cpu"))
+    starts = np.random.default_rng(0).standard_normal((1000, observation_dim)).astype(np.float32) * 0.1
+    left, right = torch.randn(GEMM_SIZE, GEMM_SIZE), torch.randn(GEMM_SIZE, GEMM_SIZE)
+    product = torch.empty(GEMM_SIZE, GEMM_SIZE)
+    gemm_before = best_time(lambda: torch.matmul(left, right, out=product), 10, rounds=3)
+    outcome = benchmark.pedantic(
+        lambda: policy_returns(
+            heldout,
+            "halfcheetah",
+            actor,
+            starts,
+            config.rollouts,
+            config.horizon,
+            discount=config.gamma,
+            lanes_per_batch=config.lanes_per_batch,
+        ),
+        rounds=1,
+        iterations=1,
+    )
+    gemm_after = best_time(lambda: torch.matmul(left, right, out=product), 10, rounds=3)
+    seconds = benchmark.stats.stats.min
+    gemm_rate = 2 * GEMM_SIZE**3 / min(gemm_before, gemm_after)
+    policy_forward = sum(2 * fan_in * fan_out for fan_in, fan_out in actor.policy.shape.layer_sizes)
+    flops = heldout.step_flops(outcome.model_steps) + outcome.model_steps * policy_forward
+    rate = flops / seconds
+    benchmark.extra_info.update(
+        threads=threads,
+        lane_steps=outcome.model_steps,
+        seconds=seconds,
+        gemm_gflops=gemm_rate / 1e9,
+        estimator_gflops=rate / 1e9,
+        ratio_to_gemm=rate / gemm_rate,
+    )
+    print(
+        f"\nmodel-heldout, {policies} policies x {config.rollouts} rollouts x {config.horizon} steps "
+        f"({outcome.model_steps / 1e6:.1f}M lane-steps): {seconds / 60:.1f} min, {rate / 1e9:.1f} GFLOP/s vs GEMM "
+        f"{gemm_rate / 1e9:.1f}: ratio {rate / gemm_rate:.2f}, at {threads} thread(s)"
+    )
+    assert outcome.model_steps == policies * config.rollouts * config.horizon  # every lane ran the horizon
+    assert np.isfinite(outcome.returns).all()
+    assert seconds < 30 * 60
