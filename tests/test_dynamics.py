@@ -529,6 +529,27 @@ def test_another_machines_checkpoint_of_this_training_resumes_exactly(
         training.continue_training_from(finished, dataset, config, seed=0)
 
 
+def test_a_training_missing_from_the_cache_continues_from_the_model_sources(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys
+):
+    dataset = linear_dataset(1500)
+    config = replace(TINY, max_epochs=6, patience=100)
+    _interrupt_after_epoch_3(monkeypatch, dataset, config, seed=1)
+    sources = tmp_path / "reports-models"
+    sources.mkdir()
+    directory = training.model_directory(dataset, config, 1)
+    shutil.move(directory, sources / directory.name)
+    monkeypatch.setenv("P3BENCH_MODEL_SOURCES", f"{tmp_path / 'empty-but-absent'}")
+    with pytest.raises(P3BenchError, match="not a directory"):
+        load_or_train(dataset, config, seed=1, progress=False)
+    assert not directory.exists()  # refused before any work
+    monkeypatch.setenv("P3BENCH_MODEL_SOURCES", str(sources))
+    resumed = load_or_train(dataset, config, seed=1, progress=False)
+    assert resumed.metadata["resumed_from_epoch"] == [3] and resumed.metadata["epochs"] == 6
+    assert f"continuing the training in {sources / directory.name}" in capsys.readouterr().err
+    assert (sources / directory.name / training.CHECKPOINT_FILE).exists()  # the source is copied, not moved
+
+
 def test_a_checkpoint_with_one_optimizer_group_per_layer_still_resumes():
     """Checkpoints written when each layer's weight had its own Adam group load into the single group."""
     model = bounded_model()

@@ -455,10 +455,19 @@ def load_or_train(
     progress: bool = True,
 ) -> TrainedModel:
     """The cached model of ``(dataset, config, seed)``: loaded when present, else trained (resuming an
-    interrupted training) and stored under :func:`p3bench.paths.models_dir`."""
+    interrupted training) and stored under :func:`p3bench.paths.models_dir`. A training the cache lacks
+    entirely is first looked for in :func:`p3bench.paths.model_sources` (a committed checkpoint or model of
+    another machine) and, when found, continued exactly from there (:func:`continue_training_from`)."""
     config = config or EnsembleConfig()
     check_seed(seed)
     directory = model_directory(dataset, config, seed)
+    sources = paths.model_sources()
+    if not (directory / METADATA_FILE).exists() and not (directory / CHECKPOINT_FILE).exists():
+        for source in sources:
+            if (source / directory.name).is_dir():
+                print(f"p3bench: continuing the training in {source / directory.name}", file=sys.stderr)
+                continue_training_from(source / directory.name, dataset, config, seed)
+                break
     if (directory / METADATA_FILE).exists():
         return load_model(directory, device, dataset)
     directory.mkdir(parents=True, exist_ok=True)
