@@ -517,6 +517,9 @@ def test_another_machines_checkpoint_of_this_training_resumes_exactly(
     assert directory == training.model_directory(dataset, config, 1)
     resumed = load_or_train(dataset, config, seed=1, progress=False)
     assert resumed.metadata["resumed_from_epoch"] == [3] and resumed.metadata["continued_from"] is None
+    # two processes trained it (the interrupted one, then this one): each says which epochs, on what machine
+    assert [segment["epochs"] for segment in resumed.metadata["segments"]] == [[0, 3], [3, 6]]
+    assert all(segment["machine"]["cpu"] for segment in resumed.metadata["segments"])
     for name, value in resumed.model.state_dict().items():
         assert torch.equal(value, whole_state[name]), name
     finished = tmp_path / "finished"

@@ -257,7 +257,8 @@ def train_ensemble(
     :return: the trained model (elites first) and its metadata: ``holdout_mse`` per member, ``elites``,
         ``member_order`` (original index of each sorted member), ``epochs``, ``stopped_by`` (``early_stopping``,
         ``max_epochs`` or ``max_minutes``), ``wall_time_s``, ``dataset_hash``, ``uncertainty_error_spearman``,
-        ``history`` (mean holdout MSE and training loss per epoch), ``card`` (the model card of
+        ``history`` (mean holdout MSE and training loss per epoch), ``segments`` (per process that trained it:
+        its epochs ``[from, to)``, seconds and machine), ``card`` (the model card of
         :mod:`p3bench.dynamics.card`: holdout MSE per output dimension, open-loop error at h = 1, 5, 25, 100),
         ``package_versions`` and more.
     """
@@ -289,6 +290,7 @@ def train_ensemble(
     best = torch.full((config.members,), math.inf)
     shuffle = np.random.default_rng([seed, 3])
     epoch, epochs_since_update, elapsed, history, resumed_from = 0, 0, 0.0, [], []
+    earlier_segments: list[dict[str, Any]] = []  # the machines of the epochs before this process's
     continued_from: dict[str, Any] | None = None
 
     checkpoint_path = directory / CHECKPOINT_FILE if directory is not None else None
@@ -305,9 +307,23 @@ def train_ensemble(
             epoch, epochs_since_update = state["epoch"], state["epochs_since_update"]
             elapsed, history = state["elapsed"], state["history"]
             resumed_from = [*state["resumed_from"], epoch]
+            earlier_segments = state.get("segments", [])
             continued_from = state.get("continued_from")
 
     steps_per_epoch = math.ceil(len(train_rows) / config.batch_size)
+    first_epoch, first_elapsed = epoch, elapsed
+
+    def segments() -> list[dict[str, Any]]:
+        """Which machine trained which epochs, and for how long: a training may outlive its machine."""
+        if epoch == first_epoch:
+            return earlier_segments
+        mine = {
+            "epochs": [first_epoch, epoch],
+            "elapsed_s": elapsed - first_elapsed,
+            "machine": machine_record(),
+        }
+        return [*earlier_segments, mine]
+
     stopped_by = _stop_reason(config, epoch, epochs_since_update, elapsed)
     bar = tqdm(
         total=config.max_epochs,
@@ -358,6 +374,7 @@ def train_ensemble(
                         "elapsed": elapsed,
                         "history": history,
                         "resumed_from": resumed_from,
+                        "segments": segments(),
                     },
                 )
     finally:
@@ -389,6 +406,7 @@ def train_ensemble(
         "stopped_by": stopped_by,
         "wall_time_s": elapsed,
         "resumed_from_epoch": resumed_from,
+        "segments": segments(),
         "continued_from": continued_from,
         "uncertainty_error_spearman": uncertainty_error_correlation(model, holdout_inputs, holdout_targets),
         "card": model_card(model, dataset, holdout_rows, holdout_inputs, holdout_targets, seed),
