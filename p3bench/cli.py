@@ -10,6 +10,7 @@ import dataclasses
 import os
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -343,10 +344,16 @@ def command_model_info(arguments: argparse.Namespace) -> None:
     from p3bench.dynamics.training import list_models
 
     rows = []
-    for entry in list_models():
+    root = Path(arguments.dir) if arguments.dir else paths.models_dir()
+    if arguments.dir and not root.is_dir():
+        raise P3BenchError(f"--dir {root} is not a directory.", "pass a folder of model directories.")
+    entries = list_models(root)
+    for entry in entries:
         meta = entry.metadata
         if entry.state != "trained":
-            rows.append([entry.directory.name, "", entry.state, "", "", "", "", ""])
+            rows.append(
+                [entry.directory.name, _dataset_of(entry.directory), entry.state, *_progress_cells(meta)]
+            )
             continue
         elites = meta["config"]["elites"]
         rows.append(
@@ -361,15 +368,40 @@ def command_model_info(arguments: argparse.Namespace) -> None:
                 f"{meta['uncertainty_error_spearman']:.3f}",
             ]
         )
-    print(f"models under {paths.models_dir()}")
+    print(f"models under {root}")
     _print_table(
         rows,
         ["model", "dataset", "state", "elite MSE", "epochs", "stopped by", "seconds", "Spearman(u, err)"],
     )
-    for entry in list_models():
+    for entry in entries:
         if entry.state == "trained":
             print(f"\n{entry.directory.name}:")
             print("\n".join(f"  {line}" for line in _model_card_lines(entry.metadata)))
+
+
+def _dataset_of(directory: Path) -> str:
+    """The dataset name of a model directory ``<dataset>-<16 hex digits of key>``."""
+    return directory.name.rsplit("-", 1)[0]
+
+
+def _progress_cells(progress: dict) -> list[str]:
+    """The ``model info`` cells of an interrupted training: its elites' best MSE so far, its epochs, how its
+    holdout MSE still moves (the mean over the last five epochs), its seconds."""
+    if not progress:
+        return ["", "", "unreadable checkpoint", "", ""]
+    trend = ""
+    if progress["holdout_mse_5_epochs_before"]:
+        change = (progress["last_holdout_mse"] / progress["holdout_mse_5_epochs_before"]) ** 0.2 - 1
+        trend = (
+            f"still training: {100 * change:+.2f}%/epoch, {progress['epochs_since_update']} without a 1% gain"
+        )
+    return [
+        f"{progress['elite_best_mse']:.5f}",
+        str(progress["epochs"]),
+        trend or "still training",
+        f"{progress['wall_time_s']:.0f}",
+        "",
+    ]
 
 
 def _model_card_lines(meta: dict) -> list[str]:
@@ -1175,9 +1207,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_model_caps(model_train)
     model_train.set_defaults(function=command_model_train, writes_home=True)
-    model.add_parser("info", help="cached models with holdout metrics").set_defaults(
-        function=command_model_info
+    model_info = model.add_parser("info", help="cached models with holdout metrics")
+    model_info.add_argument(
+        "--dir", help="list this folder of model directories instead of the cache (e.g. reports/models)"
     )
+    model_info.set_defaults(function=command_model_info)
 
     run = commands.add_parser("run", help="run a learner on a dataset and save its pool")
     run.add_argument("--algo", default="p3", help="p3, scalarized, mopo, morel, td3bc or bc")

@@ -11,6 +11,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from p3bench.cli import main
 from p3bench.data.build import build_dataset
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.registry import load_dataset
@@ -542,6 +543,14 @@ def test_a_training_missing_from_the_cache_continues_from_the_model_sources(
     sources.mkdir()
     directory = training.model_directory(dataset, config, 1)
     shutil.move(directory, sources / directory.name)
+    # the committed folder lists how far its trainings got
+    assert main(["model", "info", "--dir", str(sources)]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith(directory.name)]
+    cells = row.split()
+    assert cells[1] == directory.name.rsplit("-", 1)[0] and cells[2] == "interrupted" and cells[4] == "3"
+    assert "still training" in row and float(cells[3]) > 0  # the elites' best holdout MSE so far
+    assert main(["model", "info", "--dir", str(tmp_path / "absent")]) == 1
+    assert "is not a directory" in capsys.readouterr().err
     monkeypatch.setenv("P3BENCH_MODEL_SOURCES", f"{tmp_path / 'empty-but-absent'}")
     with pytest.raises(P3BenchError, match="not a directory"):
         load_or_train(dataset, config, seed=1, progress=False)

@@ -623,16 +623,45 @@ def _source_config(
     raise _not_this_training(source, dataset, seed)
 
 
-def list_models() -> list[ModelEntry]:
-    """Every model directory under :func:`p3bench.paths.models_dir`: trained ones and interrupted trainings."""
-    root = paths.models_dir()
+def list_models(root: str | Path | None = None) -> list[ModelEntry]:
+    """Every model directory under ``root`` (default :func:`p3bench.paths.models_dir`; or a folder of committed
+    trainings, such as ``reports/models``): trained ones, with their metadata, and interrupted trainings, with
+    :func:`training_progress` as theirs."""
+    root = paths.models_dir() if root is None else Path(root)
     entries: list[ModelEntry] = []
     for directory in sorted(root.iterdir()) if root.exists() else []:
         if (directory / METADATA_FILE).exists():
             entries.append(ModelEntry(directory, "trained", read_json(directory / METADATA_FILE)))
         elif (directory / CHECKPOINT_FILE).exists():
-            entries.append(ModelEntry(directory, "interrupted", {}))
+            entries.append(
+                ModelEntry(directory, "interrupted", training_progress(directory / CHECKPOINT_FILE))
+            )
     return entries
+
+
+def training_progress(path: Path) -> dict[str, Any]:
+    """How far an interrupted training got (``{}`` for an unreadable checkpoint): ``epochs``, ``wall_time_s``,
+    ``epochs_since_update`` (early stopping comes after ``patience`` of them), the best holdout MSE of the
+    members that would be the elites (``elite_best_mse``), the mean holdout MSE of its last epoch and of five
+    epochs before, ``config``, ``continued_from`` and ``segments``."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception:  # an unreadable checkpoint is listed, not fatal
+        return {}
+    config = state.get("config") or {}
+    best = sorted(float(value) for value in state["best"])
+    history = [epoch["holdout_mse"] for epoch in state["history"]]
+    return {
+        "epochs": int(state["epoch"]),
+        "wall_time_s": float(state["elapsed"]),
+        "epochs_since_update": int(state["epochs_since_update"]),
+        "elite_best_mse": float(np.mean(best[: config.get("elites", len(best))])),
+        "last_holdout_mse": history[-1] if history else None,
+        "holdout_mse_5_epochs_before": history[-6] if len(history) > 5 else None,
+        "config": config,
+        "continued_from": state.get("continued_from"),
+        "segments": state.get("segments", []),
+    }
 
 
 def remove_model(directory: str | Path) -> None:
