@@ -662,3 +662,22 @@ def test_termination_functions_agree_with_the_real_environment(env):
         assert dataset.terminals.sum() > 10  # random rollouts do exercise the check
     nan_row = torch.full((1, dataset.observations.shape[1]), float("nan"))
     assert termination_function(env)(nan_row).all()
+
+
+def test_the_committed_trainings_are_readable_trainings_of_the_paper_recipe():
+    """``reports/models`` holds trainings other machines continue (README, "Trainings that outlive a machine"):
+    each must load, and be the paper preset's recipe (stopping fields aside: a capped copy, such as the one a
+    stored bench used, is committed too) under its own key."""
+    root = Path(__file__).resolve().parents[1] / "reports" / "models"
+    entries = list_models(root)
+    assert entries, "reports/models lists no training"
+    for entry in entries:
+        assert entry.metadata, f"{entry.directory.name}: unreadable"
+        config = EnsembleConfig.from_dict(entry.metadata["config"])
+        stopping = {name: getattr(PRESETS["paper"], name) for name in training.CONTINUABLE_FIELDS}
+        assert replace(config, **stopping) == PRESETS["paper"], entry.directory.name
+        if entry.state == "trained":
+            key = entry.metadata["key"]
+        else:
+            key = torch.load(entry.directory / training.CHECKPOINT_FILE, weights_only=False)["key"]
+        assert entry.directory.name.endswith(f"-{key[:16]}"), entry.directory.name
