@@ -480,7 +480,7 @@ def load_or_train(
     check_seed(seed)
     directory = model_directory(dataset, config, seed)
     sources = paths.model_sources()
-    if not (directory / METADATA_FILE).exists() and not (directory / CHECKPOINT_FILE).exists():
+    if not _holds_training(directory):
         for source in sources:
             if (source / directory.name).is_dir():
                 print(f"p3bench: continuing the training in {source / directory.name}", file=sys.stderr)
@@ -575,8 +575,13 @@ def continue_training_from(
     return directory
 
 
+def _holds_training(directory: Path) -> bool:
+    """A finished model (its metadata) or an unfinished training (its checkpoint) is in ``directory``."""
+    return (directory / METADATA_FILE).exists() or (directory / CHECKPOINT_FILE).exists()
+
+
 def _refuse_existing(directory: Path) -> None:
-    if (directory / METADATA_FILE).exists() or (directory / CHECKPOINT_FILE).exists():
+    if _holds_training(directory):
         raise P3BenchError(
             f"{directory} already holds this training.", "resume it with 'p3bench model train' instead."
         )
