@@ -18,7 +18,7 @@ import torch
 
 from p3bench.cli import main
 from p3bench.common.files import read_json
-from p3bench.common.workers import run_tasks, worker_count
+from p3bench.common.workers import report_progress, run_tasks, worker_count
 from p3bench.data import rollouts
 from p3bench.data.build import plan_build
 from p3bench.data.importers import import_d4rl
@@ -136,12 +136,42 @@ def test_a_worker_killed_by_sigkill_is_a_one_line_error_within_seconds():
     assert "\n" not in str(error.value) and "test build" in str(error.value)
 
 
+def _report_and_return(value: int) -> int:
+    report_progress(value)
+    report_progress(1)
+    return value
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_progress_reported_by_tasks_reaches_the_parent(workers):
+    received: list[int] = []
+    results = run_tasks(_report_and_return, [(5,), (7,), (9,)], workers, "test", on_progress=received.append)
+    assert results == [5, 7, 9] and sorted(received) == [1, 1, 1, 5, 7, 9]
+    report_progress(3)  # outside a task: goes nowhere, raises nothing
+
+
+def _exit_quietly(value: int) -> int:
+    os._exit(0)
+
+
+def test_a_worker_that_exits_without_answering_is_an_error():
+    with pytest.raises(P3BenchError, match="exited with its task unanswered"):
+        run_tasks(_exit_quietly, [(0,), (1,)], workers=2, description="test")
+
+
+def test_no_tasks_start_no_workers():
+    assert run_tasks(_fail_on_one, [], workers=2, description="test") == []
+
+
 def test_a_workers_own_error_is_raised_as_it_is():
     with pytest.raises(P3BenchError, match="task one is bad"):
         run_tasks(_fail_on_one, [(0,), (1,)], workers=2, description="test")
 
 
-def test_killing_a_data_build_worker_ends_the_build_cleanly(tmp_path):
+@pytest.mark.parametrize("delay", [0.0, 1.0], ids=["while-it-starts", "while-it-collects"])
+def test_killing_a_data_build_worker_ends_the_build_cleanly(tmp_path, delay):
+    # killed the moment it exists (still importing) or while collecting; CI once saw a BrokenPipeError
+    # traceback, and a kill at start-up left multiprocessing's "leaked semaphore" warnings (session 25)
     home = tmp_path / "home"
     process = subprocess.Popen(
         [*CLI, "data", "build", "hopper-random", "--size", "2000000", "--workers", "2"],
@@ -152,7 +182,7 @@ def test_killing_a_data_build_worker_ends_the_build_cleanly(tmp_path):
     )
     try:
         victim = _wait_for_children(process.pid, 2)[0]
-        time.sleep(1.0)  # let it start collecting
+        time.sleep(delay)
         os.kill(victim, signal.SIGKILL)
         started = time.monotonic()
         _, err = process.communicate(timeout=30)
@@ -160,8 +190,10 @@ def test_killing_a_data_build_worker_ends_the_build_cleanly(tmp_path):
         process.kill()
     assert time.monotonic() - started < 15
     assert process.returncode == 1
-    last = err.strip().splitlines()[-1]
-    assert "killed by SIGKILL" in last and "Traceback" not in err
+    # after the progress bar (carriage returns), exactly one line: the error
+    lines = [line for line in err.replace("\r", "\n").splitlines() if line.strip()]
+    after_bar = [line for line in lines if not line.startswith("build hopper-random")]
+    assert len(after_bar) == 1 and "killed by SIGKILL" in after_bar[0], err
     assert not list(home.rglob("*.hdf5")), "a half-written dataset was left"
     assert not _spawned_children(process.pid)
 

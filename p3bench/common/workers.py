@@ -1,9 +1,9 @@
 """Worker processes that fail loudly: a dead worker is an error within seconds, never a hang.
 
 ``multiprocessing.Pool`` replaces a worker that dies (``kill -9``, the out-of-memory killer) and waits forever
-for the task it lost; :func:`run_tasks` watches every worker's exit code while it waits, so a death ends the
-call within :data:`POLL_SECONDS` with a one-line :class:`~p3bench.errors.P3BenchError` naming the worker and
-its signal, after terminating the others. Workers ignore Ctrl-C (the parent alone handles it, so one line is
+for the task it lost; :func:`run_tasks` talks to each worker over a pipe of its own, so a death closes that
+pipe and ends the call at once with a one-line :class:`~p3bench.errors.P3BenchError` naming the worker and its
+signal, after terminating the others. Workers ignore Ctrl-C (the parent alone handles it, so one line is
 printed, not a traceback per worker). Workers are spawned, never forked (torch and MuJoCo state do not fork
 safely), so a script that reaches a spawning call must guard it with ``if __name__ == "__main__":``;
 :func:`check_spawn_allowed` says so before any process starts.
@@ -14,19 +14,20 @@ from __future__ import annotations
 import ast
 import contextlib
 import multiprocessing
+import multiprocessing.connection
 import os
-import queue
 import signal
 import sys
 import threading
 import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
 from p3bench.errors import P3BenchError
 
-#: How often the parent checks its workers' exit codes while it waits for results.
+#: How often the parent calls ``on_wait`` while it waits for results, at the least.
 POLL_SECONDS = 0.5
 
 
@@ -141,28 +142,48 @@ def start_ignoring_interrupts(process: multiprocessing.process.BaseProcess) -> N
             raise KeyboardInterrupt
 
 
+#: In a worker process: its pipe to the parent (:func:`report_progress` sends on it). In this process, while
+#: :func:`run_tasks` runs its tasks here: the ``on_progress`` it was given. Otherwise ``None``.
+_progress_channel: Connection | None = None
+_progress_sink: Callable[[int], None] | None = None
+
+
+def report_progress(amount: int) -> None:
+    """Tell the :func:`run_tasks` that runs this task that ``amount`` more units of work are done (its
+    ``on_progress`` receives them, in the parent); nothing outside a task."""
+    if _progress_channel is not None:
+        _progress_channel.send(("progress", amount))
+    elif _progress_sink is not None:
+        _progress_sink(amount)
+
+
 def _serve(
     function: Callable[..., Any],
     initializer: Callable[..., None] | None,
     initargs: tuple[Any, ...],
-    tasks: queue.Queue,
-    results: queue.Queue,
+    channel: Connection,
 ) -> None:
+    """A worker: answer the tasks the parent sends on ``channel``, one at a time, until it sends ``None``."""
+    global _progress_channel
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends us
+    _progress_channel = channel
     if initializer is not None:
         initializer(*initargs)
     while True:
-        item = tasks.get()
+        try:
+            item = channel.recv()
+        except EOFError:  # the parent has gone
+            return
         if item is None:
             return
         index, arguments = item
         try:
-            results.put((index, "ok", function(*arguments)))
+            channel.send((index, "ok", function(*arguments)))
         except P3BenchError as error:  # the user's problem: the parent raises it as it is
-            results.put((index, "user-error", (error.problem, error.fix)))
+            channel.send((index, "user-error", (error.problem, error.fix)))
             return
         except Exception:  # a bug: the parent raises it with this traceback
-            results.put((index, "error", traceback.format_exc()))
+            channel.send((index, "error", traceback.format_exc()))
             return
 
 
@@ -182,6 +203,21 @@ def _environment_of_children(variables: Mapping[str, str]) -> Iterator[None]:
                 os.environ[name] = value
 
 
+def _died(
+    description: str, number: int, workers: int, process: multiprocessing.process.BaseProcess
+) -> P3BenchError:
+    """The one-line error for worker ``number`` (from 0) that ended before answering its task."""
+    process.join(timeout=POLL_SECONDS)  # its pipe can close a moment before its exit code is known
+    if process.exitcode in (None, 0):
+        how = "exited with its task unanswered"
+    else:
+        how = describe_exit(process.exitcode)
+    return P3BenchError(
+        f"{description}: worker process {number + 1} of {workers} (pid {process.pid}) {how}; nothing was written.",
+        "rerun the command (with fewer --workers if memory ran out).",
+    )
+
+
 def run_tasks(
     function: Callable[..., Any],
     tasks: Sequence[tuple[Any, ...]],
@@ -191,85 +227,109 @@ def run_tasks(
     initargs: tuple[Any, ...] = (),
     on_wait: Callable[[], None] | None = None,
     environment: Mapping[str, str] | None = None,
+    on_progress: Callable[[int], None] | None = None,
 ) -> list[Any]:
     """``[function(*task) for task in tasks]``, computed by ``workers`` spawned processes (in this process
     when ``workers`` is 1 and no ``environment`` is asked), in task order.
 
+    Each worker has its own pipe to this process, which sends it one task at a time and waits on every pipe
+    and every worker's exit at once (:func:`multiprocessing.connection.wait`): a worker's death is seen the
+    moment it happens, and nothing is shared between the processes but those pipes (no queue, lock or
+    semaphore that a worker killed at the wrong moment could leave broken, or that the interpreter would
+    report as leaked at exit).
+
     :param function: a module-level function (it is pickled by name).
     :param description: what the workers do, for error messages (``data build``).
-    :param initializer: run once in every worker before its first task (and here, for ``workers == 1``).
+    :param initializer: run once in every worker process before its first task (never in this process).
     :param on_wait: called about every :data:`POLL_SECONDS` while the parent waits (a progress bar).
     :param environment: variables every worker starts with (a library that reads its settings once, when it
         loads, such as MKL's ``MKL_CBWR``, sees them from the start); with them, even one worker is spawned.
+    :param on_progress: receives, in this process, every amount a task passes to :func:`report_progress`.
     :raises P3BenchError: when a task raises one (as it is) or a worker dies (its signal or exit code); a task's
         other exception is a :class:`RuntimeError` with the worker's traceback. Every worker is ended first.
     """
+    global _progress_sink
+    if not tasks:
+        return []
     if workers <= 1 and not environment:
-        if initializer is not None:
-            initializer(*initargs)
-        return [function(*task) for task in tasks]
-    workers = max(1, workers)
+        _progress_sink = on_progress
+        try:
+            return [function(*task) for task in tasks]
+        finally:
+            _progress_sink = None
+    workers = max(1, min(workers, len(tasks)))
     check_spawn_allowed(description)
     context = multiprocessing.get_context("spawn")
-    task_queue, result_queue = context.Queue(), context.Queue()
-    for index, task in enumerate(tasks):
-        task_queue.put((index, tuple(task)))
-    for _ in range(workers):
-        task_queue.put(None)
-    processes = [
-        context.Process(
-            target=_serve,
-            args=(function, initializer, initargs, task_queue, result_queue),
-            name=f"p3bench-{description.replace(' ', '-')}-{number}",
-            daemon=True,
-        )
-        for number in range(workers)
-    ]
+    channels: list[Connection] = []
+    processes: list[multiprocessing.process.BaseProcess] = []
     results: dict[int, Any] = {}
+    pending = iter(enumerate(tasks))
     try:
         with _environment_of_children(environment or {}):
-            for process in processes:
-                start_ignoring_interrupts(process)
-        while len(results) < len(tasks):
+            for number in range(workers):
+                ours, theirs = context.Pipe()
+                process = context.Process(
+                    target=_serve,
+                    args=(function, initializer, initargs, theirs),
+                    name=f"p3bench-{description.replace(' ', '-')}-{number}",
+                    daemon=True,
+                )
+                channels.append(ours)
+                processes.append(process)
+                try:
+                    start_ignoring_interrupts(process)
+                except OSError:  # it died before it read what it was started with (a broken pipe)
+                    raise _died(description, number, workers, process) from None
+                finally:
+                    theirs.close()  # its end is the worker's alone: its death closes the pipe for us
+        busy: dict[int, int] = {}  # worker number -> the index of the task it is computing
+
+        def give_next(number: int) -> None:
+            item = next(pending, None)
             try:
-                index, status, payload = result_queue.get(timeout=POLL_SECONDS)
-            except queue.Empty:
-                for number, process in enumerate(processes):
-                    if process.exitcode not in (None, 0):
-                        raise P3BenchError(
-                            f"{description}: worker process {number + 1} of {workers} (pid {process.pid}) "
-                            f"{describe_exit(process.exitcode)}; nothing was written.",
-                            "rerun the command (with fewer --workers if memory ran out).",
-                        ) from None
-                if all(process.exitcode == 0 for process in processes) and result_queue.empty():
-                    raise P3BenchError(
-                        f"{description}: the workers exited with {len(tasks) - len(results)} task(s) unanswered.",
-                        "rerun the command.",
-                    ) from None
-                if on_wait is not None:
-                    on_wait()
-                continue
-            if status == "user-error":
-                raise P3BenchError(*payload)
-            if status == "error":
-                raise RuntimeError(f"{description}: a worker failed:\n{payload}")
-            results[index] = payload
+                channels[number].send(item if item is None else (item[0], tuple(item[1])))
+            except OSError:
+                raise _died(description, number, workers, processes[number]) from None
+            if item is not None:
+                busy[number] = item[0]
+
+        for number in range(workers):
+            give_next(number)
+        while len(results) < len(tasks):
+            watched = {channels[number]: number for number in busy}
+            ready = multiprocessing.connection.wait(list(watched), timeout=POLL_SECONDS)
+            for channel in ready:
+                number = watched[channel]
+                try:
+                    message = channel.recv()
+                except (EOFError, OSError):
+                    raise _died(description, number, workers, processes[number]) from None
+                if message[0] == "progress":
+                    if on_progress is not None:
+                        on_progress(message[1])
+                    continue
+                index, status, payload = message
+                if status == "user-error":
+                    raise P3BenchError(*payload)
+                if status == "error":
+                    raise RuntimeError(f"{description}: a worker failed:\n{payload}")
+                results[index] = payload
+                del busy[number]
+                give_next(number)
             if on_wait is not None:
                 on_wait()
     finally:
-        processes = [
+        started = [
             process for process in processes if process.pid is not None
         ]  # a Ctrl-C can precede a start
-        for process in processes:
+        for process in started:
             if process.is_alive():
                 process.terminate()
-        for process in processes:
+        for process in started:
             process.join(timeout=5)
             if process.is_alive():
                 process.kill()
                 process.join(timeout=5)
-        task_queue.close()
-        result_queue.close()
-        task_queue.cancel_join_thread()
-        result_queue.cancel_join_thread()
+        for channel in channels:
+            channel.close()
     return [results[index] for index in range(len(tasks))]

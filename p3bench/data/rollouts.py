@@ -24,19 +24,17 @@ Uniform-random jobs use no matrix kernel and run wherever ``workers`` says.
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from tqdm import tqdm
 
-from p3bench.common.workers import run_tasks, worker_count
+from p3bench.common.workers import report_progress, run_tasks, worker_count
 from p3bench.data.dataset import OfflineDataset
 from p3bench.tasks import get_task
 
@@ -89,29 +87,15 @@ def group_lanes(steps: int, group: int) -> range:
     return range(min(lanes, group * per_group), min(lanes, (group + 1) * per_group))
 
 
-#: Where :func:`_collect_group` reports the transitions it has collected (``None``: nowhere): the progress
-#: bar itself in this process, a shared counter in a worker.
-_progress: Callable[[int], None] | None = None
 #: Transitions a group collects between two progress reports.
 PROGRESS_EVERY = 1000
 
 
-def _report_to(sink: Callable[[int], None] | None) -> None:
-    global _progress
-    _progress = sink
-
-
-def _initialize_worker(counter: Any) -> None:
-    """A collection worker: one torch thread, progress into the parent's shared ``counter``."""
+def _initialize_worker() -> None:
+    """A collection worker: one torch thread (the build runs one worker per core)."""
     import torch
 
     torch.set_num_threads(1)
-
-    def add(steps: int) -> None:
-        with counter.get_lock():
-            counter.value += steps
-
-    _report_to(add)
 
 
 def _collect_group(job: CollectionJob, group: int) -> dict[str, np.ndarray]:
@@ -172,12 +156,12 @@ def _collect_group(job: CollectionJob, group: int) -> dict[str, np.ndarray]:
         active[finished] = False
         observation = next_observation
         unreported += rows.size
-        if _progress is not None and unreported >= PROGRESS_EVERY:
-            _progress(unreported)
+        if unreported >= PROGRESS_EVERY:
+            report_progress(unreported)
             unreported = 0
     envs.close()
-    if _progress is not None and unreported:
-        _progress(unreported)
+    if unreported:
+        report_progress(unreported)
     return {
         name: np.concatenate([array[lane, : budgets[lane]] for lane in range(count)])
         for name, array in (
@@ -230,24 +214,15 @@ def collect_transitions(
     total = sum(job.steps for job in jobs)
     reproducible = any(job.policy_path is not None for job in jobs)
     with tqdm(total=total, desc=description, unit="step", unit_scale=True, mininterval=1.0) as bar:
-        if workers == 1 and not reproducible:
-            _report_to(bar.update)
-            try:
-                results = [_collect_group(*task) for task in tasks]
-            finally:
-                _report_to(None)
-        else:
-            counter = multiprocessing.get_context("spawn").Value("q", 0)
-            results = run_tasks(
-                _collect_group,
-                tasks,
-                workers,
-                description,
-                initializer=_initialize_worker,
-                initargs=(counter,),
-                on_wait=lambda: bar.update(counter.value - bar.n),
-                environment=REPRODUCIBLE_KERNELS if reproducible else None,
-            )
+        results = run_tasks(
+            _collect_group,
+            tasks,
+            workers,
+            description,
+            initializer=_initialize_worker,
+            on_progress=bar.update,
+            environment=REPRODUCIBLE_KERNELS if reproducible else None,
+        )
         bar.update(total - bar.n)
     datasets = []
     for index in range(len(jobs)):
