@@ -41,6 +41,7 @@ from p3bench.common.workers import (
     POLL_SECONDS,
     check_spawn_allowed,
     describe_exit,
+    environment_of_children,
     start_ignoring_interrupts,
     worker_count,
 )
@@ -781,8 +782,6 @@ def _run_locally(
     context = multiprocessing.get_context("spawn")
     pending = list(specs)
     running: dict[str, tuple[Any, Any]] = {}
-    threads = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = "1"  # read by the spawned processes' torch before it starts
     try:
         while pending or running:
             while pending and len(running) < workers:
@@ -791,7 +790,10 @@ def _run_locally(
                 process = context.Process(
                     target=_chain_process, args=(spec, sender), name=f"p3bench-sweep-{spec.cell}", daemon=True
                 )
-                start_ignoring_interrupts(process)
+                with environment_of_children(
+                    {"OMP_NUM_THREADS": "1"}
+                ):  # read by the child's torch as it loads
+                    start_ignoring_interrupts(process)
                 sender.close()  # the child holds the only sending end: its death is an EOF here
                 running[spec.cell] = (process, receiver)
                 table.update(spec.cell, "starting")
@@ -830,10 +832,6 @@ def _run_locally(
             table.draw()
             time.sleep(POLL_SECONDS)
     finally:
-        if threads is None:
-            os.environ.pop("OMP_NUM_THREADS", None)
-        else:
-            os.environ["OMP_NUM_THREADS"] = threads
         for process, _ in running.values():
             if process.is_alive():
                 process.terminate()

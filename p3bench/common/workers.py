@@ -188,7 +188,7 @@ def _serve(
 
 
 @contextlib.contextmanager
-def _environment_of_children(variables: Mapping[str, str]) -> Iterator[None]:
+def environment_of_children(variables: Mapping[str, str]) -> Iterator[None]:
     """Set ``variables`` in this process's environment while children are started (a spawned child inherits
     it at ``exec``), then restore the previous values."""
     previous = {name: os.environ.get(name) for name in variables}
@@ -265,7 +265,7 @@ def run_tasks(
     results: dict[int, Any] = {}
     pending = iter(enumerate(tasks))
     try:
-        with _environment_of_children(environment or {}):
+        with environment_of_children(environment or {}):
             for number in range(workers):
                 ours, theirs = context.Pipe()
                 process = context.Process(
