@@ -45,6 +45,7 @@ from p3bench.common.workers import (
     start_ignoring_interrupts,
     worker_count,
 )
+from p3bench.dynamics.training import CHECKPOINT_FILE, METADATA_FILE, committed_training, training_progress
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.curves import CURVES_FILE, DEFAULT_CURVE_EPISODES
 from p3bench.evaluation.run import EVALUATION_FILE
@@ -573,6 +574,22 @@ def _learner_estimate(
     )
 
 
+def _committed_model(model_input: ModelInput, estimate: Estimate) -> tuple[bool, Estimate]:
+    """Whether the model stage is as good as cached, and its estimate, given the trainings of
+    ``$P3BENCH_MODEL_SOURCES``: a committed finished model is copied, not trained; a committed checkpoint is
+    continued, so the estimate to convergence from scratch is an upper bound, and says so."""
+    committed = committed_training(model_input.directory)
+    if committed is None:
+        return False, estimate
+    if (committed / METADATA_FILE).exists():
+        return True, estimate
+    epochs = training_progress(committed / CHECKPOINT_FILE).get("epochs", "?")
+    return False, Estimate(
+        estimate.seconds,
+        f"{estimate.source}; an upper bound: it continues the committed training at epoch {epochs} ({committed})",
+    )
+
+
 def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan]:
     """Every cell, what is already done (results held, data and model cached here) and the estimated cost."""
     from p3bench.data.build import plan_build
@@ -612,10 +629,12 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
             all_held = len(held) == len(identifiers)
             cached["data"] = all_held or data is not None
             estimates["data"] = Estimate(None, "no measurement (a data build keeps no record)")
-            cached["model"] = all_held or (
-                data is not None
-                and model_done(ModelInput(data, config.preset, seed, overrides=dict(config.model_overrides)))
+            model_input = (
+                None
+                if data is None
+                else ModelInput(data, config.preset, seed, overrides=dict(config.model_overrides))
             )
+            cached["model"] = all_held or (model_input is not None and model_done(model_input))
             estimates["model"] = (
                 rates.model(
                     config.preset,
@@ -625,6 +644,8 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 if any(needs_model(algorithm) for algorithm in config.algorithms)
                 else Estimate(0.0, "no model-based learner")
             )
+            if model_input is not None and not cached["model"]:
+                cached["model"], estimates["model"] = _committed_model(model_input, estimates["model"])
             for algorithm in config.algorithms:
                 done = identifiers[algorithm] in held
                 cached[f"{algorithm} learner"] = cached[f"{algorithm} evaluation"] = done

@@ -352,6 +352,42 @@ def test_the_plan_shows_cells_cache_and_core_hours_from_stored_records(monkeypat
     assert not (tmp_path / "results" / "logs").exists()  # a plan runs nothing
 
 
+def test_the_plan_counts_committed_trainings(monkeypatch, tmp_path):
+    """With ``$P3BENCH_MODEL_SOURCES``, a committed finished model is as good as cached (it is copied, not
+    trained) and a committed checkpoint makes the from-scratch estimate an upper bound, naming its epoch."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from p3bench.sweep import Estimate, _committed_model
+
+    sources, cache = tmp_path / "committed", tmp_path / "cache"
+    model_input = SimpleNamespace(directory=cache / "hopper-random-0123456789abcdef")
+    estimate = Estimate(3600.0, "scaled by size from 2 early-stopped model(s)")
+    monkeypatch.setenv("P3BENCH_MODEL_SOURCES", str(sources))
+    sources.mkdir()
+    assert _committed_model(model_input, estimate) == (False, estimate)  # nothing committed
+    committed = sources / model_input.directory.name
+    committed.mkdir()
+    state = {
+        "epoch": 63,
+        "elapsed": 1.0,
+        "epochs_since_update": 0,
+        "best": [0.1],
+        "history": [],
+        "config": {},
+    }
+    torch.save(state, committed / "checkpoint.pt")
+    cached, bound = _committed_model(model_input, estimate)
+    assert not cached and bound.seconds == 3600.0
+    assert "an upper bound: it continues the committed training at epoch 63" in bound.source
+    (committed / "metadata.json").write_text("{}")
+    assert _committed_model(model_input, estimate) == (True, estimate)
+    model_input.directory.mkdir(parents=True)  # the cache holds its own training: the committed one is unused
+    (model_input.directory / "checkpoint.pt").write_bytes(b"")
+    assert _committed_model(model_input, estimate) == (False, estimate)
+
+
 def test_model_cost_comes_from_early_stopped_models_and_capped_ones_are_a_floor():
     from p3bench.sweep import Rates
 

@@ -479,13 +479,10 @@ def load_or_train(
     config = config or EnsembleConfig()
     check_seed(seed)
     directory = model_directory(dataset, config, seed)
-    sources = paths.model_sources()
-    if not _holds_training(directory):
-        for source in sources:
-            if (source / directory.name).is_dir():
-                print(f"p3bench: continuing the training in {source / directory.name}", file=sys.stderr)
-                continue_training_from(source / directory.name, dataset, config, seed)
-                break
+    committed = committed_training(directory)
+    if committed is not None:
+        print(f"p3bench: continuing the training in {committed}", file=sys.stderr)
+        continue_training_from(committed, dataset, config, seed)
     if (directory / METADATA_FILE).exists():
         return load_model(directory, device, dataset)
     directory.mkdir(parents=True, exist_ok=True)
@@ -578,6 +575,22 @@ def continue_training_from(
 def _holds_training(directory: Path) -> bool:
     """A finished model (its metadata) or an unfinished training (its checkpoint) is in ``directory``."""
     return (directory / METADATA_FILE).exists() or (directory / CHECKPOINT_FILE).exists()
+
+
+def committed_training(directory: Path) -> Path | None:
+    """Where :func:`load_or_train` would continue the training of cache ``directory`` from: the directory of the
+    same name in one of :func:`p3bench.paths.model_sources` that holds a training (finished or a checkpoint),
+    when ``directory`` holds none; else ``None``.
+
+    :raises P3BenchError: ``$P3BENCH_MODEL_SOURCES`` names a missing directory (checked even when the cache
+        holds the training, so that a typo is said at once).
+    """
+    sources = paths.model_sources()
+    if _holds_training(directory):
+        return None
+    return next(
+        (source / directory.name for source in sources if _holds_training(source / directory.name)), None
+    )
 
 
 def _refuse_existing(directory: Path) -> None:
