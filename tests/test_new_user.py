@@ -159,6 +159,39 @@ def test_a_worker_that_exits_without_answering_is_an_error():
         run_tasks(_exit_quietly, [(0,), (1,)], workers=2, description="test")
 
 
+def _fork_then_die(value: int) -> int:
+    if os.fork() == 0:  # a child of the task's own keeps the worker's pipe open after the worker dies
+        quiet = os.open(os.devnull, os.O_RDWR)
+        for stream in (0, 1, 2):  # and not the test's output, which a CI runner may wait on
+            os.dup2(quiet, stream)
+        time.sleep(60)
+        os._exit(0)
+    Path(os.environ["P3BENCH_TEST_STAMP"]).write_text(str(time.time()))
+    os.kill(os.getpid(), signal.SIGKILL)
+    return value
+
+
+def test_a_worker_death_is_seen_even_when_a_child_of_its_task_holds_its_pipe(tmp_path):
+    stamp = tmp_path / "died-at"
+    with pytest.raises(P3BenchError, match="killed by SIGKILL"):
+        run_tasks(_fork_then_die, [(0,)], 1, "test", environment={"P3BENCH_TEST_STAMP": str(stamp)})
+    # seconds from the death, not the 60 s the pipe stays open: the exit is watched, not only the pipe
+    assert time.time() - float(stamp.read_text()) < 10
+
+
+def test_a_worker_that_cannot_be_started_is_a_one_line_error(monkeypatch):
+    import errno
+    import multiprocessing.util
+
+    def no_more_processes(*arguments, **keywords):
+        raise OSError(errno.EAGAIN, os.strerror(errno.EAGAIN))
+
+    monkeypatch.setattr(multiprocessing.util, "spawnv_passfds", no_more_processes)
+    with pytest.raises(P3BenchError, match="could not be started") as error:
+        run_tasks(_fail_on_one, [(0,), (2,)], workers=2, description="test build")
+    assert "\n" not in str(error.value) and "test build" in str(error.value)
+
+
 def test_no_tasks_start_no_workers():
     assert run_tasks(_fail_on_one, [], workers=2, description="test") == []
 

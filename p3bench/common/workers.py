@@ -2,7 +2,7 @@
 
 ``multiprocessing.Pool`` replaces a worker that dies (``kill -9``, the out-of-memory killer) and waits forever
 for the task it lost; :func:`run_tasks` talks to each worker over a pipe of its own, so a death closes that
-pipe and ends the call at once with a one-line :class:`~p3bench.errors.P3BenchError` naming the worker and its
+pipe and ends the call at once (within :data:`POLL_SECONDS` where a child of the task holds the pipe open) with a one-line :class:`~p3bench.errors.P3BenchError` naming the worker and its
 signal, after terminating the others. Workers ignore Ctrl-C (the parent alone handles it, so one line is
 printed, not a traceback per worker). Workers are spawned, never forked (torch and MuJoCo state do not fork
 safely), so a script that reaches a spawning call must guard it with ``if __name__ == "__main__":``;
@@ -118,11 +118,18 @@ def start_ignoring_interrupts(process: multiprocessing.process.BaseProcess) -> N
     instead of blocking would drop it).
     """
     # The mask is per thread: a Ctrl-C in this window can still reach another thread of this process (a progress
-    # bar's monitor, a queue's feeder), and CPython then raises KeyboardInterrupt in the main thread at its next
+    # bar's monitor), and CPython then raises KeyboardInterrupt in the main thread at its next
     # bytecode, inside ``start()`` after the child was spawned and before its bootstrap data was written (the
     # child died with "EOFError: Ran out of input", measured in session 22). So, in the main thread (where
     # Python handlers live), the interrupt is deferred by a handler that only records it, and raised once the
     # child is started and registered.
+    # Starting the first spawned child also starts multiprocessing's resource tracker, whose launch blocks and
+    # then *unblocks* SIGINT in this thread: inside the window below, that let the worker start with Ctrl-C
+    # deliverable (a KeyboardInterrupt traceback from its start-up, measured in session 25 once nothing else had
+    # started the tracker first). So the tracker is started before the window.
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
     on_main = threading.current_thread() is threading.main_thread()
     interrupted: list[int] = []
     handler = (
@@ -152,9 +159,18 @@ def report_progress(amount: int) -> None:
     """Tell the :func:`run_tasks` that runs this task that ``amount`` more units of work are done (its
     ``on_progress`` receives them, in the parent); nothing outside a task."""
     if _progress_channel is not None:
-        _progress_channel.send(("progress", amount))
+        _send(_progress_channel, ("progress", amount))
     elif _progress_sink is not None:
         _progress_sink(amount)
+
+
+def _send(channel: Connection, message: Any) -> None:
+    """A worker's send to its parent; a parent that has gone (killed before it could end us) ends this worker
+    quietly: nobody is left to read a traceback."""
+    try:
+        channel.send(message)
+    except OSError:
+        os._exit(0)
 
 
 def _serve(
@@ -172,18 +188,23 @@ def _serve(
     while True:
         try:
             item = channel.recv()
-        except EOFError:  # the parent has gone
+        except (EOFError, OSError):  # the parent has gone
             return
         if item is None:
             return
         index, arguments = item
         try:
-            channel.send((index, "ok", function(*arguments)))
+            message = (index, "ok", function(*arguments))
         except P3BenchError as error:  # the user's problem: the parent raises it as it is
-            channel.send((index, "user-error", (error.problem, error.fix)))
-            return
+            message = (index, "user-error", (error.problem, error.fix))
         except Exception:  # a bug: the parent raises it with this traceback
-            channel.send((index, "error", traceback.format_exc()))
+            message = (index, "error", traceback.format_exc())
+        try:
+            _send(channel, message)
+        except Exception:  # a result that does not pickle
+            _send(channel, (index, "error", traceback.format_exc()))
+            return
+        if message[1] != "ok":
             return
 
 
@@ -207,7 +228,7 @@ def _died(
     description: str, number: int, workers: int, process: multiprocessing.process.BaseProcess
 ) -> P3BenchError:
     """The one-line error for worker ``number`` (from 0) that ended before answering its task."""
-    process.join(timeout=POLL_SECONDS)  # its pipe can close a moment before its exit code is known
+    process.join(timeout=5)  # its pipe can close a moment before its exit code is known (a busy machine)
     if process.exitcode in (None, 0):
         how = "exited with its task unanswered"
     else:
@@ -232,15 +253,16 @@ def run_tasks(
     """``[function(*task) for task in tasks]``, computed by ``workers`` spawned processes (in this process
     when ``workers`` is 1 and no ``environment`` is asked), in task order.
 
-    Each worker has its own pipe to this process, which sends it one task at a time and waits on every pipe
-    and every worker's exit at once (:func:`multiprocessing.connection.wait`): a worker's death is seen the
-    moment it happens, and nothing is shared between the processes but those pipes (no queue, lock or
-    semaphore that a worker killed at the wrong moment could leave broken, or that the interpreter would
-    report as leaked at exit).
+    Each worker has its own pipe to this process, which sends it one task at a time and waits on the pipes of
+    the busy workers (:func:`multiprocessing.connection.wait`), checking their exit codes every
+    :data:`POLL_SECONDS`: a worker's death is seen as it happens, and nothing is shared between the processes
+    but those pipes (no queue, lock or semaphore that a worker killed at the wrong moment could leave broken,
+    or that the interpreter would report as leaked at exit).
 
     :param function: a module-level function (it is pickled by name).
     :param description: what the workers do, for error messages (``data build``).
-    :param initializer: run once in every worker process before its first task (never in this process).
+    :param initializer: run once in every worker process before its first task (never in this process);
+        ``initargs`` travel with each worker's start-up data, so keep them small (tasks go over the pipe).
     :param on_wait: called about every :data:`POLL_SECONDS` while the parent waits (a progress bar).
     :param environment: variables every worker starts with (a library that reads its settings once, when it
         loads, such as MKL's ``MKL_CBWR``, sees them from the start); with them, even one worker is spawned.
@@ -278,8 +300,12 @@ def run_tasks(
                 processes.append(process)
                 try:
                     start_ignoring_interrupts(process)
-                except OSError:  # it died before it read what it was started with (a broken pipe)
-                    raise _died(description, number, workers, process) from None
+                except OSError as error:  # fork or exec failed (no memory, no processes left)
+                    raise P3BenchError(
+                        f"{description}: worker process {number + 1} of {workers} could not be started "
+                        f"({error.strerror or error}); nothing was written.",
+                        "free memory (or use fewer --workers) and rerun the command.",
+                    ) from None
                 finally:
                     theirs.close()  # its end is the worker's alone: its death closes the pipe for us
         busy: dict[int, int] = {}  # worker number -> the index of the task it is computing
@@ -289,6 +315,8 @@ def run_tasks(
             try:
                 channels[number].send(item if item is None else (item[0], tuple(item[1])))
             except OSError:
+                if item is None:  # it died after its last answer: nothing is lost
+                    return
                 raise _died(description, number, workers, processes[number]) from None
             if item is not None:
                 busy[number] = item[0]
@@ -297,8 +325,7 @@ def run_tasks(
             give_next(number)
         while len(results) < len(tasks):
             watched = {channels[number]: number for number in busy}
-            ready = multiprocessing.connection.wait(list(watched), timeout=POLL_SECONDS)
-            for channel in ready:
+            for channel in multiprocessing.connection.wait(list(watched), timeout=POLL_SECONDS):
                 number = watched[channel]
                 try:
                     message = channel.recv()
@@ -316,6 +343,11 @@ def run_tasks(
                 results[index] = payload
                 del busy[number]
                 give_next(number)
+            # and each busy worker's exit code: a task that forked a child of its own leaves the worker's pipe
+            # (and its sentinel) open past the worker's death
+            for number in list(busy):
+                if processes[number].exitcode is not None and not channels[number].poll():
+                    raise _died(description, number, workers, processes[number])
             if on_wait is not None:
                 on_wait()
     finally:
