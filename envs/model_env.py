@@ -69,6 +69,9 @@ class ModelVectorEnv(VectorEnv):
     :param kappa: the temperature of the uncertainty reward ``exp(-u / kappa)`` (Table 4: 1.5).
     :param autoreset_mode: ``AutoresetMode.SAME_STEP`` or ``AutoresetMode.NEXT_STEP`` (or their values,
         ``"SameStep"`` / ``"NextStep"``).
+    :param sample: ``True`` (appendix A.5, the default): the next state and reward are a sample of the chosen
+        elite's Gaussian; ``False``: its mean (the elite is still drawn at random), a deterministic model of a
+        deterministic simulator, for model-based evaluation (``model:sample=false``).
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}
@@ -84,8 +87,10 @@ class ModelVectorEnv(VectorEnv):
         halting: HaltingRule | None = None,
         device: str | torch.device | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
+        sample: bool = True,
     ) -> None:
         self.autoreset_mode = _autoreset_mode(autoreset_mode)
+        self.sample = bool(sample)
         self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
         self.model = model
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
@@ -182,7 +187,8 @@ class ModelVectorEnv(VectorEnv):
         if live.numel():
             draws = self._draw(live)
             elite_choice = self._normal_to_index(draws[:, 1], int(self.model.elites))
-            outcome = self.model.step(self._observations[live], actions[live], elite_choice, draws[:, 2:])
+            noise = draws[:, 2:] if self.sample else torch.zeros_like(draws[:, 2:])
+            outcome = self.model.step(self._observations[live], actions[live], elite_choice, noise)
             self._elapsed[live] += 1
             self._observations[live] = outcome.next_observations
             terminated[live] = self.terminated_fn(outcome.next_observations) | outcome.invalid

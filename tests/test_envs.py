@@ -62,6 +62,27 @@ def test_single_and_vector_envs_give_the_same_trajectory_for_the_same_seed():
         np.testing.assert_allclose(single_observation, vector_observation[0], rtol=1e-4, atol=1e-5)
 
 
+def test_mean_rollouts_step_to_the_chosen_members_mean_whatever_the_seed():
+    config = EnsembleConfig(members=3, elites=1, hidden_sizes=(16, 16))
+    model = ProbabilisticEnsemble(11, 3, config, generator=torch.Generator().manual_seed(0))
+    starts, action = _starts(1), np.full((1, 3), 0.3, np.float32)
+
+    def first_step(sample: bool, seed: int) -> np.ndarray:
+        # NextStep: the step returns its own next state even when it ends the episode (an untrained model)
+        env = ModelVectorEnv(
+            model, "hopper", starts, num_envs=1, horizon=30, sample=sample, autoreset_mode="NextStep"
+        )
+        env.reset(seed=seed)
+        return env.step(action)[0][0]
+
+    np.testing.assert_array_equal(first_step(False, 0), first_step(False, 1))
+    assert not np.allclose(first_step(True, 0), first_step(True, 1))  # a sample: the seed matters
+    mean = model.step(
+        torch.as_tensor(starts), torch.as_tensor(action), torch.zeros(1, dtype=torch.long), torch.zeros(1, 12)
+    ).next_observations[0]
+    np.testing.assert_allclose(first_step(False, 0), mean.numpy(), rtol=1e-5, atol=1e-6)
+
+
 def test_vector_reward_is_eq4_and_info_has_the_raw_parts():
     env = ModelVectorEnv(_model(), "hopper", _starts(), num_envs=5, horizon=10, kappa=1.5)
     env.reset(seed=0)

@@ -49,6 +49,9 @@ class ModelBasedConfig:
         ``non-elites`` (the members past the elites, 2 of Table 3's 7, which a learner's rollouts in the same
         ensemble never sampled: with ``model_seed_offset=0`` an estimate from the learner's own ensemble that
         costs no second training; preset ``model-heldout``).
+    :param sample: each model step a sample of the chosen member's Gaussian (appendix A.5, as the learners'
+        rollouts) or, ``false``, its mean: MuJoCo is deterministic, and the learned variance is the model's
+        error, which sampled 500-step rollouts accumulate as a random walk (issue 14's walker2d bench).
     """
 
     gamma: float = 0.99
@@ -60,6 +63,7 @@ class ModelBasedConfig:
     lanes_per_batch: int = 8192
     members: str = "elites"
     model_precision: str = "float32"
+    sample: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 < self.gamma <= 1.0:
@@ -170,6 +174,7 @@ def model_based_values(
         discount=config.gamma,
         seed=seed,
         lanes_per_batch=config.lanes_per_batch,
+        sample=config.sample,
     )
     wall = time.perf_counter() - started
     return ModelBasedResult(
