@@ -37,7 +37,11 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from p3bench.dynamics.termination import termination_function
+from p3bench.errors import P3BenchError
 from p3bench.tasks import get_task
+
+#: How a model step is made from the elites (:class:`ModelVectorEnv`'s ``prediction``).
+PREDICTIONS = ("sample", "mean", "ensemble-mean")
 
 #: Steps of noise a lane draws at once (amortizes the per-lane generator call).
 NOISE_BLOCK = 64
@@ -69,9 +73,10 @@ class ModelVectorEnv(VectorEnv):
     :param kappa: the temperature of the uncertainty reward ``exp(-u / kappa)`` (Table 4: 1.5).
     :param autoreset_mode: ``AutoresetMode.SAME_STEP`` or ``AutoresetMode.NEXT_STEP`` (or their values,
         ``"SameStep"`` / ``"NextStep"``).
-    :param sample: ``True`` (appendix A.5, the default): the next state and reward are a sample of the chosen
-        elite's Gaussian; ``False``: its mean (the elite is still drawn at random), a deterministic model of a
-        deterministic simulator, for model-based evaluation (``model:sample=false``).
+    :param prediction: how a step's next state and reward come from the elites: ``"sample"`` (appendix A.5,
+        the default) a sample of one randomly chosen elite's Gaussian; ``"mean"`` that elite's mean;
+        ``"ensemble-mean"`` the mean of every elite's mean. The last two are deterministic models of a
+        deterministic simulator, for model-based evaluation (``model:prediction=mean``).
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}
@@ -87,10 +92,15 @@ class ModelVectorEnv(VectorEnv):
         halting: HaltingRule | None = None,
         device: str | torch.device | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
-        sample: bool = True,
+        prediction: str = "sample",
     ) -> None:
+        if prediction not in PREDICTIONS:
+            raise P3BenchError(
+                f"prediction={prediction!r} is not one of {', '.join(PREDICTIONS)}.",
+                'e.g. prediction="sample".',
+            )
         self.autoreset_mode = _autoreset_mode(autoreset_mode)
-        self.sample = bool(sample)
+        self.prediction = prediction
         self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
         self.model = model
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
@@ -187,8 +197,14 @@ class ModelVectorEnv(VectorEnv):
         if live.numel():
             draws = self._draw(live)
             elite_choice = self._normal_to_index(draws[:, 1], int(self.model.elites))
-            noise = draws[:, 2:] if self.sample else torch.zeros_like(draws[:, 2:])
-            outcome = self.model.step(self._observations[live], actions[live], elite_choice, noise)
+            noise = draws[:, 2:] if self.prediction == "sample" else torch.zeros_like(draws[:, 2:])
+            outcome = self.model.step(
+                self._observations[live],
+                actions[live],
+                elite_choice,
+                noise,
+                average_elites=self.prediction == "ensemble-mean",
+            )
             self._elapsed[live] += 1
             self._observations[live] = outcome.next_observations
             terminated[live] = self.terminated_fn(outcome.next_observations) | outcome.invalid

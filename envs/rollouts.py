@@ -45,7 +45,7 @@ def policy_returns(
     discount: float = 1.0,
     seed: int = 0,
     lanes_per_batch: int = 8192,
-    sample: bool = True,
+    prediction: str = "sample",
 ) -> PolicyReturns:
     """Mean (discounted) returns of every policy of ``actor`` over ``episodes`` model rollouts each.
 
@@ -55,8 +55,8 @@ def policy_returns(
     :param lanes_per_batch: lanes stepped together at most (policies are split between batches, never a
         policy's rollouts); the result does not depend on it, since every lane's randomness is seeded by its
         global index.
-    :param sample: sample each step from the chosen elite's Gaussian (``True``) or take its mean
-        (:class:`~p3bench.envs.model_env.ModelVectorEnv`'s ``sample``).
+    :param prediction: ``sample``, ``mean`` or ``ensemble-mean``
+        (:class:`~p3bench.envs.model_env.ModelVectorEnv`'s ``prediction``).
     """
     count, episodes = int(actor.policy_count), int(episodes)
     per_batch = max(1, int(lanes_per_batch) // episodes)
@@ -75,7 +75,7 @@ def policy_returns(
             horizon=horizon,
             kappa=kappa,
             device=actor.device,
-            sample=sample,
+            prediction=prediction,
         )
         policy_index = policies.repeat_interleave(episodes)
         observations, _ = vector.reset(seed=[seed + offset + lane for lane in range(lanes)])

@@ -17,6 +17,7 @@ from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.envs.model_env import HaltingRule, ModelEnv, ModelVectorEnv
 from p3bench.envs.sb3 import SB3VecEnvAdapter
 from p3bench.envs.wrappers import SingleWeightedSumReward, WeightedSumReward
+from p3bench.errors import P3BenchError
 
 #: ``gymnasium.make`` kwargs of a dataset small enough to build and train on in a test.
 TINY_DATASET = {"dataset": "hopper-random", "dataset_size": 2000}
@@ -62,25 +63,35 @@ def test_single_and_vector_envs_give_the_same_trajectory_for_the_same_seed():
         np.testing.assert_allclose(single_observation, vector_observation[0], rtol=1e-4, atol=1e-5)
 
 
-def test_mean_rollouts_step_to_the_chosen_members_mean_whatever_the_seed():
-    config = EnsembleConfig(members=3, elites=1, hidden_sizes=(16, 16))
+def test_mean_predictions_are_the_members_means_whatever_the_seed():
+    config = EnsembleConfig(members=3, elites=2, hidden_sizes=(16, 16))
     model = ProbabilisticEnsemble(11, 3, config, generator=torch.Generator().manual_seed(0))
     starts, action = _starts(1), np.full((1, 3), 0.3, np.float32)
 
-    def first_step(sample: bool, seed: int) -> np.ndarray:
+    def first_step(prediction: str, seed: int) -> np.ndarray:
         # NextStep: the step returns its own next state even when it ends the episode (an untrained model)
         env = ModelVectorEnv(
-            model, "hopper", starts, num_envs=1, horizon=30, sample=sample, autoreset_mode="NextStep"
+            model, "hopper", starts, num_envs=1, horizon=30, prediction=prediction, autoreset_mode="NextStep"
         )
         env.reset(seed=seed)
         return env.step(action)[0][0]
 
-    np.testing.assert_array_equal(first_step(False, 0), first_step(False, 1))
-    assert not np.allclose(first_step(True, 0), first_step(True, 1))  # a sample: the seed matters
-    mean = model.step(
-        torch.as_tensor(starts), torch.as_tensor(action), torch.zeros(1, dtype=torch.long), torch.zeros(1, 12)
-    ).next_observations[0]
-    np.testing.assert_allclose(first_step(False, 0), mean.numpy(), rtol=1e-5, atol=1e-6)
+    def member_mean(member: int) -> np.ndarray:
+        observation, chosen = torch.as_tensor(starts), torch.tensor([member])
+        return model.step(observation, torch.as_tensor(action), chosen, torch.zeros(1, 12)).next_observations[
+            0
+        ]
+
+    means = [member_mean(member).numpy() for member in range(2)]
+    np.testing.assert_array_equal(first_step("ensemble-mean", 0), first_step("ensemble-mean", 1))
+    np.testing.assert_allclose(first_step("ensemble-mean", 0), np.mean(means, 0), rtol=1e-5, atol=1e-6)
+    # "mean": one randomly chosen elite's mean, no noise
+    for seed in range(4):
+        step = first_step("mean", seed)
+        assert any(np.allclose(step, mean, rtol=1e-5, atol=1e-6) for mean in means)
+    assert not np.allclose(first_step("sample", 0), first_step("sample", 1))  # a sample: the seed matters
+    with pytest.raises(P3BenchError, match="prediction='median' is not one of"):
+        ModelVectorEnv(model, "hopper", starts, prediction="median")
 
 
 def test_vector_reward_is_eq4_and_info_has_the_raw_parts():

@@ -134,8 +134,10 @@ def test_estimator_specs_parse_and_refuse_clearly():
         and estimator.config.transitions is None
     )
     assert parse_estimator("fqe-quick:hidden_sizes=8x8,steps=10").config.hidden_sizes == (8, 8)
-    assert parse_estimator("model-heldout:sample=false").config.sample is False
-    assert parse_estimator("model").config.sample is True  # appendix A.5's sampled steps by default
+    assert parse_estimator("model-heldout:prediction=mean").config.prediction == "mean"
+    assert parse_estimator("model").config.prediction == "sample"  # appendix A.5's sampled steps by default
+    with pytest.raises(P3BenchError, match="prediction='median'"):
+        parse_estimator("model:prediction=median")
     with pytest.raises(P3BenchError, match="Did you mean 'lstdq'"):
         parse_estimator("lstqd")
     with pytest.raises(P3BenchError, match="features=lots"):

@@ -453,6 +453,7 @@ class ProbabilisticEnsemble(nn.Module):
         actions: torch.Tensor,
         elite_choice: torch.Tensor,
         noise: torch.Tensor,
+        average_elites: bool = False,
     ) -> StepResult:
         """One model transition for each *live* trajectory, through the elites only (Appendix A.5).
 
@@ -465,6 +466,8 @@ class ProbabilisticEnsemble(nn.Module):
             transition; a random elite per step mitigates model exploitation.
         :param noise: ``[B, obs_dim + 1]`` standard-normal draws supplied by the caller, so that antithetic ES
             pairs can share the model's random numbers; the sample is ``mu + sigma * noise``.
+        :param average_elites: the transition is the mean of every elite's mean instead (``elite_choice`` and
+            ``noise`` unused): the ensemble-mean prediction of model-based evaluation.
         :return: a :class:`StepResult`; rows flagged ``invalid`` must be terminated by the caller.
         """
         self._check_batch(observations, actions)
@@ -497,9 +500,12 @@ class ProbabilisticEnsemble(nn.Module):
         else:
             disagreement = torch.zeros(rows, device=self.device)
         row = torch.arange(rows, device=self.device)
-        chosen_mean = mean[elite_choice, row]
-        chosen_std = variance[elite_choice, row].sqrt_()
-        sample = torch.addcmul(chosen_mean, chosen_std, noise.to(torch.float32))
+        if average_elites:
+            sample = mean.mean(0)
+        else:
+            chosen_mean = mean[elite_choice, row]
+            chosen_std = variance[elite_choice, row].sqrt_()
+            sample = torch.addcmul(chosen_mean, chosen_std, noise.to(torch.float32))
         sample = sample * self.target_std + self.target_mean
         observations = observations.to(torch.float32)
         next_observations = observations + sample[:, : self.observation_dim]

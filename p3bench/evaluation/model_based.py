@@ -23,6 +23,7 @@ import numpy as np
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.config import PRESETS, TRAINING_PRECISIONS, EnsembleConfig, get_preset
 from p3bench.dynamics.training import load_or_train, model_directory
+from p3bench.envs.model_env import PREDICTIONS
 from p3bench.envs.rollouts import policy_returns
 from p3bench.errors import P3BenchError
 from p3bench.pools import BatchedActor
@@ -49,9 +50,10 @@ class ModelBasedConfig:
         ``non-elites`` (the members past the elites, 2 of Table 3's 7, which a learner's rollouts in the same
         ensemble never sampled: with ``model_seed_offset=0`` an estimate from the learner's own ensemble that
         costs no second training; preset ``model-heldout``).
-    :param sample: each model step a sample of the chosen member's Gaussian (appendix A.5, as the learners'
-        rollouts) or, ``false``, its mean: MuJoCo is deterministic, and the learned variance is the model's
-        error, which sampled 500-step rollouts accumulate as a random walk (issue 14's walker2d bench).
+    :param prediction: how each model step is made: ``sample`` (a sample of the chosen member's Gaussian,
+        appendix A.5, as the learners' rollouts), ``mean`` (its mean) or ``ensemble-mean`` (the mean of the
+        members' means). MuJoCo is deterministic, and the learned variance is the model's error, which sampled
+        500-step rollouts add up as a random walk (issue 14's walker2d bench).
     """
 
     gamma: float = 0.99
@@ -63,7 +65,7 @@ class ModelBasedConfig:
     lanes_per_batch: int = 8192
     members: str = "elites"
     model_precision: str = "float32"
-    sample: bool = True
+    prediction: str = "sample"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.gamma <= 1.0:
@@ -77,6 +79,11 @@ class ModelBasedConfig:
             raise P3BenchError(
                 f"model_preset={self.model_preset!r} is not an ensemble preset.",
                 f"use one of: {', '.join(sorted(PRESETS))}.",
+            )
+        if self.prediction not in PREDICTIONS:
+            raise P3BenchError(
+                f"model: prediction={self.prediction!r} is not one of {', '.join(PREDICTIONS)}.",
+                "e.g. model:prediction=mean.",
             )
         if self.members not in MEMBER_CHOICES:
             raise P3BenchError(
@@ -174,7 +181,7 @@ def model_based_values(
         discount=config.gamma,
         seed=seed,
         lanes_per_batch=config.lanes_per_batch,
-        sample=config.sample,
+        prediction=config.prediction,
     )
     wall = time.perf_counter() - started
     return ModelBasedResult(
