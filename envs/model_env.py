@@ -198,13 +198,9 @@ class ModelVectorEnv(VectorEnv):
             draws = self._draw(live)
             elite_choice = self._normal_to_index(draws[:, 1], int(self.model.elites))
             noise = draws[:, 2:] if self.prediction == "sample" else torch.zeros_like(draws[:, 2:])
-            outcome = self.model.step(
-                self._observations[live],
-                actions[live],
-                elite_choice,
-                noise,
-                average_elites=self.prediction == "ensemble-mean",
-            )
+            # the keyword only when asked: a model of another library need not know it
+            options = {"average_elites": True} if self.prediction == "ensemble-mean" else {}
+            outcome = self.model.step(self._observations[live], actions[live], elite_choice, noise, **options)
             self._elapsed[live] += 1
             self._observations[live] = outcome.next_observations
             terminated[live] = self.terminated_fn(outcome.next_observations) | outcome.invalid
