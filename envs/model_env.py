@@ -43,6 +43,15 @@ from p3bench.tasks import get_task
 #: How a model step is made from the elites (:class:`ModelVectorEnv`'s ``prediction``).
 PREDICTIONS = ("sample", "mean", "ensemble-mean")
 
+
+def check_prediction(prediction: str, option: str = "prediction") -> None:
+    """Refuse a ``prediction`` not in :data:`PREDICTIONS`, in one line naming ``option``."""
+    if prediction not in PREDICTIONS:
+        raise P3BenchError(
+            f"{option}={prediction!r} is not one of {', '.join(PREDICTIONS)}.", f"e.g. {option}=mean."
+        )
+
+
 #: Steps of noise a lane draws at once (amortizes the per-lane generator call).
 NOISE_BLOCK = 64
 
@@ -94,11 +103,7 @@ class ModelVectorEnv(VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
         prediction: str = "sample",
     ) -> None:
-        if prediction not in PREDICTIONS:
-            raise P3BenchError(
-                f"prediction={prediction!r} is not one of {', '.join(PREDICTIONS)}.",
-                'e.g. prediction="sample".',
-            )
+        check_prediction(prediction)
         self.autoreset_mode = _autoreset_mode(autoreset_mode)
         self.prediction = prediction
         self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}

@@ -811,9 +811,8 @@ def _run_locally(
                 process = context.Process(
                     target=_chain_process, args=(spec, sender), name=f"p3bench-sweep-{spec.cell}", daemon=True
                 )
-                with environment_of_children(
-                    {"OMP_NUM_THREADS": "1"}
-                ):  # read by the child's torch as it loads
+                # one torch thread per chain, read by the child's torch as it loads
+                with environment_of_children({"OMP_NUM_THREADS": "1"}):
                     start_ignoring_interrupts(process)
                 sender.close()  # the child holds the only sending end: its death is an EOF here
                 running[spec.cell] = (process, receiver)

@@ -2,8 +2,9 @@
 
 ``multiprocessing.Pool`` replaces a worker that dies (``kill -9``, the out-of-memory killer) and waits forever
 for the task it lost; :func:`run_tasks` talks to each worker over a pipe of its own, so a death closes that
-pipe and ends the call at once (within :data:`POLL_SECONDS` where a child of the task holds the pipe open) with a one-line :class:`~p3bench.errors.P3BenchError` naming the worker and its
-signal, after terminating the others. Workers ignore Ctrl-C (the parent alone handles it, so one line is
+pipe and ends the call at once (within :data:`POLL_SECONDS` where a child of the task holds the pipe open)
+with a one-line :class:`~p3bench.errors.P3BenchError` naming the worker and its signal, after terminating the
+others. Workers ignore Ctrl-C (the parent alone handles it, so one line is
 printed, not a traceback per worker). Workers are spawned, never forked (torch and MuJoCo state do not fork
 safely), so a script that reaches a spawning call must guard it with ``if __name__ == "__main__":``;
 :func:`check_spawn_allowed` says so before any process starts.
@@ -308,7 +309,7 @@ def run_tasks(
                     ) from None
                 finally:
                     theirs.close()  # its end is the worker's alone: its death closes the pipe for us
-        busy: dict[int, int] = {}  # worker number -> the index of the task it is computing
+        busy: set[int] = set()  # the workers computing a task
 
         def give_next(number: int) -> None:
             item = next(pending, None)
@@ -319,7 +320,7 @@ def run_tasks(
                     return
                 raise _died(description, number, workers, processes[number]) from None
             if item is not None:
-                busy[number] = item[0]
+                busy.add(number)
 
         for number in range(workers):
             give_next(number)
@@ -341,7 +342,7 @@ def run_tasks(
                 if status == "error":
                     raise RuntimeError(f"{description}: a worker failed:\n{payload}")
                 results[index] = payload
-                del busy[number]
+                busy.remove(number)
                 give_next(number)
             # and each busy worker's exit code: a task that forked a child of its own leaves the worker's pipe
             # (and its sentinel) open past the worker's death

@@ -23,7 +23,7 @@ import numpy as np
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.config import PRESETS, TRAINING_PRECISIONS, EnsembleConfig, get_preset
 from p3bench.dynamics.training import load_or_train, model_directory
-from p3bench.envs.model_env import PREDICTIONS
+from p3bench.envs.model_env import check_prediction
 from p3bench.envs.rollouts import policy_returns
 from p3bench.errors import P3BenchError
 from p3bench.pools import BatchedActor
@@ -80,11 +80,7 @@ class ModelBasedConfig:
                 f"model_preset={self.model_preset!r} is not an ensemble preset.",
                 f"use one of: {', '.join(sorted(PRESETS))}.",
             )
-        if self.prediction not in PREDICTIONS:
-            raise P3BenchError(
-                f"model: prediction={self.prediction!r} is not one of {', '.join(PREDICTIONS)}.",
-                "e.g. model:prediction=mean.",
-            )
+        check_prediction(self.prediction, "model:prediction")
         if self.members not in MEMBER_CHOICES:
             raise P3BenchError(
                 f"model: members={self.members!r} is not one of {', '.join(MEMBER_CHOICES)}.",
