@@ -337,12 +337,19 @@ class CellPlan:
         return all(self.cached.get(f"{algorithm} evaluation") for algorithm in self.spec.algorithms)
 
     @property
-    def seconds(self) -> float | None:
-        """The estimated seconds of the stages still to run, or ``None`` when one has no measurement."""
-        todo = [estimate for stage, estimate in self.estimates.items() if not self.cached.get(stage)]
-        if any(estimate.seconds is None for estimate in todo):
-            return None
-        return sum(estimate.seconds or 0.0 for estimate in todo)
+    def todo(self) -> list[str]:
+        """The stages still to run."""
+        return [stage for stage, value in self.cached.items() if not value]
+
+    @property
+    def unmeasured(self) -> list[str]:
+        """The stages still to run that have no measurement (not in :attr:`measured_seconds`)."""
+        return [stage for stage in self.todo if self.estimates[stage].seconds is None]
+
+    @property
+    def measured_seconds(self) -> float:
+        """The estimated seconds of the stages still to run that have a measurement."""
+        return sum(self.estimates[stage].seconds or 0.0 for stage in self.todo)
 
 
 def _stored_records(directories: Sequence[Path]) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
@@ -682,9 +689,7 @@ def print_plan(
     total = 0.0
     sources: dict[str, dict[str, list[str]]] = {}
     for plan in plans:
-        todo = [stage for stage, value in plan.cached.items() if not value]
-        measured = [plan.estimates[stage] for stage in todo if plan.estimates[stage].seconds is not None]
-        seconds = sum(estimate.seconds or 0.0 for estimate in measured)
+        todo, seconds = plan.todo, plan.measured_seconds
         total += seconds
         for stage in todo:
             source = plan.estimates[stage].source
@@ -696,7 +701,7 @@ def print_plan(
                 "done" if plan.done else f"{len(todo)} stage(s) to run",
                 "everything" if not todo else ", ".join(cached) or "nothing",
                 f"{seconds / 3600:.2f}",
-                ", ".join(stage for stage in todo if plan.estimates[stage].seconds is None),
+                ", ".join(plan.unmeasured),
             ]
         )
     print(_table(rows), file=stream)
@@ -719,16 +724,17 @@ def print_plan(
 
 class LiveTable:
     """The cells' state and ETA, redrawn to ``stream`` every ``refresh`` seconds (in place on a terminal; in
-    a log file a new block is written only when a state changed, so the log stays readable)."""
+    a log file a new block is written only when a state changed, so the log stays readable). A cell with a
+    stage that has no measurement shows its ETA as a floor (``> N min``), from the measured stages alone."""
 
     def __init__(self, plans: Sequence[CellPlan], stream: TextIO, refresh: float) -> None:
         self.stream, self.refresh = stream, refresh
-        self.estimates = {plan.spec.cell: plan.seconds for plan in plans}
+        self.estimates = {plan.spec.cell: (plan.measured_seconds, bool(plan.unmeasured)) for plan in plans}
         self.states = {plan.spec.cell: "done (results held)" if plan.done else "queued" for plan in plans}
         self.started: dict[str, float] = {}
         self.finished: dict[str, float] = {}
         self.errors: dict[str, str] = {}
-        self.last_draw, self.drawn_lines, self.last_text = 0.0, 0, ""
+        self.last_draw, self.drawn_lines, self.last_states = 0.0, 0, dict[str, str]()
         self.terminal = stream.isatty()
 
     def update(self, cell: str, state: str) -> None:
@@ -743,14 +749,15 @@ class LiveTable:
         self.errors[cell] = error
 
     def _eta(self, cell: str) -> str:
-        estimate = self.estimates[cell]
+        estimate, floor = self.estimates[cell]
         state = self.states[cell]
         if state.startswith(("done", "finished", "failed")):
             return ""
-        if estimate is None:
-            return "?"
         elapsed = time.monotonic() - self.started[cell] if cell in self.started else 0.0
-        return f"{max(estimate - elapsed, 0.0) / 60:.0f} min"
+        left = max(estimate - elapsed, 0.0)
+        if floor:
+            return f"> {left / 60:.0f} min" if left else "?"
+        return f"{left / 60:.0f} min"
 
     def text(self) -> str:
         rows = [["cell", "state", "elapsed", "ETA"]]
@@ -770,15 +777,10 @@ class LiveTable:
                 self.stream.write(f"\x1b[{self.drawn_lines}F\x1b[J")
             self.stream.write(text + "\n")
             self.drawn_lines = text.count("\n") + 1
-        elif force or _states_of(text) != _states_of(self.last_text):
+        elif force or self.states != self.last_states:
             self.stream.write(f"[{time.strftime('%H:%M:%S')}]\n{text}\n")
         self.stream.flush()
-        self.last_draw, self.last_text = now, text
-
-
-def _states_of(text: str) -> list[str]:
-    """The table without its clock columns (a log gets a new block only when a state changes)."""
-    return [" ".join(line.split()[:2]) for line in text.splitlines()]
+        self.last_draw, self.last_states = now, dict(self.states)
 
 
 # --- executors -------------------------------------------------------------------------------------------

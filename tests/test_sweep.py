@@ -352,6 +352,36 @@ def test_the_plan_shows_cells_cache_and_core_hours_from_stored_records(monkeypat
     assert not (tmp_path / "results" / "logs").exists()  # a plan runs nothing
 
 
+def test_the_live_table_logs_every_change_of_state_and_floors_an_eta_with_unmeasured_stages():
+    """In a log (not a terminal) the table writes a new block whenever a cell's state changes, also between two
+    stages of one learner ("p3 learner" -> "p3 evaluation"), and nothing while the states stay; a cell with an
+    unmeasured stage gets a floor ("> N min") from its measured stages, a fully measured one a plain ETA."""
+    from types import SimpleNamespace
+
+    from p3bench.sweep import CellPlan, Estimate, LiveTable
+
+    def plan(cell: str, bc_evaluation: float | None) -> CellPlan:
+        estimates = {
+            "p3 learner": Estimate(1200.0, "measured"),
+            "bc evaluation": Estimate(bc_evaluation, "none"),
+        }
+        spec = SimpleNamespace(cell=cell, algorithms=("p3", "bc"))
+        return CellPlan(spec, {"p3 learner": False, "bc evaluation": False}, estimates)
+
+    stream = io.StringIO()
+    table = LiveTable(
+        [plan("hopper-random-s0", None), plan("walker2d-random-s0", 600.0)], stream, refresh=0.0
+    )
+    assert "> 20 min" in table.text() and "30 min" in table.text()
+    table.update("hopper-random-s0", "p3 learner")
+    table.draw()
+    table.draw()
+    assert stream.getvalue().count("p3 learner") == 1  # the same states: no second block
+    table.update("hopper-random-s0", "p3 evaluation")
+    table.draw()
+    assert stream.getvalue().count("p3 evaluation") == 1 and stream.getvalue().count("p3 learner") == 1
+
+
 def test_the_plan_counts_committed_trainings(monkeypatch, tmp_path):
     """With ``$P3BENCH_MODEL_SOURCES``, a committed finished model is as good as cached (it is copied, not
     trained) and a committed checkpoint makes the from-scratch estimate an upper bound, naming its epoch."""
