@@ -14,7 +14,9 @@ Either way a chain returns its *results* (run records, pool files, evaluations a
 caches (datasets, models, checkpoints stay in the node's ``$P3BENCH_HOME``), and the driver writes them under
 ``--results``: nodes need no shared file system, and ``p3bench report --runs-dir RESULTS`` reads the directory
 as it is (one run directory per learner; ``cells/`` and ``logs/`` hold no ``run.json`` and are not runs).
-A rerun skips every learner whose results are already under ``--results``; inside a chain each stage is
+A local chain also sends each learner's results as soon as its evaluation is done, so a chain stopped later
+(a kill, the end of a session) leaves its finished learners under ``--results``; a Ray chain returns them
+when it ends. A rerun skips every learner whose results are already under ``--results``; inside a chain each stage is
 skipped when its own resume rule says it is done, and an interrupted learner resumes from its checkpoint.
 """
 
@@ -174,10 +176,16 @@ def _one_line(error: BaseException) -> str:
     return " ".join(text.split())
 
 
-def run_chain(spec: ChainSpec, report: Callable[[str], None] | None = None) -> ChainResult:
+def run_chain(
+    spec: ChainSpec,
+    report: Callable[[str], None] | None = None,
+    deliver: Callable[[dict[str, bytes]], None] | None = None,
+) -> ChainResult:
     """Run one chain, skipping every stage that is done; never raises for a failed stage (the result says).
 
     :param report: called with each stage's name as it starts (the live table's state).
+    :param deliver: called with a learner's result files as soon as its evaluation is done, so that a chain
+        stopped later (a kill, the end of a session) leaves its finished learners under ``--results``.
     """
     started = time.perf_counter()
     log_path = paths.home() / "sweep-logs" / f"{spec.cell}.log"
@@ -186,7 +194,7 @@ def run_chain(spec: ChainSpec, report: Callable[[str], None] | None = None) -> C
     error: str | None = None
     with open(log_path, "w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         try:
-            _run_stages(spec, stages, report or (lambda stage: None))
+            _run_stages(spec, stages, report or (lambda stage: None), deliver or (lambda files: None))
         except Exception as failure:  # the cell fails; the sweep goes on
             traceback.print_exc(file=log)
             error = _one_line(failure)
@@ -202,7 +210,10 @@ def _timed(name: str, report: Callable[[str], None]) -> float:
 
 
 def _run_stages(
-    spec: ChainSpec, stages: list[tuple[str, float, bool]], report: Callable[[str], None]
+    spec: ChainSpec,
+    stages: list[tuple[str, float, bool]],
+    report: Callable[[str], None],
+    deliver: Callable[[dict[str, bytes]], None],
 ) -> None:
     identifiers = spec.run_ids()
     todo = [algorithm for algorithm in spec.algorithms if identifiers[algorithm] not in spec.skip]
@@ -278,33 +289,42 @@ def _run_stages(
         if not cached:
             evaluation_stage(evaluation_input)
         stages.append((f"{algorithm} evaluation", time.perf_counter() - start, cached))
+        deliver(_learner_files(identifiers[algorithm]))
+
+
+def _learner_files(identifier: str) -> dict[str, bytes]:
+    """The small result files of one finished learner (pool, run record, snapshots, curves, evaluation),
+    named ``IDENTIFIER/FILE`` as under ``--results``; none for a learner that is not done."""
+    directory = run_directory(identifier)
+    if not learner_done(directory):
+        return {}
+    names = [*pool_files(directory), RUN_RECORD]
+    snapshots = directory / SNAPSHOT_DIRECTORY
+    names += [f"{SNAPSHOT_DIRECTORY}/{name}" for name in pool_files(snapshots)]
+    names += [name for name in (CURVES_FILE, EVALUATION_FILE) if (directory / name).exists()]
+    return {f"{identifier}/{name}": (directory / name).read_bytes() for name in names}
 
 
 def _result_files(spec: ChainSpec) -> dict[str, bytes]:
     """The small result files of every finished learner of the chain that the driver does not hold yet."""
     files: dict[str, bytes] = {}
     for identifier in spec.run_ids().values():
-        directory = run_directory(identifier)
-        if identifier in spec.skip or not learner_done(directory):
-            continue
-        names = [*pool_files(directory), RUN_RECORD]
-        snapshots = directory / SNAPSHOT_DIRECTORY
-        names += [f"{SNAPSHOT_DIRECTORY}/{name}" for name in pool_files(snapshots)]
-        for name in (CURVES_FILE, EVALUATION_FILE):
-            if (directory / name).exists():
-                names.append(name)
-        for name in names:
-            files[f"{identifier}/{name}"] = (directory / name).read_bytes()
+        if identifier not in spec.skip:
+            files.update(_learner_files(identifier))
     return files
 
 
-def write_results(result: ChainResult, results: Path) -> None:
-    """Write a chain's files under ``results`` atomically, each run's ``evaluation.json`` last (its presence
+def write_files(files: Mapping[str, bytes], results: Path) -> None:
+    """Write result files under ``results`` atomically, each run's ``evaluation.json`` last (its presence
     marks the run's results complete)."""
-    ordered = sorted(result.files, key=lambda name: (name.endswith(EVALUATION_FILE), name))
-    for name in ordered:
+    for name in sorted(files, key=lambda name: (name.endswith(EVALUATION_FILE), name)):
         with atomic_path(results / name) as temporary:
-            temporary.write_bytes(result.files[name])
+            temporary.write_bytes(files[name])
+
+
+def write_results(result: ChainResult, results: Path) -> None:
+    """Write a chain's files under ``results`` (:func:`write_files`)."""
+    write_files(result.files, results)
 
 
 def results_done(results: Path, identifier: str) -> bool:
@@ -792,15 +812,24 @@ def _chain_process(spec: ChainSpec, connection: Any) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
-    result = run_chain(spec, report=lambda stage: connection.send(("stage", stage)))
+    result = run_chain(
+        spec,
+        report=lambda stage: connection.send(("stage", stage)),
+        deliver=lambda files: connection.send(("files", files)),
+    )
     connection.send(("result", result))
     connection.close()
 
 
 def _run_locally(
-    specs: Sequence[ChainSpec], workers: int, table: LiveTable, collect: Callable[[ChainResult], None]
+    specs: Sequence[ChainSpec],
+    workers: int,
+    table: LiveTable,
+    collect: Callable[[ChainResult], None],
+    deliver: Callable[[dict[str, bytes]], None],
 ) -> None:
-    """One spawned process per chain, at most ``workers`` at a time; a dead process fails its cell."""
+    """One spawned process per chain, at most ``workers`` at a time; a dead process fails its cell. Each
+    learner's result files are handed to ``deliver`` as its chain finishes it."""
     check_spawn_allowed("p3bench sweep")
     context = multiprocessing.get_context("spawn")
     pending = list(specs)
@@ -826,6 +855,8 @@ def _run_locally(
                         kind, payload = receiver.recv()
                         if kind == "stage":
                             table.update(cell, payload)
+                        elif kind == "files":
+                            deliver(payload)
                         else:
                             result = payload
                 except EOFError:
@@ -975,7 +1006,13 @@ def run_sweep(config: SweepConfig, stream: TextIO | None = None, plan_only: bool
         if config.executor == "ray":
             _run_on_ray(todo, config, table, collect)
         else:
-            _run_locally(todo, worker_count(config.workers, len(todo)), table, collect)
+            _run_locally(
+                todo,
+                worker_count(config.workers, len(todo)),
+                table,
+                collect,
+                lambda files: write_files(files, config.results),
+            )
     for plan in plans:
         select_cell(plan.spec, config.results)
     for result in results:

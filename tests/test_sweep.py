@@ -46,7 +46,7 @@ from p3bench.pipeline import (
     selection_done,
     selection_stage,
 )
-from p3bench.sweep import SweepConfig, run_sweep
+from p3bench.sweep import SweepConfig, results_done, run_sweep
 from tests.test_run import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -262,8 +262,9 @@ def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_t
     killed_at = None
     deadline = time.monotonic() + 120
     while sweep.is_alive() and killed_at is None and time.monotonic() < deadline:
+        # after P3's evaluation, while a later learner of the chain runs
         if any(
-            line.startswith(("hopper-random-s0 model", "hopper-random-s0 p3")) for line in stream.first_seen
+            line.startswith(("hopper-random-s0 td3bc", "hopper-random-s0 bc")) for line in stream.first_seen
         ):
             victim = next(
                 child
@@ -275,6 +276,10 @@ def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_t
         time.sleep(0.05)
     sweep.join(timeout=300)
     assert killed_at is not None, stream.getvalue()
+    # the learner finished before the kill is under --results already (delivered as it finished)
+    assert results_done(config.results, "p3-hopper-random-quick-s0-n2000-model-e2"), sorted(
+        os.listdir(config.results)
+    )
     first = outcome["first"]
     failed = {result.cell: result for result in first.results if not result.finished}
     assert list(failed) == ["hopper-random-s0"] and "SIGKILL" in failed["hopper-random-s0"].error
