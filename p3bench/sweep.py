@@ -47,6 +47,7 @@ from p3bench.common.workers import (
     start_ignoring_interrupts,
     worker_count,
 )
+from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.training import CHECKPOINT_FILE, METADATA_FILE, committed_training, training_progress
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.curves import CURVES_FILE, DEFAULT_CURVE_EPISODES
@@ -153,6 +154,22 @@ class ChainSpec:
             )
             for algorithm in self.algorithms
         }
+
+    def evaluation_input(self, directory: Path, dataset: OfflineDataset | None = None) -> EvaluationInput:
+        """The evaluation of the learner run in ``directory`` at this chain's settings (one process)."""
+        return EvaluationInput(
+            directory,
+            self.episodes,
+            self.selection_episodes,
+            self.fqe_preset,
+            self.device,
+            self.seed,
+            workers=1,
+            dataset=dataset,
+            progress=False,
+            estimators=self.estimators,
+            curve_episodes=self.curve_episodes,
+        )
 
 
 @dataclass(frozen=True)
@@ -271,19 +288,7 @@ def _run_stages(
         stages.append((f"{algorithm} learner", time.perf_counter() - start, cached))
         if algorithm == "p3" and spec.baseline_budget == "p3":
             reference = p3_learner_reference(directory)
-        evaluation_input = EvaluationInput(
-            directory,
-            spec.episodes,
-            spec.selection_episodes,
-            spec.fqe_preset,
-            spec.device,
-            spec.seed,
-            workers=1,
-            dataset=data.dataset,
-            progress=False,
-            estimators=spec.estimators,
-            curve_episodes=spec.curve_episodes,
-        )
+        evaluation_input = spec.evaluation_input(directory, data.dataset)
         start = _timed(f"{algorithm} evaluation", report)
         cached = evaluation_done(evaluation_input)
         if not cached:
@@ -354,7 +359,9 @@ class CellPlan:
 
     @property
     def done(self) -> bool:
-        return all(self.cached.get(f"{algorithm} evaluation") for algorithm in self.spec.algorithms)
+        """Every learner's results are held under ``--results`` (finished in the cache is not enough: the
+        chain still has to hand its results over)."""
+        return set(self.spec.run_ids().values()) <= set(self.spec.skip)
 
     @property
     def todo(self) -> list[str]:
@@ -674,8 +681,13 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
             if model_input is not None and not cached["model"]:
                 cached["model"], estimates["model"] = _committed_model(model_input, estimates["model"])
             for algorithm in config.algorithms:
+                # held under --results, or finished in this node's cache (the chain skips it too)
                 done = identifiers[algorithm] in held
-                cached[f"{algorithm} learner"] = cached[f"{algorithm} evaluation"] = done
+                directory = run_directory(identifiers[algorithm])
+                cached[f"{algorithm} learner"] = done or learner_done(directory)
+                cached[f"{algorithm} evaluation"] = done or (
+                    cached[f"{algorithm} learner"] and evaluation_done(spec.evaluation_input(directory))
+                )
                 estimates[f"{algorithm} learner"] = _learner_estimate(
                     spec, algorithm, rates.learner(algorithm, config.preset, dataset, size), estimates
                 )

@@ -251,6 +251,27 @@ def test_a_local_sweep_writes_every_cell_a_rerun_skips_them_and_report_reads_the
     assert "hopper-random" in table and "P3" in table
 
 
+def test_learners_finished_in_the_cache_count_in_the_plan_and_are_handed_over_without_rerunning(
+    local_results, tmp_path, monkeypatch
+):
+    """A learner finished in this node's cache but not under ``--results`` (another results directory, a
+    driver stopped before it wrote) is cached in the plan, costs nothing in its estimate, and a sweep hands
+    its results over without training or scoring anything again."""
+    from p3bench.sweep import plan_sweep
+
+    monkeypatch.setenv("P3BENCH_HOME", str(local_results.parent / "home"))  # the fixture's cache
+    config = tiny_config(tmp_path / "results")
+    plans = plan_sweep(config)
+    for plan in plans:
+        assert not plan.done and plan.todo == [] and plan.measured_seconds == 0.0
+    stream = StampedStream()
+    outcome = run_sweep(config, stream)
+    assert [result.finished for result in outcome.results] == [True, True], stream.getvalue()
+    for result in outcome.results:
+        assert all(skipped for _, _, skipped in result.stages)  # every stage was cached
+    assert_same_results(tmp_path / "results", local_results)
+
+
 def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_to_the_same_results(
     local_results, tmp_path, monkeypatch
 ):
@@ -370,7 +391,7 @@ def test_the_live_table_logs_every_change_of_state_and_floors_an_eta_with_unmeas
             "p3 learner": Estimate(1200.0, "measured"),
             "bc evaluation": Estimate(bc_evaluation, "none"),
         }
-        spec = SimpleNamespace(cell=cell, algorithms=("p3", "bc"))
+        spec = SimpleNamespace(cell=cell, algorithms=("p3", "bc"), skip=(), run_ids=lambda: {"p3": "p3-run"})
         return CellPlan(spec, {"p3 learner": False, "bc evaluation": False}, estimates)
 
     stream = io.StringIO()
