@@ -1519,7 +1519,8 @@ def _check_before_work(arguments: argparse.Namespace) -> None:
         check_episodes(arguments.episodes, arguments.selection_episodes)
         from p3bench.evaluation.estimators import check_estimators
 
-        check_estimators(list(filter(None, arguments.estimators.split(";"))))
+        # a pool's evaluation: gamma 1 may stand beside the others (compared with the undiscounted return)
+        check_estimators(list(filter(None, arguments.estimators.split(";"))), undiscounted=True)
     if getattr(arguments, "writes_home", False):
         check_writable_home()
     if getattr(arguments, "executor", None) is not None:

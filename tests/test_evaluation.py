@@ -282,6 +282,55 @@ def test_evaluate_run_adds_an_offline_pick_per_estimator_and_discounted_agreemen
         )
 
 
+def test_an_undiscounted_estimator_stands_beside_fqe_and_is_judged_against_the_undiscounted_return(
+    p3bench_home, monkeypatch
+):
+    """gamma 1 may sit beside FQE's 0.99 in a pool's evaluation: its own truth is the undiscounted real return
+    (what a pool is ranked by), so an estimator that returns exactly that return has zero error and ranks
+    perfectly. LSTD-Q and FQE refuse gamma 1 (no fixed point), in one line naming the estimator that can."""
+    import p3bench.evaluation.run as run_module
+    from p3bench.evaluation.estimators import Estimate
+
+    directory, result = fake_run(p3bench_home)
+    save_pool(directory, result)
+    config = fqe_config("quick", steps=20, hidden_sizes=(16,), batch_size=32)
+    undiscounted = "model-quick:gamma=1,horizon=40,rollouts=2"
+    oracle: dict[str, np.ndarray] = {}
+
+    def exact(estimator, dataset, actor, **keywords):  # the real undiscounted return, read from the episodes
+        return Estimate(estimator, oracle["returns"], 0.0, 0)
+
+    real_evaluate = run_module.evaluate_in_real_env
+
+    def remembered(*arguments, **keywords):
+        real = real_evaluate(*arguments, **keywords)
+        oracle["returns"] = real.returns.mean(1)
+        return real
+
+    monkeypatch.setattr(run_module, "evaluate_in_real_env", remembered)
+    monkeypatch.setattr(run_module, "estimate_values", exact)
+    payload = evaluate_run(
+        directory,
+        episodes=3,
+        selection_episodes=1,
+        fqe_config=config,
+        workers=1,
+        progress=False,
+        estimators=(undiscounted,),
+    )
+    agreement = payload["offline"][undiscounted]["agreement"]
+    assert agreement["discounted"] == agreement["undiscounted"]
+    assert agreement["absolute_error"] == pytest.approx(0.0, abs=1e-9)
+    assert agreement["undiscounted"]["regret_at_1"] == 0.0
+    assert payload["metrics"]["discounted"] != agreement  # FQE is still judged at its own gamma
+    for refused in ("lstdq:gamma=1", "fqe-quick:gamma=1"):
+        with pytest.raises(P3BenchError, match="needs 0 < gamma < 1") as error:
+            evaluate_run(
+                directory, episodes=3, selection_episodes=1, fqe_config=config, estimators=(refused,)
+            )
+        assert "model-heldout:gamma=1,horizon=1000" in str(error.value)
+
+
 def test_a_second_evaluation_reuses_what_matches_and_computes_only_the_new_estimator(
     p3bench_home, monkeypatch
 ):

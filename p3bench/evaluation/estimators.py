@@ -152,14 +152,23 @@ def estimate_values(
     return Estimate(estimator, result.values, result.wall_seconds, result.flops)
 
 
-def check_estimators(specs: list[str], gamma: float | None = None) -> list[Estimator]:
+def check_estimators(
+    specs: list[str], gamma: float | None = None, undiscounted: bool = False
+) -> list[Estimator]:
     """Every spec parsed, and all with one gamma (they are compared with one discounted truth): ``gamma`` when
-    given (that of an estimator already chosen, such as the evaluation's FQE)."""
+    given (that of an estimator already chosen, such as the evaluation's FQE).
+
+    :param undiscounted: also allow estimators at gamma 1 beside that gamma (a pool's evaluation: their truth
+        is the undiscounted real return, which it stores anyway, and which is what a pool is ranked by).
+    """
     estimators = [parse_estimator(spec) for spec in specs]
     gammas = {estimator.gamma for estimator in estimators} | ({gamma} if gamma is not None else set())
+    if undiscounted and len(gammas) > 1:
+        gammas.discard(1.0)
     if len(gammas) > 1:
         raise P3BenchError(
             f"The estimators use different discounts ({', '.join(map(str, sorted(gammas)))}).",
-            "give them one gamma (e.g. lstdq:gamma=0.99), so one discounted truth serves all.",
+            "give them one gamma (e.g. lstdq:gamma=0.99), so one discounted truth serves all"
+            + ("; gamma=1 may stand beside it." if undiscounted else "."),
         )
     return estimators

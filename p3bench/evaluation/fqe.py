@@ -70,6 +70,14 @@ class FQEConfig:
     value_chunk: int = 1024
     critic_chunk: int = 16
 
+    def __post_init__(self) -> None:
+        if not 0.0 < self.gamma < 1.0:  # a bootstrapped fixed point exists only for gamma < 1
+            raise P3BenchError(
+                f"FQE needs 0 < gamma < 1, got gamma={self.gamma}: an infinite-horizon value has no fixed point "
+                "at gamma 1.",
+                "for the undiscounted return use the model-based estimator: model-heldout:gamma=1,horizon=1000.",
+            )
+
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 

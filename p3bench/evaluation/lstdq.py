@@ -64,6 +64,14 @@ class LSTDQConfig:
     policy_chunk: int = 4
     row_chunk: int = 8192
 
+    def __post_init__(self) -> None:
+        if not 0.0 < self.gamma < 1.0:  # a bootstrapped fixed point exists only for gamma < 1
+            raise P3BenchError(
+                f"LSTD-Q needs 0 < gamma < 1, got gamma={self.gamma}: an infinite-horizon value has no fixed point "
+                "at gamma 1.",
+                "for the undiscounted return use the model-based estimator: model-heldout:gamma=1,horizon=1000.",
+            )
+
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 

@@ -332,7 +332,8 @@ def evaluate_run(
         raise P3BenchError(
             f"--curve-episodes must be >= 0, got {curve_episodes}.", "pass e.g. 5, or 0 to skip the curves."
         )
-    extra = check_estimators(list(estimators), gamma=config.gamma)  # FQE's gamma for all
+    # FQE's gamma for all, or gamma 1 (the undiscounted return: the truth a pool is ranked by)
+    extra = check_estimators(list(estimators), gamma=config.gamma, undiscounted=True)
     record = read_record(directory) if (directory / RUN_RECORD).exists() else {}
     if dataset is None:
         dataset = run_dataset(directory, record)
@@ -439,7 +440,9 @@ def evaluate_run(
             other = estimate_values(estimator, dataset, actor, seed=seed, progress=progress, env=task.name)
             entry, values = other.as_dict(), other.values
         selections[f"offline:{estimator.spec}"] = offline_selection(real, values, estimator.spec).as_dict()
-        offline[estimator.spec] = {**entry, "agreement": agreement(values, discounted_truths, truths)}
+        # an undiscounted estimator's own truth is the undiscounted return
+        own_truths = truths if estimator.gamma == 1.0 else discounted_truths
+        offline[estimator.spec] = {**entry, "agreement": agreement(values, own_truths, truths)}
     policies = [
         {
             "index": index,
