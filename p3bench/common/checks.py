@@ -20,6 +20,17 @@ def check_seed(seed: int, option: str = "--seed") -> int:
     return seed
 
 
+def check_bootstrap_gamma(estimator: str, gamma: float) -> None:
+    """A value fitted by bootstrapping (FQE, LSTD-Q) needs ``0 < gamma < 1``: at gamma 1 an infinite-horizon
+    value has no fixed point."""
+    if not 0.0 < gamma < 1.0:
+        raise P3BenchError(
+            f"{estimator} needs 0 < gamma < 1, got gamma={gamma}: an infinite-horizon value has no fixed point "
+            "at gamma 1.",
+            "for the undiscounted return use the model-based estimator: model-heldout:gamma=1,horizon=1000.",
+        )
+
+
 def check_positive(value: float, option: str, whole: bool = True) -> float:
     """A count (``whole``) or an amount that must be above zero."""
     if whole and (isinstance(value, bool) or not isinstance(value, int)):

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from p3bench.common.checks import check_bootstrap_gamma
 from p3bench.data.dataset import OfflineDataset
 from p3bench.errors import P3BenchError
 from p3bench.pools import BatchedActor
@@ -65,12 +66,7 @@ class LSTDQConfig:
     row_chunk: int = 8192
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.gamma < 1.0:  # a bootstrapped fixed point exists only for gamma < 1
-            raise P3BenchError(
-                f"LSTD-Q needs 0 < gamma < 1, got gamma={self.gamma}: an infinite-horizon value has no fixed point "
-                "at gamma 1.",
-                "for the undiscounted return use the model-based estimator: model-heldout:gamma=1,horizon=1000.",
-            )
+        check_bootstrap_gamma("LSTD-Q", self.gamma)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
