@@ -52,6 +52,19 @@ def check_prediction(prediction: str, option: str = "prediction") -> None:
         )
 
 
+#: When a lane draws the elite that steps it (:class:`ModelVectorEnv`'s ``member_per``): every ``step``
+#: (appendix A.5; PETS's TS1) or once per ``episode`` (PETS's TS-infinity: each rollout follows one member).
+MEMBER_PER = ("step", "episode")
+
+
+def check_member_per(member_per: str, option: str = "member_per") -> None:
+    """Refuse a ``member_per`` not in :data:`MEMBER_PER`, in one line naming ``option``."""
+    if member_per not in MEMBER_PER:
+        raise P3BenchError(
+            f"{option}={member_per!r} is not one of {', '.join(MEMBER_PER)}.", f"e.g. {option}=episode."
+        )
+
+
 #: Steps of noise a lane draws at once (amortizes the per-lane generator call).
 NOISE_BLOCK = 64
 
@@ -86,6 +99,9 @@ class ModelVectorEnv(VectorEnv):
         the default) a sample of one randomly chosen elite's Gaussian; ``"mean"`` that elite's mean;
         ``"ensemble-mean"`` the mean of every elite's mean. The last two are deterministic models of a
         deterministic simulator, for model-based evaluation (``model:prediction=mean``).
+    :param member_per: ``"step"`` (appendix A.5, the default) draws the elite of each lane anew every step;
+        ``"episode"`` draws it when the lane's episode starts and keeps it to the end (PETS's TS-infinity), so
+        a rollout is one member's trajectory, for model-based evaluation (``model:member_per=episode``).
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}
@@ -102,8 +118,11 @@ class ModelVectorEnv(VectorEnv):
         device: str | torch.device | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
         prediction: str = "sample",
+        member_per: str = "step",
     ) -> None:
         check_prediction(prediction)
+        check_member_per(member_per)
+        self.member_per = member_per
         self.autoreset_mode = _autoreset_mode(autoreset_mode)
         self.prediction = prediction
         self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
@@ -135,6 +154,7 @@ class ModelVectorEnv(VectorEnv):
         self._noise_cursor = torch.zeros(self.num_envs, dtype=torch.long)
         self._observations = torch.zeros(self.num_envs, observation_dim, device=self.device)
         self._elapsed = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+        self._episode_elite = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self._lanes = torch.arange(self.num_envs, device=self.device)
         # NEXT_STEP: lanes whose episode ended in the previous step and that reset in this one
         self._pending_reset = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
@@ -173,6 +193,8 @@ class ModelVectorEnv(VectorEnv):
         draws = self._draw(lanes)
         index = self._normal_to_index(draws[:, 0], self.start_observations.shape[0])
         self._observations[lanes] = self.start_observations[index]
+        # the start row's elite draw is otherwise unused: it picks the episode's member for member_per=episode
+        self._episode_elite[lanes] = self._normal_to_index(draws[:, 1], int(self.model.elites))
         self._elapsed[lanes] = 0
 
     # -- Gymnasium API --------------------------------------------------------------------------------------
@@ -201,7 +223,10 @@ class ModelVectorEnv(VectorEnv):
         invalid_lanes = torch.zeros_like(terminated)
         if live.numel():
             draws = self._draw(live)
-            elite_choice = self._normal_to_index(draws[:, 1], int(self.model.elites))
+            if self.member_per == "episode":
+                elite_choice = self._episode_elite[live]
+            else:
+                elite_choice = self._normal_to_index(draws[:, 1], int(self.model.elites))
             noise = draws[:, 2:] if self.prediction == "sample" else torch.zeros_like(draws[:, 2:])
             # the keyword only when asked: a model of another library need not know it
             options = {"average_elites": True} if self.prediction == "ensemble-mean" else {}

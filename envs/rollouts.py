@@ -46,6 +46,7 @@ def policy_returns(
     seed: int = 0,
     lanes_per_batch: int = 8192,
     prediction: str = "sample",
+    member_per: str = "step",
 ) -> PolicyReturns:
     """Mean (discounted) returns of every policy of ``actor`` over ``episodes`` model rollouts each.
 
@@ -57,6 +58,7 @@ def policy_returns(
         global index.
     :param prediction: ``sample``, ``mean`` or ``ensemble-mean``
         (:class:`~p3bench.envs.model_env.ModelVectorEnv`'s ``prediction``).
+    :param member_per: ``step`` or ``episode`` (:class:`~p3bench.envs.model_env.ModelVectorEnv`'s ``member_per``).
     """
     count, episodes = int(actor.policy_count), int(episodes)
     per_batch = max(1, int(lanes_per_batch) // episodes)
@@ -76,6 +78,7 @@ def policy_returns(
             kappa=kappa,
             device=actor.device,
             prediction=prediction,
+            member_per=member_per,
         )
         policy_index = policies.repeat_interleave(episodes)
         observations, _ = vector.reset(seed=[seed + offset + lane for lane in range(lanes)])

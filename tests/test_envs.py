@@ -94,6 +94,49 @@ def test_mean_predictions_are_the_members_means_whatever_the_seed():
         ModelVectorEnv(model, "hopper", starts, prediction="median")
 
 
+def test_member_per_episode_follows_one_member_for_a_whole_rollout_and_step_mixes_them():
+    """With each member's mean (no noise) a step is exactly one member's prediction, so the member behind it
+    is known: under ``member_per="episode"`` (TS-infinity) every lane keeps one member for its whole
+    rollout, and the lanes use more than one; under ``"step"`` (appendix A.5) a lane changes member."""
+    config = EnsembleConfig(members=3, elites=3, hidden_sizes=(16, 16))
+    model = ProbabilisticEnsemble(17, 6, config, generator=torch.Generator().manual_seed(0))
+    starts = np.random.default_rng(0).normal(0.0, 0.1, (8, 17)).astype(np.float32)
+    action = torch.full((1, 6), 0.2)
+
+    def members_behind(member_per: str, lanes: int = 6, steps: int = 8) -> list[list[int]]:
+        env = ModelVectorEnv(
+            model, "halfcheetah", starts, num_envs=lanes, horizon=50, prediction="mean", member_per=member_per
+        )
+        observations, _ = env.reset(seed=3)
+        used: list[list[int]] = [[] for _ in range(lanes)]
+        for _ in range(steps):
+            following, *_ = env.step(np.full((lanes, 6), 0.2, np.float32))
+            for lane in range(lanes):
+                state = torch.as_tensor(observations[lane : lane + 1])
+                matches = [
+                    member
+                    for member in range(3)
+                    if np.allclose(
+                        model.step(
+                            state, action, torch.tensor([member]), torch.zeros(1, 18)
+                        ).next_observations[0],
+                        following[lane],
+                        rtol=1e-5,
+                        atol=1e-6,
+                    )
+                ]
+                assert len(matches) == 1
+                used[lane].append(matches[0])
+            observations = following
+        return used
+
+    episode = members_behind("episode")
+    assert all(len(set(lane)) == 1 for lane in episode) and len({lane[0] for lane in episode}) > 1
+    assert any(len(set(lane)) > 1 for lane in members_behind("step"))
+    with pytest.raises(P3BenchError, match="member_per='trajectory' is not one of step, episode"):
+        ModelVectorEnv(model, "halfcheetah", starts, member_per="trajectory")
+
+
 def test_vector_reward_is_eq4_and_info_has_the_raw_parts():
     env = ModelVectorEnv(_model(), "hopper", _starts(), num_envs=5, horizon=10, kappa=1.5)
     env.reset(seed=0)

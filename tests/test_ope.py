@@ -309,7 +309,8 @@ def test_model_based_settings_are_checked_in_one_line():
         ("model:rollouts=0", "rollouts, horizon and lanes_per_batch must be >= 1"),
         ("model:gamma=1.5", "gamma=1.5 must lie in (0, 1]"),
         ("model:model_seed_offset=-1", "model_seed_offset=-1 must be >= 0"),
-        ("model:members=all", "members='all' is not one of elites, non-elites"),
+        ("model:members=some", "members='some' is not one of elites, non-elites, all"),
+        ("model:member_per=trajectory", "member_per='trajectory' is not one of step, episode"),
     ]:
         with pytest.raises(
             P3BenchError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")

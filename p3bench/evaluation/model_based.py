@@ -23,13 +23,13 @@ import numpy as np
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.config import PRESETS, TRAINING_PRECISIONS, EnsembleConfig, get_preset
 from p3bench.dynamics.training import load_or_train, model_directory
-from p3bench.envs.model_env import check_prediction
+from p3bench.envs.model_env import check_member_per, check_prediction
 from p3bench.envs.rollouts import policy_returns
 from p3bench.errors import P3BenchError
 from p3bench.pools import BatchedActor
 
 #: which members of the ensemble step the rollouts (see :class:`ModelBasedConfig`)
-MEMBER_CHOICES = ("elites", "non-elites")
+MEMBER_CHOICES = ("elites", "non-elites", "all")
 
 
 @dataclass(frozen=True)
@@ -49,11 +49,15 @@ class ModelBasedConfig:
     :param members: which members step the rollouts: ``elites`` (as the model environments do) or
         ``non-elites`` (the members past the elites, 2 of Table 3's 7, which a learner's rollouts in the same
         ensemble never sampled: with ``model_seed_offset=0`` an estimate from the learner's own ensemble that
-        costs no second training; preset ``model-heldout``).
+        costs no second training; preset ``model-heldout``), or ``all`` (every member).
     :param prediction: how each model step is made: ``sample`` (a sample of the chosen member's Gaussian,
         appendix A.5, as the learners' rollouts), ``mean`` (its mean) or ``ensemble-mean`` (the mean of the
         members' means). MuJoCo is deterministic, and the learned variance is the model's error, which sampled
         500-step rollouts add up as a random walk (issue 14's walker2d bench).
+    :param member_per: when a rollout draws the member that steps it: every ``step`` (appendix A.5, as the
+        learners' rollouts: a policy optimized on this ensemble is tuned to that mixture) or once per
+        ``episode`` (PETS's TS-infinity: each rollout is one member's trajectory, and V_hat the mean over
+        members of each member's return).
     """
 
     gamma: float = 0.99
@@ -66,6 +70,7 @@ class ModelBasedConfig:
     members: str = "elites"
     model_precision: str = "float32"
     prediction: str = "sample"
+    member_per: str = "step"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.gamma <= 1.0:
@@ -81,6 +86,7 @@ class ModelBasedConfig:
                 f"use one of: {', '.join(sorted(PRESETS))}.",
             )
         check_prediction(self.prediction, "model:prediction")
+        check_member_per(self.member_per, "model:member_per")
         if self.members not in MEMBER_CHOICES:
             raise P3BenchError(
                 f"model: members={self.members!r} is not one of {', '.join(MEMBER_CHOICES)}.",
@@ -166,6 +172,8 @@ def model_based_values(
                 "use members=elites, or an ensemble preset with members > elites (Table 3: 7 / 5).",
             )
         model = model.with_elites(range(model.elites, model.members))
+    elif config.members == "all":
+        model = model.with_elites(range(model.members))
     started = time.perf_counter()
     outcome = policy_returns(
         model,
@@ -178,6 +186,7 @@ def model_based_values(
         seed=seed,
         lanes_per_batch=config.lanes_per_batch,
         prediction=config.prediction,
+        member_per=config.member_per,
     )
     wall = time.perf_counter() - started
     return ModelBasedResult(
