@@ -357,6 +357,19 @@ def test_a_second_evaluation_reuses_what_matches_and_computes_only_the_new_estim
         "offline": [first_spec],
         "curves": False,
     }
+    # an estimate stored before a config field existed is reused when the field's default is the value
+    # asked for (the behaviour before the field), and recomputed when it is not
+    stored = read_json(directory / "evaluation.json")
+    del stored["offline"][first_spec]["config"]["row_chunk"]
+    (directory / "evaluation.json").write_text(__import__("json").dumps(stored))
+    older = evaluate_run(directory, estimators=(first_spec, second_spec), **options)
+    assert sorted(older["reused"]["offline"]) == sorted([first_spec, second_spec])
+    changed = f"{first_spec},row_chunk=4096"  # not the default (8192)
+    evaluate_run(directory, estimators=(changed,), **options)
+    stored = read_json(directory / "evaluation.json")
+    del stored["offline"][changed]["config"]["row_chunk"]
+    (directory / "evaluation.json").write_text(__import__("json").dumps(stored))
+    assert evaluate_run(directory, estimators=(changed,), **options)["reused"]["offline"] == []
     for key in ("selections", "metrics", "policies", "real_environment"):
         kept = (
             {name: value for name, value in second[key].items() if name != f"offline:{second_spec}"}

@@ -181,10 +181,15 @@ def _check_own_ensemble(
 
 def _same_estimate(kept: dict[str, Any], estimator: Estimator, dataset: OfflineDataset, seed: int) -> bool:
     """A stored estimate is what this estimator would compute now: the same config, finite values, and for a
-    model-based one the same ensemble (a preset's meaning can change, e.g. its holdout)."""
-    if kept.get("config") != as_json_values(dataclasses.asdict(estimator.config)) or None in kept.get(
-        "values", [None]
-    ):
+    model-based one the same ensemble (a preset's meaning can change, e.g. its holdout). A config field that
+    the stored estimate predates counts as its default, which keeps the behaviour from before the field."""
+    defaults = {
+        field.name: field.default
+        for field in dataclasses.fields(estimator.config)
+        if field.default is not dataclasses.MISSING
+    }
+    stored = {**as_json_values(defaults), **(kept.get("config") or {})}
+    if stored != as_json_values(dataclasses.asdict(estimator.config)) or None in kept.get("values", [None]):
         return False
     if estimator.family == "model":
         return kept.get("model_directory") == str(ensemble_directory(dataset, estimator.config, seed))
