@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from p3bench.envs.model_env import ModelVectorEnv
 
@@ -47,6 +48,7 @@ def policy_returns(
     lanes_per_batch: int = 8192,
     prediction: str = "sample",
     member_per: str = "step",
+    progress: bool = False,
 ) -> PolicyReturns:
     """Mean (discounted) returns of every policy of ``actor`` over ``episodes`` model rollouts each.
 
@@ -59,12 +61,21 @@ def policy_returns(
     :param prediction: ``sample``, ``mean`` or ``ensemble-mean``
         (:class:`~p3bench.envs.model_env.ModelVectorEnv`'s ``prediction``).
     :param member_per: ``step`` or ``episode`` (:class:`~p3bench.envs.model_env.ModelVectorEnv`'s ``member_per``).
+    :param progress: a progress bar over the model steps of every batch (the model-based estimator's).
     """
     count, episodes = int(actor.policy_count), int(episodes)
     per_batch = max(1, int(lanes_per_batch) // episodes)
     totals = np.zeros((count * episodes, 2), dtype=np.float64)
     lengths = np.zeros(count * episodes, dtype=np.float64)
     model_steps = 0
+    batches = -(-count // per_batch)
+    bar = tqdm(
+        total=batches * int(horizon),
+        desc="model rollouts",
+        unit="step",
+        disable=not progress,
+        mininterval=1.0,
+    )
     for first in range(0, count, per_batch):
         policies = torch.arange(first, min(first + per_batch, count), device=actor.device)
         lanes = policies.numel() * episodes
@@ -84,7 +95,7 @@ def policy_returns(
         observations, _ = vector.reset(seed=[seed + offset + lane for lane in range(lanes)])
         running = np.ones(lanes, dtype=bool)
         weight = 1.0
-        for _ in range(int(horizon)):
+        for step in range(int(horizon)):
             actions = actor.act(policy_index, torch.as_tensor(observations, device=actor.device))
             observations, reward, terminated, truncated, _ = vector.step(actions)
             model_steps += lanes
@@ -92,8 +103,11 @@ def policy_returns(
             lengths[offset : offset + lanes][running] += 1
             running &= ~(terminated | truncated)
             weight *= discount
+            bar.update()
             if not running.any():
+                bar.update(int(horizon) - step - 1)  # the batch ended early: its steps left count as done
                 break
+    bar.close()
     return PolicyReturns(
         totals.reshape(count, episodes, 2).mean(1), lengths.reshape(count, episodes).mean(1), model_steps
     )

@@ -261,6 +261,24 @@ def test_policy_returns_discount_is_the_geometric_sum_and_batching_does_not_chan
     assert not np.allclose(whole.returns[0], whole.returns[2])  # the policies differ, and so do their values
 
 
+def test_policy_returns_progress_bar_counts_every_batch_to_its_end(capsys):
+    """The bar (the model-based estimator's) reaches batches x horizon, also when a batch's rollouts all end
+    early (hopper falls at once from z = 0), and changes nothing in the result."""
+    from p3bench.envs.rollouts import policy_returns
+    from p3bench.pools import ModulePoolActor
+    from tests.test_baselines import AnalyticModel
+
+    model = AnalyticModel(11, 3, lambda s, a: a[:, 0])
+    actor = ModulePoolActor(_constant_policies((0.0, 0.5, -0.25), 11, 3), "cpu")
+    fallen = np.zeros((4, 11), np.float32)  # z = 0: unhealthy from the first step
+    quiet = policy_returns(model, "hopper", actor, fallen, 2, 30, lanes_per_batch=2)
+    shown = policy_returns(model, "hopper", actor, fallen, 2, 30, lanes_per_batch=2, progress=True)
+    np.testing.assert_array_equal(quiet.returns, shown.returns)
+    assert quiet.lengths.max() < 30  # every batch ended early
+    bar = capsys.readouterr().err
+    assert "model rollouts" in bar and "90/90" in bar  # 3 batches of one policy x 30 steps
+
+
 def test_model_based_estimator_recovers_a_constant_reward_and_uses_another_seed():
     from p3bench.evaluation.estimators import estimate_values
     from p3bench.pools import ModulePoolActor

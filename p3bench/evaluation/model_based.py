@@ -187,6 +187,7 @@ def model_based_values(
         lanes_per_batch=config.lanes_per_batch,
         prediction=config.prediction,
         member_per=config.member_per,
+        progress=progress,
     )
     wall = time.perf_counter() - started
     return ModelBasedResult(
