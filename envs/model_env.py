@@ -44,12 +44,17 @@ from p3bench.tasks import get_task
 PREDICTIONS = ("sample", "mean", "ensemble-mean")
 
 
+def _check_choice(value: str, choices: tuple[str, ...], option: str, example: str) -> None:
+    """Refuse a ``value`` not in ``choices``, in one line naming ``option``."""
+    if value not in choices:
+        raise P3BenchError(
+            f"{option}={value!r} is not one of {', '.join(choices)}.", f"e.g. {option}={example}."
+        )
+
+
 def check_prediction(prediction: str, option: str = "prediction") -> None:
     """Refuse a ``prediction`` not in :data:`PREDICTIONS`, in one line naming ``option``."""
-    if prediction not in PREDICTIONS:
-        raise P3BenchError(
-            f"{option}={prediction!r} is not one of {', '.join(PREDICTIONS)}.", f"e.g. {option}=mean."
-        )
+    _check_choice(prediction, PREDICTIONS, option, "mean")
 
 
 #: When a lane draws the elite that steps it (:class:`ModelVectorEnv`'s ``member_per``): every ``step``
@@ -59,10 +64,7 @@ MEMBER_PER = ("step", "episode")
 
 def check_member_per(member_per: str, option: str = "member_per") -> None:
     """Refuse a ``member_per`` not in :data:`MEMBER_PER`, in one line naming ``option``."""
-    if member_per not in MEMBER_PER:
-        raise P3BenchError(
-            f"{option}={member_per!r} is not one of {', '.join(MEMBER_PER)}.", f"e.g. {option}=episode."
-        )
+    _check_choice(member_per, MEMBER_PER, option, "episode")
 
 
 #: Steps of noise a lane draws at once (amortizes the per-lane generator call).

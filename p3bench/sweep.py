@@ -202,20 +202,28 @@ def run_chain(
 
     :param report: called with each stage's name as it starts (the live table's state).
     :param deliver: called with a learner's result files as soon as its evaluation is done, so that a chain
-        stopped later (a kill, the end of a session) leaves its finished learners under ``--results``.
+        stopped later (a kill, the end of a session) leaves its finished learners under ``--results``; the
+        result then carries only the learners not delivered (and the log).
     """
     started = time.perf_counter()
     log_path = paths.home() / "sweep-logs" / f"{spec.cell}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
     stages: list[tuple[str, float, bool]] = []
     error: str | None = None
+    delivered: set[str] = set()
+
+    def hand_over(identifier: str) -> None:
+        if deliver is not None:
+            deliver(_learner_files(identifier))
+            delivered.add(identifier)
+
     with open(log_path, "w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         try:
-            _run_stages(spec, stages, report or (lambda stage: None), deliver or (lambda files: None))
+            _run_stages(spec, stages, report or (lambda stage: None), hand_over)
         except Exception as failure:  # the cell fails; the sweep goes on
             traceback.print_exc(file=log)
             error = _one_line(failure)
-    files = _result_files(spec)
+    files = _result_files(spec, delivered)
     files[f"{LOGS_DIRECTORY}/{spec.cell}.log"] = log_path.read_bytes()
     return ChainResult(spec.cell, error is None, error, files, tuple(stages), time.perf_counter() - started)
 
@@ -230,7 +238,7 @@ def _run_stages(
     spec: ChainSpec,
     stages: list[tuple[str, float, bool]],
     report: Callable[[str], None],
-    deliver: Callable[[dict[str, bytes]], None],
+    hand_over: Callable[[str], None],
 ) -> None:
     identifiers = spec.run_ids()
     todo = [algorithm for algorithm in spec.algorithms if identifiers[algorithm] not in spec.skip]
@@ -294,7 +302,7 @@ def _run_stages(
         if not cached:
             evaluation_stage(evaluation_input)
         stages.append((f"{algorithm} evaluation", time.perf_counter() - start, cached))
-        deliver(_learner_files(identifiers[algorithm]))
+        hand_over(identifiers[algorithm])
 
 
 def _learner_files(identifier: str) -> dict[str, bytes]:
@@ -310,11 +318,12 @@ def _learner_files(identifier: str) -> dict[str, bytes]:
     return {f"{identifier}/{name}": (directory / name).read_bytes() for name in names}
 
 
-def _result_files(spec: ChainSpec) -> dict[str, bytes]:
-    """The small result files of every finished learner of the chain that the driver does not hold yet."""
+def _result_files(spec: ChainSpec, delivered: set[str]) -> dict[str, bytes]:
+    """The small result files of every finished learner of the chain that the driver does not hold yet
+    (neither held before the chain nor ``delivered`` during it)."""
     files: dict[str, bytes] = {}
     for identifier in spec.run_ids().values():
-        if identifier not in spec.skip:
+        if identifier not in spec.skip and identifier not in delivered:
             files.update(_learner_files(identifier))
     return files
 
@@ -325,11 +334,6 @@ def write_files(files: Mapping[str, bytes], results: Path) -> None:
     for name in sorted(files, key=lambda name: (name.endswith(EVALUATION_FILE), name)):
         with atomic_path(results / name) as temporary:
             temporary.write_bytes(files[name])
-
-
-def write_results(result: ChainResult, results: Path) -> None:
-    """Write a chain's files under ``results`` (:func:`write_files`)."""
-    write_files(result.files, results)
 
 
 def results_done(results: Path, identifier: str) -> bool:
@@ -1005,7 +1009,7 @@ def run_sweep(config: SweepConfig, stream: TextIO | None = None, plan_only: bool
     results: list[ChainResult] = []
 
     def collect(result: ChainResult) -> None:
-        write_results(result, config.results)
+        write_files(result.files, config.results)
         results.append(result)
         if result.finished:
             table.update(result.cell, "finished")
