@@ -199,6 +199,29 @@ class ModelVectorEnv(VectorEnv):
         self._episode_elite[lanes] = self._normal_to_index(draws[:, 1], int(self.model.elites))
         self._elapsed[lanes] = 0
 
+    @property
+    def episode_members(self) -> torch.Tensor:
+        """``(num_envs,)``: the elite that steps each lane's current episode under ``member_per="episode"``."""
+        return self._episode_elite.clone()
+
+    def set_episode_members(self, members: torch.Tensor) -> None:
+        """Fix the elite of each lane's *current* episode (``member_per="episode"``; later episodes draw
+        anew). :func:`p3bench.envs.rollouts.policy_returns` uses it to give each member an equal share of a
+        policy's rollouts (``stratify_members``)."""
+        if self.member_per != "episode":
+            raise P3BenchError(
+                f"set_episode_members needs member_per='episode', this env has {self.member_per!r}.",
+                "create it with member_per='episode'.",
+            )
+        members = torch.as_tensor(members, dtype=torch.long, device=self.device).reshape(-1)
+        elites = int(self.model.elites)
+        if members.numel() != self.num_envs or bool(((members < 0) | (members >= elites)).any()):
+            raise P3BenchError(
+                f"set_episode_members needs {self.num_envs} member indices in [0, {elites}).",
+                "pass one elite index per lane.",
+            )
+        self._episode_elite = members.clone()
+
     # -- Gymnasium API --------------------------------------------------------------------------------------
     def reset(
         self, *, seed: int | list[int] | None = None, options: dict | None = None

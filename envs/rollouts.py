@@ -17,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from p3bench.envs.model_env import ModelVectorEnv
+from p3bench.errors import P3BenchError
 
 
 @dataclass(frozen=True)
@@ -27,11 +28,14 @@ class PolicyReturns:
         (``gamma = 1``: Eq. 4's ``J^r``, ``J^u``).
     :param lengths: ``(policies,)``, the mean episode length in the model.
     :param model_steps: lane-steps computed in the model (finished lanes included: they step on with the batch).
+    :param member_returns: ``(policies, elites, 2)`` under ``member_per="episode"``: the means of ``returns`` over
+        the rollouts each elite stepped (NaN for an elite that stepped none); ``None`` under ``"step"``.
     """
 
     returns: np.ndarray
     lengths: np.ndarray
     model_steps: int
+    member_returns: np.ndarray | None = None
 
 
 @torch.no_grad()
@@ -48,6 +52,7 @@ def policy_returns(
     lanes_per_batch: int = 8192,
     prediction: str = "sample",
     member_per: str = "step",
+    stratify_members: bool = False,
     progress: bool = False,
 ) -> PolicyReturns:
     """Mean (discounted) returns of every policy of ``actor`` over ``episodes`` model rollouts each.
@@ -61,9 +66,18 @@ def policy_returns(
     :param prediction: ``sample``, ``mean`` or ``ensemble-mean``
         (:class:`~p3bench.envs.model_env.ModelVectorEnv`'s ``prediction``).
     :param member_per: ``step`` or ``episode`` (:class:`~p3bench.envs.model_env.ModelVectorEnv`'s ``member_per``).
+    :param stratify_members: with ``member_per="episode"``, rollout ``j`` of every policy is stepped by elite
+        ``j mod elites`` instead of a random one, so each elite gets an equal share (``rollouts // elites`` or
+        one more) and ``member_returns`` has no empty cell once ``episodes >= elites``.
     :param progress: a progress bar over the model steps of every batch (the model-based estimator's).
     """
     count, episodes = int(actor.policy_count), int(episodes)
+    if stratify_members and member_per != "episode":
+        raise P3BenchError(
+            f"stratify_members needs member_per='episode', not {member_per!r}.", "pass member_per='episode'."
+        )
+    elites = int(model.elites)
+    members_of_lane = np.zeros(count * episodes, dtype=np.int64)
     per_batch = max(1, int(lanes_per_batch) // episodes)
     totals = np.zeros((count * episodes, 2), dtype=np.float64)
     lengths = np.zeros(count * episodes, dtype=np.float64)
@@ -93,6 +107,10 @@ def policy_returns(
         )
         policy_index = policies.repeat_interleave(episodes)
         observations, _ = vector.reset(seed=[seed + offset + lane for lane in range(lanes)])
+        if stratify_members:
+            vector.set_episode_members(torch.arange(lanes, device=vector.device) % episodes % elites)
+        if member_per == "episode":  # the lane's sums stop with its first episode: its member is this one
+            members_of_lane[offset : offset + lanes] = vector.episode_members.cpu().numpy()
         running = np.ones(lanes, dtype=bool)
         weight = 1.0
         for step in range(int(horizon)):
@@ -108,6 +126,19 @@ def policy_returns(
                 bar.update(int(horizon) - step - 1)  # the batch ended early: its steps left count as done
                 break
     bar.close()
+    member_returns = None
+    if member_per == "episode":
+        member_returns = np.full((count, elites, 2), np.nan)
+        per_lane = totals.reshape(count, episodes, 2)
+        chosen = members_of_lane.reshape(count, episodes)
+        for member in range(elites):
+            mask = chosen == member
+            sums = (per_lane * mask[:, :, None]).sum(1)
+            shares = mask.sum(1)
+            member_returns[shares > 0, member] = sums[shares > 0] / shares[shares > 0, None]
     return PolicyReturns(
-        totals.reshape(count, episodes, 2).mean(1), lengths.reshape(count, episodes).mean(1), model_steps
+        totals.reshape(count, episodes, 2).mean(1),
+        lengths.reshape(count, episodes).mean(1),
+        model_steps,
+        member_returns,
     )

@@ -3,6 +3,8 @@ the real-environment evaluator, and the ``ope-check`` bench end to end on tiny s
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -261,6 +263,40 @@ def test_policy_returns_discount_is_the_geometric_sum_and_batching_does_not_chan
     assert not np.allclose(whole.returns[0], whole.returns[2])  # the policies differ, and so do their values
 
 
+def test_member_returns_and_stratified_members_give_each_members_own_return():
+    """A model whose reward is the stepping member's index plus the action, so each member's return is known:
+    under ``member_per="episode"`` a rollout is one member's, ``member_returns`` holds each member's own
+    return, and ``stratify_members`` gives the 3 members 2 of the 6 rollouts each (their plain mean is then
+    the members' mean); the min over members is member 0's."""
+    from p3bench.envs.rollouts import policy_returns
+    from p3bench.pools import ModulePoolActor
+    from tests.test_baselines import AnalyticModel
+
+    class MemberReward(AnalyticModel):
+        def step(self, observations, actions, elite_choice, noise):
+            outcome = super().step(observations, actions, elite_choice, noise)
+            return dataclasses.replace(outcome, rewards=outcome.rewards + elite_choice.float())
+
+    model = MemberReward(2, 1, lambda s, a: a[:, 0])
+    model.elites = 3
+    actor = ModulePoolActor(_constant_policies((0.0, 0.5), 2, 1), "cpu")
+    starts = np.zeros((4, 2), np.float32)
+    horizon = 10
+    stratified = policy_returns(
+        model, "halfcheetah", actor, starts, 6, horizon, member_per="episode", stratify_members=True
+    )
+    own = np.array([[(member + action) * horizon for member in range(3)] for action in (0.0, 0.5)])
+    np.testing.assert_allclose(stratified.member_returns[:, :, 0], own, rtol=1e-6)
+    np.testing.assert_allclose(stratified.returns[:, 0], own.mean(1), rtol=1e-6)
+    np.testing.assert_allclose(stratified.member_returns[:, :, 0].min(1), [0.0, 0.5 * horizon], rtol=1e-6)
+    drawn = policy_returns(model, "halfcheetah", actor, starts, 6, horizon, member_per="episode", seed=1)
+    seen = ~np.isnan(drawn.member_returns[:, :, 0])
+    np.testing.assert_allclose(drawn.member_returns[:, :, 0][seen], own[seen], rtol=1e-6)  # drawn: still own
+    assert policy_returns(model, "halfcheetah", actor, starts, 2, horizon).member_returns is None  # per step
+    with pytest.raises(P3BenchError, match="stratify_members needs member_per='episode'"):
+        policy_returns(model, "halfcheetah", actor, starts, 6, horizon, stratify_members=True)
+
+
 def test_policy_returns_progress_bar_counts_every_batch_to_its_end(capsys):
     """The bar (the model-based estimator's) reaches batches x horizon, also when a batch's rollouts all end
     early (hopper falls at once from z = 0), and changes nothing in the result."""
@@ -310,8 +346,18 @@ def test_model_based_estimator_recovers_a_constant_reward_and_uses_another_seed(
     first = estimate_values(own, dataset, actor, seed=0, progress=False)
     second = estimate_values(other, dataset, actor, seed=0, progress=False)
     third = estimate_values(held_out, dataset, actor, seed=0, progress=False)
+    pessimistic = estimate_values(
+        parse_estimator(
+            "model-quick:gamma=0.9,horizon=40,rollouts=4,model_seed_offset=0,model_max_epochs=8,"
+            "members=non-elites,member_per=episode,aggregate=min"
+        ),
+        dataset,
+        actor,
+        seed=0,
+        progress=False,
+    )
     expected = 2.0 * (1 - 0.9**40) / (1 - 0.9)
-    for estimate in (first, second, third):
+    for estimate in (first, second, third, pessimistic):
         np.testing.assert_allclose(estimate.values, expected, rtol=0.1)
     assert first.details["model_directory"] != second.details["model_directory"]  # seed + 1: another ensemble
     # the non-elite members of the same ensemble: no second training, other members, so other numbers
@@ -329,6 +375,12 @@ def test_model_based_settings_are_checked_in_one_line():
         ("model:model_seed_offset=-1", "model_seed_offset=-1 must be >= 0"),
         ("model:members=some", "members='some' is not one of elites, non-elites, all"),
         ("model:member_per=trajectory", "member_per='trajectory' is not one of step, episode"),
+        ("model:aggregate=max", "aggregate='max' is not one of mean, min"),
+        (
+            "model:aggregate=min",
+            "aggregate=min takes the lowest member's return, which needs member_per=episode",
+        ),
+        ("model:aggregate=min,member_per=episode,rollouts=4", "needs rollouts >= 5 (got 4)"),
     ]:
         with pytest.raises(
             P3BenchError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")

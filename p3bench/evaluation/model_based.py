@@ -30,6 +30,8 @@ from p3bench.pools import BatchedActor
 
 #: which members of the ensemble step the rollouts (see :class:`ModelBasedConfig`)
 MEMBER_CHOICES = ("elites", "non-elites", "all")
+#: how a policy's rollouts are combined into V_hat (see :class:`ModelBasedConfig`)
+AGGREGATES = ("mean", "min")
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,10 @@ class ModelBasedConfig:
         learners' rollouts: a policy optimized on this ensemble is tuned to that mixture) or once per
         ``episode`` (PETS's TS-infinity: each rollout is one member's trajectory, and V_hat the mean over
         members of each member's return).
+    :param aggregate: how a policy's rollouts make ``V_hat``: their ``mean``, or ``min``, the lowest of the
+        members' own means (needs ``member_per=episode``; each member then steps an equal share of a policy's
+        rollouts, ``rollouts >= members``): a pessimistic pick, which rewards a policy only as far as every member
+        agrees on its return, as MOPO's penalty and P3's J^u distrust what the members disagree on.
     """
 
     gamma: float = 0.99
@@ -71,6 +77,7 @@ class ModelBasedConfig:
     model_precision: str = "float32"
     prediction: str = "sample"
     member_per: str = "step"
+    aggregate: str = "mean"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.gamma <= 1.0:
@@ -97,6 +104,29 @@ class ModelBasedConfig:
                 f"model: model_precision={self.model_precision!r} is not one of {', '.join(TRAINING_PRECISIONS)}.",
                 "e.g. model:model_precision=bfloat16.",
             )
+        if self.aggregate not in AGGREGATES:
+            raise P3BenchError(
+                f"model: aggregate={self.aggregate!r} is not one of {', '.join(AGGREGATES)}.",
+                "e.g. model:aggregate=min,member_per=episode.",
+            )
+        if self.aggregate == "min" and self.member_per != "episode":
+            raise P3BenchError(
+                "model: aggregate=min takes the lowest member's return, which needs member_per=episode.",
+                "add member_per=episode to the spec.",
+            )
+        if self.aggregate == "min":
+            ensemble = ensemble_config(self)
+            rolled = {
+                "elites": ensemble.elites,
+                "non-elites": ensemble.members - ensemble.elites,
+                "all": ensemble.members,
+            }[self.members]
+            if self.rollouts < rolled:
+                raise P3BenchError(
+                    f"model: aggregate=min gives each of the {rolled} members ({self.members}) an equal share of "
+                    f"the rollouts, so it needs rollouts >= {rolled} (got {self.rollouts}).",
+                    f"use e.g. rollouts={4 * rolled}.",
+                )
         if self.model_seed_offset < 0:
             raise P3BenchError(
                 f"model_seed_offset={self.model_seed_offset} must be >= 0.", "e.g. model:model_seed_offset=1."
@@ -187,11 +217,16 @@ def model_based_values(
         lanes_per_batch=config.lanes_per_batch,
         prediction=config.prediction,
         member_per=config.member_per,
+        stratify_members=config.aggregate == "min",
         progress=progress,
     )
     wall = time.perf_counter() - started
+    if config.aggregate == "min":
+        values = outcome.member_returns[:, :, 0].min(1)
+    else:
+        values = outcome.returns[:, 0].copy()
     return ModelBasedResult(
-        values=outcome.returns[:, 0].copy(),
+        values=values,
         lengths=outcome.lengths,
         model_steps=outcome.model_steps,
         wall_seconds=wall,
