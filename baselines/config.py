@@ -122,6 +122,8 @@ class MOPOConfig(BudgetFields):
     :param objective_horizon: H of those rollouts (1000; quick: the P3 quick config's horizon).
     :param kappa: temperature of ``exp(-u / kappa)`` (Table 4: 1.5).
     :param checkpoint_every: gradient steps between checkpoints.
+    :param clip_observations: the model rollouts apply the environment's own velocity clip to each predicted
+        observation (default, as P3's; :func:`p3bench.dynamics.termination.clip_function`).
 
     The budget and snapshot fields are those of :class:`BudgetFields`.
     """
@@ -143,6 +145,7 @@ class MOPOConfig(BudgetFields):
     objective_horizon: int = 1000
     kappa: float = 1.5
     checkpoint_every: int = 20_000
+    clip_observations: bool = True
 
     def __post_init__(self) -> None:
         for value in self.sweep_values:
@@ -196,6 +199,8 @@ class MOReLConfig(BudgetFields):
         cloned policy's discounted returns over one ``horizon`` of ``envs`` lanes in the pessimistic MDP,
         before the PPO updates (our choice, so that a cold critic does not wash out the cloned start); 0: off.
     :param disagreement_batch: rows per batch when computing the dataset's maximum disagreement.
+    :param clip_observations: the pessimistic MDP applies the environment's own velocity clip to each predicted
+        observation (default, as P3's; :func:`p3bench.dynamics.termination.clip_function`).
     """
 
     pessimism: float = 3.0
@@ -219,6 +224,7 @@ class MOReLConfig(BudgetFields):
     objective_horizon: int = 1000
     kappa: float = 1.5
     checkpoint_every: int = 10
+    clip_observations: bool = True
 
     def __post_init__(self) -> None:
         for value in self.sweep_values:
@@ -397,6 +403,9 @@ TUPLE_FIELDS = ("sweep", "hidden_sizes", "snapshot_fractions")
 def config_from_dict(algorithm: str, payload: dict[str, Any]) -> BaselineConfig:
     """Inverse of ``as_dict`` (from a run record; a record written before a field existed gets its default)."""
     values = dict(payload)
+    if "clip_observations" in {f.name for f in dataclasses.fields(CONFIG_CLASSES[algorithm])}:
+        # a record written before the observation clip existed (session 28) ran without it
+        values.setdefault("clip_observations", False)
     for key in TUPLE_FIELDS:
         if isinstance(values.get(key), list):
             values[key] = tuple(values[key])

@@ -136,6 +136,7 @@ def model_vec_env(
         horizon=config.rollout_length,
         kappa=config.kappa,
         device=device,
+        clip_observations=config.clip_observations,
     )
     return SB3VecEnvAdapter(
         WeightedSumReward(vector, weights=(1.0, 0.0), uncertainty_penalty=uncertainty_penalty)

@@ -104,6 +104,7 @@ def pessimistic_vec_env(
         kappa=config.kappa,
         halting=HaltingRule(threshold, config.halt_penalty),
         device=device,
+        clip_observations=config.clip_observations,
     )
     return SB3VecEnvAdapter(WeightedSumReward(vector, weights=(1.0, 0.0), uncertainty_penalty=0.0))
 

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from p3bench.dynamics.termination import termination_function
+from p3bench.dynamics.termination import clip_function, termination_function
 from p3bench.errors import P3BenchError
 from p3bench.tasks import get_task
 
@@ -104,6 +104,9 @@ class ModelVectorEnv(VectorEnv):
     :param member_per: ``"step"`` (appendix A.5, the default) draws the elite of each lane anew every step;
         ``"episode"`` draws it when the lane's episode starts and keeps it to the end (PETS's TS-infinity), so
         a rollout is one member's trajectory, for model-based evaluation (``model:member_per=episode``).
+    :param clip_observations: apply the environment's own velocity clip to each predicted next observation
+        before the termination check (default; :func:`p3bench.dynamics.termination.clip_function`); off: the
+        model's prediction as it is.
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}
@@ -121,6 +124,7 @@ class ModelVectorEnv(VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
         prediction: str = "sample",
         member_per: str = "step",
+        clip_observations: bool = True,
     ) -> None:
         check_prediction(prediction)
         check_member_per(member_per)
@@ -135,6 +139,7 @@ class ModelVectorEnv(VectorEnv):
         self.kappa = float(kappa)
         self.halting = halting
         self.terminated_fn = termination_function(env)
+        self.clip_fn = clip_function(env) if clip_observations else None
         self.start_observations = torch.as_tensor(start_observations, dtype=torch.float32, device=self.device)
         observation_dim = self.start_observations.shape[1]
         action_dim = int(model.action_dim)
@@ -257,8 +262,11 @@ class ModelVectorEnv(VectorEnv):
             options = {"average_elites": True} if self.prediction == "ensemble-mean" else {}
             outcome = self.model.step(self._observations[live], actions[live], elite_choice, noise, **options)
             self._elapsed[live] += 1
-            self._observations[live] = outcome.next_observations
-            terminated[live] = self.terminated_fn(outcome.next_observations) | outcome.invalid
+            next_observations = outcome.next_observations
+            if self.clip_fn is not None:
+                next_observations = self.clip_fn(next_observations)
+            self._observations[live] = next_observations
+            terminated[live] = self.terminated_fn(next_observations) | outcome.invalid
             rewards[live] = outcome.rewards
             uncertainty[live] = outcome.uncertainty
             disagreement[live] = outcome.disagreement

@@ -53,6 +53,7 @@ def policy_returns(
     prediction: str = "sample",
     member_per: str = "step",
     stratify_members: bool = False,
+    clip_observations: bool = True,
     progress: bool = False,
 ) -> PolicyReturns:
     """Mean (discounted) returns of every policy of ``actor`` over ``episodes`` model rollouts each.
@@ -69,6 +70,7 @@ def policy_returns(
     :param stratify_members: with ``member_per="episode"``, rollout ``j`` of every policy is stepped by elite
         ``j mod elites`` instead of a random one, so each elite gets an equal share (``rollouts // elites`` or
         one more) and ``member_returns`` has no empty cell once ``episodes >= elites``.
+    :param clip_observations: :class:`~p3bench.envs.model_env.ModelVectorEnv`'s ``clip_observations``.
     :param progress: a progress bar over the model steps of every batch (the model-based estimator's).
     """
     count, episodes = int(actor.policy_count), int(episodes)
@@ -104,6 +106,7 @@ def policy_returns(
             device=actor.device,
             prediction=prediction,
             member_per=member_per,
+            clip_observations=clip_observations,
         )
         policy_index = policies.repeat_interleave(episodes)
         observations, _ = vector.reset(seed=[seed + offset + lane for lane in range(lanes)])

@@ -520,8 +520,8 @@ def _match_p3(arguments: argparse.Namespace, overrides: dict) -> dict | None:
 
 
 def _p3_overrides(arguments: argparse.Namespace) -> dict:
-    """The P3 config fields set by ``--ablation`` (Table 2's switches) and ``--step-rule``; both are refused for
-    the baselines, which have neither."""
+    """The P3 config fields set by ``--ablation`` (Table 2's switches) and ``--step-rule`` (both refused for the
+    baselines, which have neither), and ``--no-clip-observations`` (P3 and the model-based baselines)."""
     from p3bench.p3.config import ABLATIONS
 
     overrides: dict = {}
@@ -534,6 +534,13 @@ def _p3_overrides(arguments: argparse.Namespace) -> dict:
         overrides.update(ABLATIONS[arguments.ablation])
     if arguments.step_rule is not None:
         overrides["step_rule"] = arguments.step_rule
+    if not arguments.clip_observations:
+        if arguments.algo not in ("p3", "scalarized", "mopo", "morel"):
+            raise P3BenchError(
+                f"--no-clip-observations does not apply to --algo {arguments.algo} (no model rollouts).",
+                "use it with --algo p3, scalarized, mopo or morel.",
+            )
+        overrides["clip_observations"] = False
     return overrides
 
 
@@ -1282,6 +1289,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=list(STEP_RULES),
         default=None,
         help="p3, scalarized: the ES step, Eq. 21 as it reads (paper, default) or ARS's update (ars)",
+    )
+    run.add_argument(
+        "--clip-observations",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="p3, scalarized, mopo, morel: clip predicted joint velocities to [-10, 10] as Hopper-v5 and "
+        "Walker2d-v5 do (default); --no-clip-observations: the model's predictions as they are (run id -no-clip)",
     )
     _add_model_caps(run)
     run.add_argument(

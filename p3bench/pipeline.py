@@ -213,7 +213,8 @@ def model_stage(spec: ModelInput) -> ModelOutput:
 def variant_suffix(overrides: Mapping[str, Any], algorithm: str = "", dataset_name: str = "") -> str:
     """The part of a baseline's run id that names a non-default choice: ``-grid`` (the fair protocol's candidate
     grid, :func:`~p3bench.baselines.config.candidate_grid`), ``-sweep`` (another sweep), ``-lambda0.3``; then
-    ``-p3x4`` for a budget of 4 times P3's learner wall clock (compute-matched, x1, adds nothing)."""
+    ``-p3x4`` for a budget of 4 times P3's learner wall clock (compute-matched, x1, adds nothing); ``-no-clip``
+    for model rollouts without the environment's observation clip."""
     suffix = ""
     sweep = overrides.get("sweep")
     if sweep is not None:
@@ -227,6 +228,8 @@ def variant_suffix(overrides: Mapping[str, Any], algorithm: str = "", dataset_na
     multiple = overrides.get("budget_p3_multiple")
     if multiple is not None and multiple != 1:
         suffix += f"-p3x{multiple:g}"
+    if overrides.get("clip_observations") is False:
+        suffix += "-no-clip"
     return suffix
 
 

@@ -23,6 +23,10 @@ class Task:
     :param action_dim: size of the action vector (actions lie in [-1, 1]).
     :param ref_min_score: D4RL's random-policy return (REF_MIN).
     :param ref_max_score: D4RL's expert return (REF_MAX).
+    :param velocity_start: the first observation index of the joint velocities that the environment clips to
+        ``[-velocity_bound, velocity_bound]`` in its ``_get_obs`` (Hopper-v5 and Walker2d-v5:
+        ``np.clip(qvel, -10, 10)``); ``None`` when it clips nothing (HalfCheetah-v5).
+    :param velocity_bound: that bound.
     """
 
     name: str
@@ -31,12 +35,15 @@ class Task:
     action_dim: int
     ref_min_score: float
     ref_max_score: float
+    velocity_start: int | None = None
+    velocity_bound: float = 10.0
 
 
 TASKS: dict[str, Task] = {
     "halfcheetah": Task("halfcheetah", "HalfCheetah-v5", 17, 6, -280.178953, 12135.0),
-    "hopper": Task("hopper", "Hopper-v5", 11, 3, -20.272305, 3234.3),
-    "walker2d": Task("walker2d", "Walker2d-v5", 17, 6, 1.629008, 4592.3),
+    # obs = qpos[1:] (hopper 5, walker2d 8 entries), then clip(qvel, -10, 10)
+    "hopper": Task("hopper", "Hopper-v5", 11, 3, -20.272305, 3234.3, velocity_start=5),
+    "walker2d": Task("walker2d", "Walker2d-v5", 17, 6, 1.629008, 4592.3, velocity_start=8),
 }
 
 

@@ -18,7 +18,7 @@ from p3bench.data.registry import load_dataset
 from p3bench.dynamics import training
 from p3bench.dynamics.config import PRESETS, EnsembleConfig, get_preset
 from p3bench.dynamics.ensemble import PREDICTION_BOUND, ProbabilisticEnsemble, live_rows
-from p3bench.dynamics.termination import termination_function
+from p3bench.dynamics.termination import clip_function, termination_function
 from p3bench.dynamics.training import (
     list_models,
     load_model,
@@ -27,6 +27,7 @@ from p3bench.dynamics.training import (
     train_ensemble,
 )
 from p3bench.errors import P3BenchError
+from p3bench.tasks import get_task
 
 OBS, ACT = 3, 2
 TINY = EnsembleConfig(
@@ -662,6 +663,20 @@ def test_termination_functions_agree_with_the_real_environment(env):
         assert dataset.terminals.sum() > 10  # random rollouts do exercise the check
     nan_row = torch.full((1, dataset.observations.shape[1]), float("nan"))
     assert termination_function(env)(nan_row).all()
+    # the observation clip: a real observation is already inside it, an outside one is clipped as the env does
+    clip = clip_function(env)
+    if env == "halfcheetah":
+        assert clip is None
+        return
+    real = torch.from_numpy(dataset.next_observations)
+    torch.testing.assert_close(clip(real), real)
+    start = get_task(env).velocity_start
+    wild = torch.full((2, real.shape[1]), 50.0)
+    wild[1] = -50.0
+    expected = wild.clone()
+    expected[:, start:] = wild[:, start:].clamp(-10.0, 10.0)
+    torch.testing.assert_close(clip(wild), expected)
+    assert clip(nan_row).isnan().all()  # a diverged row stays diverged for the termination check
 
 
 def test_the_committed_trainings_are_readable_trainings_of_the_paper_recipe():

@@ -161,6 +161,35 @@ def test_horizon_truncates_and_termination_terminates():
     assert terminated.all() and not truncated.any()
 
 
+@pytest.mark.parametrize("clip_observations", [True, False])
+def test_predicted_velocities_are_clipped_as_the_environment_clips_them(clip_observations):
+    """Hopper-v5 clips qvel (obs[5:]) to [-10, 10]; a model that predicts +100 on every velocity gives 10 with the
+    clip (a healthy hopper: it goes on) and 100.x without it (Hopper-v5's |state| < 100 check: terminated)."""
+    model = _model()
+    with torch.no_grad():
+        model.weights[-1].zero_()
+        model.biases[-1].zero_()
+        model.biases[-1][:, 0, 5:11] = 100.0  # ds of every velocity: +100; positions and reward: 0
+    env = ModelVectorEnv(
+        model,
+        "hopper",
+        _starts(),
+        num_envs=3,
+        horizon=10,
+        prediction="ensemble-mean",
+        clip_observations=clip_observations,
+        autoreset_mode=AutoresetMode.NEXT_STEP,
+    )
+    start, _ = env.reset(seed=0)
+    observation, _, terminated, _, _ = env.step(np.zeros((3, 3), np.float32))
+    np.testing.assert_allclose(observation[:, :5], start[:, :5], atol=1e-6)  # positions are never clipped
+    if clip_observations:
+        np.testing.assert_allclose(observation[:, 5:], 10.0)
+        assert not terminated.any()
+    else:
+        assert (observation[:, 5:] > 99.9).all() and terminated.all()
+
+
 def test_actions_outside_the_action_space_are_clipped():
     first, second = (ModelVectorEnv(_model(), "hopper", _starts(), num_envs=2, horizon=10) for _ in range(2))
     first.reset(seed=3)

@@ -188,6 +188,23 @@ def test_every_ablation_and_step_rule_names_its_own_run_id():
     assert variant_suffix({"rank_shaping": True, "pareto_extension": True}) == ""  # defaults name nothing
     assert variant_suffix({"behavior_cloning": False, "step_rule": "ars"}) == "-no-bc-step-ars"
     assert variant_suffix({"guided_candidate_every": 10}) == "-candidates10"
+    assert variant_suffix({"clip_observations": False}) == "-no-clip"
+    assert variant_suffix({"clip_observations": True}) == ""
+
+
+def test_a_record_from_before_the_observation_clip_reads_as_unclipped():
+    """Runs before session 28 stored no ``clip_observations``: they ran without the clip, and read back so."""
+    from p3bench.baselines.config import config_from_dict
+    from p3bench.p3.config import P3Config
+
+    record = P3Config().as_dict()
+    assert record.pop("clip_observations") is True
+    assert P3Config.from_dict(record).clip_observations is False
+    assert P3Config.from_dict(P3Config().as_dict()) == P3Config()
+    for algorithm in ("mopo", "morel"):
+        stored = config_from_dict(algorithm, {})
+        assert stored.clip_observations is False
+    assert not hasattr(config_from_dict("td3bc", {}), "clip_observations")
 
 
 def test_a_run_on_a_capped_model_has_its_own_run_id():

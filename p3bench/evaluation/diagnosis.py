@@ -57,7 +57,7 @@ from p3bench.dynamics.card import (
     state_variance,
 )
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
-from p3bench.dynamics.termination import termination_function
+from p3bench.dynamics.termination import clip_function, termination_function
 from p3bench.dynamics.training import (
     METADATA_FILE,
     MODEL_FILE,
@@ -396,6 +396,7 @@ def model_objectives_of(
     model, config = prepared.model, prepared.config
     device = model.device
     terminated = termination_function(prepared.task.name)
+    clip = clip_function(prepared.task.name) if config.clip_observations else None
     start_pool = torch.as_tensor(prepared.dataset.initial_observations, device=device)
     results = []
     chunks = range(0, parameters.shape[0], POLICIES_PER_BATCH)
@@ -412,6 +413,7 @@ def model_objectives_of(
             ModelRandomness(rollouts, model.elites, model.target_dim, seed, device),
             config.horizon,
             config.kappa,
+            clip,
         )
         objectives = totals.objectives().reshape(count, rollouts, 2).double().cpu().numpy()
         lengths = totals.lengths.reshape(count, rollouts).double().cpu().numpy()

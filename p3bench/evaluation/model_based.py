@@ -64,6 +64,9 @@ class ModelBasedConfig:
         members' own means (needs ``member_per=episode``; each member then steps an equal share of a policy's
         rollouts, ``rollouts >= members``): a pessimistic pick, which rewards a policy only as far as every member
         agrees on its return, as MOPO's penalty and P3's J^u distrust what the members disagree on.
+    :param clip_observations: the rollouts apply the environment's own velocity clip to each predicted
+        observation (default; :func:`p3bench.dynamics.termination.clip_function`); ``false``: the model's
+        predictions as they are (every row before session 28).
     """
 
     gamma: float = 0.99
@@ -78,6 +81,7 @@ class ModelBasedConfig:
     prediction: str = "sample"
     member_per: str = "step"
     aggregate: str = "mean"
+    clip_observations: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 < self.gamma <= 1.0:
@@ -218,6 +222,7 @@ def model_based_values(
         prediction=config.prediction,
         member_per=config.member_per,
         stratify_members=config.aggregate == "min",
+        clip_observations=config.clip_observations,
         progress=progress,
     )
     wall = time.perf_counter() - started

@@ -44,7 +44,7 @@ from tqdm import tqdm
 from p3bench.common.files import atomic_path
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
-from p3bench.dynamics.termination import termination_function
+from p3bench.dynamics.termination import clip_function, termination_function
 from p3bench.p3.behavior_cloning import behavior_clone
 from p3bench.p3.config import P3Config
 from p3bench.p3.constraint import constraint_value
@@ -125,6 +125,7 @@ class ParetoPolicyPool:
         self.device = torch.device(device)
         self.checkpoint_path = checkpoint_path
         self.terminated = termination_function(env)
+        self.clip = clip_function(env) if config.clip_observations else None
         observations = torch.as_tensor(dataset.observations, device=self.device)
         self.observations = observations
         self.actions = torch.as_tensor(dataset.actions, device=self.device)
@@ -261,6 +262,7 @@ class ParetoPolicyPool:
             randomness,
             config.horizon,
             config.kappa,
+            self.clip,
         )
         raw = totals.objectives().reshape(branches, 2 * k, 2)
         normalizer = ObjectiveNormalizer.from_population(raw)  # fixed for this whole step

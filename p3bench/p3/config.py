@@ -64,6 +64,9 @@ class P3Config:
     :param snapshot_fractions: fractions of :attr:`total_updates` at which the population is kept for the
         learning curves (issue 16, item 3; :mod:`p3bench.snapshots`); ``()``: none. Bookkeeping: it does not
         change the pool.
+    :param clip_observations: model rollouts apply the environment's own velocity clip to each predicted next
+        observation (default; :func:`p3bench.dynamics.termination.clip_function`; the paper says nothing of
+        it); off: the model's predictions as they are (every P3 run before session 28).
     """
 
     step_size: float = 2e-2
@@ -92,6 +95,7 @@ class P3Config:
     step_rule: str = "paper"
     guided_candidate_every: int = 0
     snapshot_fractions: tuple[float, ...] = DEFAULT_FRACTIONS
+    clip_observations: bool = True
 
     def __post_init__(self) -> None:
         check_fractions(self.snapshot_fractions)
@@ -153,6 +157,8 @@ class P3Config:
     @classmethod
     def from_dict(cls, payload: dict[str, Any]) -> P3Config:
         values = dict(payload)
+        # a record written before the observation clip existed (session 28) ran without it
+        values.setdefault("clip_observations", False)
         for key in ("hidden_sizes", "snapshot_fractions"):
             if key in values:
                 values[key] = tuple(values[key])
@@ -160,8 +166,9 @@ class P3Config:
 
 
 def variant_suffix(overrides: dict[str, Any]) -> str:
-    """The part of a P3 run id that names a non-default ablation, step rule or candidate setting, so that such a
-    run never resumes the default run's checkpoint: ``-no-rank-shaping``, ``-step-ars``, ``-candidates10``."""
+    """The part of a P3 run id that names a non-default ablation, step rule, candidate or clip setting, so that
+    such a run never resumes the default run's checkpoint: ``-no-rank-shaping``, ``-step-ars``, ``-candidates10``,
+    ``-no-clip``."""
     parts = [
         name
         for name, fields in ABLATIONS.items()
@@ -172,6 +179,8 @@ def variant_suffix(overrides: dict[str, Any]) -> str:
         parts.append(f"step-{overrides['step_rule']}")
     if overrides.get("guided_candidate_every", 0):
         parts.append(f"candidates{overrides['guided_candidate_every']}")
+    if overrides.get("clip_observations") is False:
+        parts.append("no-clip")
     return "".join(f"-{part}" for part in parts)
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble, live_rows
+from p3bench.dynamics.termination import ClipFunction
 from p3bench.p3.policy import BatchedPolicy
 
 
@@ -74,10 +75,12 @@ def rollout_objectives(
     randomness: ModelRandomness,
     horizon: int,
     kappa: float,
+    clip: ClipFunction | None = None,
 ) -> RolloutTotals:
     """Roll ``N`` policies (rows of ``parameters``) through the model for ``horizon`` steps (Eq. 4).
 
     :param terminated: the task's termination function on next observations.
+    :param clip: the task's observation clip, applied to next observations before ``terminated`` (``None``: none).
     :param start_pool: rho_0 hat: the dataset's initial observations.
     :param stream_of: ``(N,)`` LongTensor, the random stream of each trajectory (shared within an ES pair).
     """
@@ -98,9 +101,9 @@ def rollout_objectives(
         model_return.index_add_(0, live, outcome.rewards)
         uncertainty_return.index_add_(0, live, torch.exp(-outcome.uncertainty / kappa))
         lengths.index_add_(0, live, torch.ones_like(live))
-        ended = terminated(outcome.next_observations) | outcome.invalid
+        observations = outcome.next_observations if clip is None else clip(outcome.next_observations)
+        ended = terminated(observations) | outcome.invalid
         invalid_total += int(outcome.invalid.sum())
-        observations = outcome.next_observations
         if ended.any():
             keep = ~ended
             if not keep.any():
