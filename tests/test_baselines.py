@@ -605,7 +605,10 @@ def test_bad_input_is_a_clear_error_before_any_work(capsys, p3bench_home):
         (["--algo", "p3", "--updates", "10"], "--updates does not apply to --algo p3"),
         (["--algo", "bc", "--updates", "0"], "updates must be >= 1"),
         (["--algo", "bc", "--budget-minutes", "-2"], "--budget-minutes must be a finite number > 0"),
-        (["--algo", "td3bc", "--no-clip-observations"], "--no-clip-observations does not apply to --algo td3bc"),
+        (
+            ["--algo", "td3bc", "--no-clip-observations"],
+            "--no-clip-observations does not apply to --algo td3bc",
+        ),
     ]
     for arguments, message in cases:
         assert main(["run", "--dataset", "hopper-random", *arguments]) == 1

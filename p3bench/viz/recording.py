@@ -45,7 +45,7 @@ from rerun.chunk import RrdReader
 from p3bench.common.files import atomic_path, read_json
 from p3bench.data.names import parse_dataset_name
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
-from p3bench.dynamics.termination import termination_function
+from p3bench.dynamics.termination import clip_function, termination_function
 from p3bench.dynamics.training import METADATA_FILE, MODEL_FILE, load_model
 from p3bench.errors import P3BenchError
 from p3bench.pools import check_pool_weights, load_pool_actor
@@ -437,6 +437,7 @@ def _log_model_rollout(
     """The policy acting in the model from the real start state; returns the model steps taken."""
     generator = torch.Generator(device=device).manual_seed(int(seed))
     terminated_fn = termination_function(task.name)
+    clip_fn = clip_function(task.name)  # the model envs' default: the environment's own velocity clip
     nq, nv = mj_model.nq, mj_model.nv
     reconstructible = task.observation_dim == nq - 1 + nv
     ghost_data = mujoco.MjData(mj_model)
@@ -468,6 +469,8 @@ def _log_model_rollout(
         recording.log("model_rollout/reward", _scalar(result.rewards[0].item()))
         recording.log("model_rollout/uncertainty", _scalar(result.uncertainty[0].item()))
         next_observation = result.next_observations
+        if clip_fn is not None:
+            next_observation = clip_fn(next_observation)
         observation = next_observation[0].cpu().numpy().astype(np.float64)
         if reconstructible:
             x_position += dt * float(observation[nq - 1])  # the predicted forward velocity
