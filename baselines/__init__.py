@@ -106,6 +106,7 @@ def train_baseline(
             config.kappa,
             seed,
             device,
+            clip_observations=getattr(config, "clip_observations", True),
         )
         for entry, values in zip(entries, objectives, strict=True):
             entry["objectives"] = values

@@ -272,6 +272,7 @@ def model_objectives(
     kappa: float = 1.5,
     seed: int = 0,
     device: str | torch.device = "cpu",
+    clip_observations: bool = True,
 ) -> list[list[float]]:
     """``[J^r, J^u]`` of every policy: the mean over ``episodes`` model rollouts of its deterministic action.
 
@@ -279,9 +280,21 @@ def model_objectives(
     sums stop at the end of its first episode (horizon ``H``, the task's termination, or an invalid prediction).
 
     :param start_observations: rho_0 hat, the dataset's initial observations.
+    :param clip_observations: the rollouts' observation clip (the learner's own setting; the model-free
+        learners, which have none, take the default).
     """
     actor = ModulePoolActor(list(policies), device)
-    outcome = policy_returns(model, env, actor, start_observations, episodes, horizon, kappa, seed=seed)
+    outcome = policy_returns(
+        model,
+        env,
+        actor,
+        start_observations,
+        episodes,
+        horizon,
+        kappa,
+        seed=seed,
+        clip_observations=clip_observations,
+    )
     return outcome.returns.tolist()
 
 

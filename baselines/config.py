@@ -403,9 +403,6 @@ TUPLE_FIELDS = ("sweep", "hidden_sizes", "snapshot_fractions")
 def config_from_dict(algorithm: str, payload: dict[str, Any]) -> BaselineConfig:
     """Inverse of ``as_dict`` (from a run record; a record written before a field existed gets its default)."""
     values = dict(payload)
-    if "clip_observations" in {f.name for f in dataclasses.fields(CONFIG_CLASSES[algorithm])}:
-        # a record written before the observation clip existed (session 28) ran without it
-        values.setdefault("clip_observations", False)
     for key in TUPLE_FIELDS:
         if isinstance(values.get(key), list):
             values[key] = tuple(values[key])

@@ -503,3 +503,21 @@ def test_curves_score_every_snapshot_with_the_evaluations_start_states(p3bench_h
     (directory / "curves.json").unlink()
     assert not evaluation_done(spec)  # the snapshots are not scored any more
     assert not evaluation_done(replace(spec, curve_episodes=3))
+
+
+def test_a_model_estimate_stored_before_the_observation_clip_is_not_reused_as_a_clipped_one():
+    """Model rollouts clipped nothing before ``clip_observations`` existed, so a stored model-based estimate
+    without the field is what ``clip_observations=false`` computes, never the clipped default."""
+    import dataclasses
+
+    from p3bench.common.files import as_json_values
+    from p3bench.evaluation.estimators import parse_estimator
+    from p3bench.evaluation.run import PREDATED_BEHAVIOUR, _same_estimate
+
+    assert PREDATED_BEHAVIOUR == {"clip_observations": False}
+    clipped = parse_estimator("model-heldout:gamma=1,horizon=1000")
+    assert clipped.config.clip_observations is True
+    old_config = as_json_values(dataclasses.asdict(clipped.config))
+    del old_config["clip_observations"]
+    kept = {"config": old_config, "values": [1.0, 2.0]}
+    assert not _same_estimate(kept, clipped, dataset=None, seed=0)  # refused on the config, before the model

@@ -91,6 +91,29 @@ def test_open_loop_error_grows_as_the_missed_drift_compounds():
     assert exact["normalized_mse"] == pytest.approx([0.0] * 4, abs=1e-8)
 
 
+def test_the_open_loop_rollout_takes_a_clip_and_the_card_records_whether_it_clipped():
+    """A clip applied to each predicted state: a model drifting +1 per step under a clip at 2 stays at 2, so
+    E(h) is mean_j (min(s0 + h, 2) - (s0 + h c))^2 / Var_j on a known case; a dataset of an unknown env
+    (no clip) records ``clipped: False``."""
+    dataset = drift_dataset(drift=np.zeros(OBS, np.float32))
+    starts = open_loop_starts(dataset, np.arange(len(dataset)), 100)
+    model = constant_delta_model(np.ones(OBS, np.float32))
+    clipped = open_loop_error(model, dataset, starts, clip=lambda states: states.clamp(max=2.0))
+    unclipped = open_loop_error(model, dataset, starts)
+    s0 = dataset.observations[starts].astype(np.float64)
+    variance = state_variance(dataset)
+    for index, h in enumerate(HORIZONS):
+        expected = float(np.mean((np.minimum(s0 + h, 2.0) - s0) ** 2 / variance))
+        assert clipped["normalized_mse"][index] == pytest.approx(expected, rel=1e-4)
+        assert unclipped["normalized_mse"][index] > clipped["normalized_mse"][index]
+    from p3bench.dynamics.card import model_card
+
+    rows = np.arange(len(dataset))
+    inputs = torch.zeros(4, OBS + ACT)
+    targets = torch.zeros(4, OBS + 1)
+    assert model_card(model, dataset, rows, inputs, targets, seed=0)["open_loop"]["clipped"] is False
+
+
 def test_the_summed_reward_error_and_another_datas_variance_have_their_known_answers():
     """A model that predicts reward 0 on data whose every reward is c is off by -h c over h steps; E(h) divided by
     a given variance V (the training data's, when the trajectories are a policy's) is mean_j (h d_j)^2 / V_j."""

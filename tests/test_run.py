@@ -194,16 +194,20 @@ def test_every_ablation_and_step_rule_names_its_own_run_id():
 
 def test_a_record_from_before_the_observation_clip_reads_as_unclipped():
     """Runs before session 28 stored no ``clip_observations``: they ran without the clip, and read back so."""
-    from p3bench.baselines.config import config_from_dict
+    from p3bench.baselines.config import baseline_config, config_from_dict
     from p3bench.p3.config import P3Config
 
     record = P3Config().as_dict()
     assert record.pop("clip_observations") is True
     assert P3Config.from_dict(record).clip_observations is False
     assert P3Config.from_dict(P3Config().as_dict()) == P3Config()
+    # a new baseline run clips by default (its config is built from the preset, not read from a record)
     for algorithm in ("mopo", "morel"):
-        stored = config_from_dict(algorithm, {})
-        assert stored.clip_observations is False
+        assert baseline_config(algorithm, "hopper-random", "paper").clip_observations is True
+        assert baseline_config(algorithm, "hopper-random", "quick").clip_observations is True
+        assert config_from_dict(algorithm, {}).clip_observations is True
+        off = baseline_config(algorithm, "hopper-random", "paper", clip_observations=False)
+        assert off.clip_observations is False
     assert not hasattr(config_from_dict("td3bc", {}), "clip_observations")
 
 

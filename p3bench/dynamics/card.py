@@ -41,6 +41,8 @@ import torch
 
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
+from p3bench.dynamics.termination import ClipFunction, clip_function
+from p3bench.tasks import TASKS
 
 #: Horizons of the open-loop error (issue 15: 1, 5, 25 and 100 steps).
 HORIZONS: tuple[int, ...] = (1, 5, 25, 100)
@@ -87,11 +89,14 @@ def open_loop_error(
     starts: np.ndarray,
     horizons: Sequence[int] = HORIZONS,
     variance: np.ndarray | None = None,
+    clip: ClipFunction | None = None,
 ) -> dict[str, Any]:
     """``E(h)`` of the module docstring, and the summed reward's error, from each row of ``starts`` (which must
     have ``max(horizons)`` further steps in their episode; see :func:`open_loop_starts`).
 
     :param variance: ``Var(s_j)`` that ``E(h)`` divides by (default: :func:`state_variance` of ``dataset``).
+    :param clip: the task's observation clip, applied to each predicted state as the model envs apply it
+        (:func:`p3bench.dynamics.termination.clip_function`); ``None``: the predictions as they are.
     :return: ``{"horizons", "normalized_mse", "reward_error", "reward_absolute_error" (one per horizon; None
         without a finite rollout), "starts", "diverged"}``.
     """
@@ -119,6 +124,8 @@ def open_loop_error(
         predicted_sum += mean[:, model.observation_dim].double()
         real_sum += torch.as_tensor(dataset.rewards[starts + step], device=device).double()
         state = state + mean[:, : model.observation_dim]
+        if clip is not None:
+            state = clip(state)
         alive &= (state.abs() <= model.prediction_bound).all(1) & predicted_sum.isfinite()
         state = torch.where(alive[:, None], state, torch.zeros_like(state))
         if step + 1 in horizons:
@@ -174,12 +181,16 @@ def model_card(
     holdout_targets: torch.Tensor,
     seed: int,
 ) -> dict[str, Any]:
-    """The card of the module docstring for a trained model (elites first) and its holdout split."""
+    """The card of the module docstring for a trained model (elites first) and its holdout split; the open-loop
+    rollout applies the task's observation clip as the model envs do (``open_loop["clipped"]``; cards made
+    before session 28 have no such key and did not clip)."""
+    env = dataset.metadata.get("env")
+    clip = clip_function(env) if env in TASKS else None
     candidates = open_loop_starts(dataset, np.asarray(holdout_rows, dtype=np.int64), max(HORIZONS))
     if candidates.size > OPEN_LOOP_STARTS:
         generator = np.random.default_rng([seed, 4])
         candidates = np.sort(generator.choice(candidates, OPEN_LOOP_STARTS, replace=False))
     return {
         "holdout_mse_per_dimension": holdout_mse_per_dimension(model, holdout_inputs, holdout_targets),
-        "open_loop": open_loop_error(model, dataset, candidates),
+        "open_loop": {**open_loop_error(model, dataset, candidates, clip=clip), "clipped": clip is not None},
     }

@@ -57,7 +57,7 @@ from p3bench.dynamics.card import (
     state_variance,
 )
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
-from p3bench.dynamics.termination import clip_function, termination_function
+from p3bench.dynamics.termination import ClipFunction, clip_function, termination_function
 from p3bench.dynamics.training import (
     METADATA_FILE,
     MODEL_FILE,
@@ -319,6 +319,11 @@ def _median(values: Sequence[float | None]) -> float | None:
     return float(np.median(finite)) if finite else None
 
 
+def _clip_of(prepared: Any) -> ClipFunction | None:
+    """The observation clip the diagnosed run's rollouts used (none for a run before ``clip_observations``)."""
+    return clip_function(prepared.task.name) if prepared.config.clip_observations else None
+
+
 def model_error_along(
     model: ProbabilisticEnsemble,
     trajectories: OfflineDataset,
@@ -327,6 +332,7 @@ def model_error_along(
     kappa: float,
     max_starts: int,
     seed: int,
+    clip: ClipFunction | None = None,
 ) -> dict[str, Any]:
     """How wrong ``model`` is along ``trajectories`` (episodes in the dataset layout), in the units of the model
     card (:mod:`p3bench.dynamics.card`).
@@ -343,6 +349,7 @@ def model_error_along(
       against ``||error||`` per transition (the card's Spearman(u, error)).
 
     :param variance: ``Var(s_j)`` of the model's training data: one scale for every policy.
+    :param clip: the observation clip of the open-loop rollouts (the run's own ``clip_observations``).
     """
     everything = np.arange(len(trajectories))
     rows = _sample(everything, ONE_STEP_ROWS, (seed, 5))
@@ -358,7 +365,7 @@ def model_error_along(
     }
     for horizon in horizons:
         starts = _sample(open_loop_starts(trajectories, everything, horizon), max_starts, (seed, 6, horizon))
-        result = open_loop_error(model, trajectories, starts, (horizon,), variance)
+        result = open_loop_error(model, trajectories, starts, (horizon,), variance, clip)
         for key in ("normalized_mse", "reward_error", "reward_absolute_error"):
             open_loop[key].append(finite_or_none(result[key][0]))
         open_loop["starts"].append(result["starts"])
@@ -396,7 +403,7 @@ def model_objectives_of(
     model, config = prepared.model, prepared.config
     device = model.device
     terminated = termination_function(prepared.task.name)
-    clip = clip_function(prepared.task.name) if config.clip_observations else None
+    clip = _clip_of(prepared)
     start_pool = torch.as_tensor(prepared.dataset.initial_observations, device=device)
     results = []
     chunks = range(0, parameters.shape[0], POLICIES_PER_BATCH)
@@ -596,6 +603,7 @@ def _policy_results(
             prepared.config.kappa,
             config.open_loop_starts,
             prepared.seed,
+            _clip_of(prepared),
         )
         recorded = {**_real_summary(prepared.task, real.returns[row]), "lengths": real.lengths[row].tolist()}
         entry = prepared.entries[index] if index is not None else {}
@@ -667,6 +675,7 @@ def diagnose_run(prepared: PreparedRun, config: DiagnosisConfig) -> dict[str, An
             prepared.config.kappa,
             config.open_loop_starts,
             prepared.seed,
+            _clip_of(prepared),
         )
     wall, cpu = stopwatch.totals()
     record = prepared.record

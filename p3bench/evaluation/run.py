@@ -179,15 +179,22 @@ def _check_own_ensemble(
             )
 
 
+#: Config fields whose behaviour before they existed is not their default: a stored estimate without the field
+#: computed this value (model rollouts clipped nothing before session 28), so it is not reused for the default.
+PREDATED_BEHAVIOUR: dict[str, Any] = {"clip_observations": False}
+
+
 def _same_estimate(kept: dict[str, Any], estimator: Estimator, dataset: OfflineDataset, seed: int) -> bool:
     """A stored estimate is what this estimator would compute now: the same config, finite values, and for a
     model-based one the same ensemble (a preset's meaning can change, e.g. its holdout). A config field that
-    the stored estimate predates counts as its default, which keeps the behaviour from before the field."""
+    the stored estimate predates counts as its default, which keeps the behaviour from before the field, except
+    those of :data:`PREDATED_BEHAVIOUR`, whose earlier behaviour differs from their default."""
     defaults = {
         field.name: field.default
         for field in dataclasses.fields(estimator.config)
         if field.default is not dataclasses.MISSING
     }
+    defaults.update({k: v for k, v in PREDATED_BEHAVIOUR.items() if k in defaults})
     stored = {**as_json_values(defaults), **(kept.get("config") or {})}
     if stored != as_json_values(dataclasses.asdict(estimator.config)) or None in kept.get("values", [None]):
         return False
