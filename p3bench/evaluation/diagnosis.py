@@ -584,7 +584,7 @@ def _policy_results(
     policy, ``mismatches`` policies whose returns differ)."""
     trajectories_of = real.trajectories
     assert trajectories_of is not None
-    variance = state_variance(prepared.dataset)
+    variance, clip = state_variance(prepared.dataset), _clip_of(prepared)
     episodes, evaluation = config.episodes, prepared.evaluation
     evaluated_seeds = list((evaluation or {}).get("episode_seeds") or [])
     shared = min(episodes, len(evaluated_seeds)) if evaluated_seeds[:1] == real.seeds[:1].tolist() else 0
@@ -603,7 +603,7 @@ def _policy_results(
             prepared.config.kappa,
             config.open_loop_starts,
             prepared.seed,
-            _clip_of(prepared),
+            clip,
         )
         recorded = {**_real_summary(prepared.task, real.returns[row]), "lengths": real.lengths[row].tolist()}
         entry = prepared.entries[index] if index is not None else {}

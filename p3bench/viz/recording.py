@@ -45,7 +45,7 @@ from rerun.chunk import RrdReader
 from p3bench.common.files import atomic_path, read_json
 from p3bench.data.names import parse_dataset_name
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
-from p3bench.dynamics.termination import clip_function, termination_function
+from p3bench.dynamics.termination import ClipFunction, clip_function, termination_function
 from p3bench.dynamics.training import METADATA_FILE, MODEL_FILE, load_model
 from p3bench.errors import P3BenchError
 from p3bench.pools import check_pool_weights, load_pool_actor
@@ -253,6 +253,9 @@ def record_rollout(
     model, model_note = (
         load_run_model(record, task, device) if (directory / RUN_RECORD).exists() else (None, "no run record")
     )
+    # the model ghost rolls out under the learner's own clip; a record without the field ran unclipped
+    clipped = bool((record.get("config") or {}).get("clip_observations", False))
+    clip_fn = clip_function(task.name) if clipped else None
     recording = rr.RecordingStream(
         APPLICATION_ID,
         recording_id=uuid.uuid5(uuid.NAMESPACE_URL, f"p3bench/{directory.name}/{policy}/{seed}"),
@@ -263,7 +266,7 @@ def record_rollout(
         recording.save(temporary)
         try:
             summary = _write_recording(
-                recording, task, actor, entries, evaluation, policy, steps, seed, model, device
+                recording, task, actor, entries, evaluation, policy, steps, seed, model, device, clip_fn
             )
         finally:
             recording.flush()
@@ -300,6 +303,7 @@ def _write_recording(
     seed: int,
     model: ProbabilisticEnsemble | None,
     device: str,
+    clip_fn: ClipFunction | None,
 ) -> dict[str, Any]:
     env = gym.make(task.gym_id)
     try:
@@ -372,6 +376,7 @@ def _write_recording(
                 steps,
                 seed,
                 device,
+                clip_fn,
             )
         drawn = _log_pool(
             recording,
@@ -433,11 +438,12 @@ def _log_model_rollout(
     steps: int,
     seed: int,
     device: str,
+    clip_fn: ClipFunction | None,
 ) -> int:
-    """The policy acting in the model from the real start state; returns the model steps taken."""
+    """The policy acting in the model from the real start state, under the run's own observation clip;
+    returns the model steps taken."""
     generator = torch.Generator(device=device).manual_seed(int(seed))
     terminated_fn = termination_function(task.name)
-    clip_fn = clip_function(task.name)  # the model envs' default: the environment's own velocity clip
     nq, nv = mj_model.nq, mj_model.nv
     reconstructible = task.observation_dim == nq - 1 + nv
     ghost_data = mujoco.MjData(mj_model)
