@@ -504,15 +504,23 @@ def _baseline_overrides(arguments: argparse.Namespace) -> dict:
 
 def _match_p3(arguments: argparse.Namespace, overrides: dict) -> dict | None:
     """``--match-p3 [X]``: each candidate's budget is X times the learner wall clock of P3's run on the same
-    dataset, preset, size and seed (read from its run record before any work); returns what it was matched to,
+    dataset, preset, size, seed and clip setting (read from its run record before any work); returns what it was matched to,
     and sets ``budget_minutes`` in ``overrides``."""
     if arguments.match_p3 is None:
         return None
     from p3bench.pipeline import learner_id, matched_minutes, p3_learner_reference
     from p3bench.runs import run_directory
 
+    # the P3 run of the same model rollouts: a baseline without the observation clip matches P3's -no-clip run
+    p3_overrides = {"clip_observations": False} if overrides.get("clip_observations") is False else {}
     p3_run = learner_id(
-        "p3", arguments.dataset, arguments.preset, arguments.seed, arguments.size, {}, _model_caps(arguments)
+        "p3",
+        arguments.dataset,
+        arguments.preset,
+        arguments.seed,
+        arguments.size,
+        p3_overrides,
+        _model_caps(arguments),
     )
     reference = p3_learner_reference(run_directory(p3_run))
     overrides["budget_minutes"] = matched_minutes(reference, arguments.match_p3)

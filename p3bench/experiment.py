@@ -24,7 +24,9 @@ from p3bench.pipeline import (
     LearnerInput,
     ModelInput,
     RunOutcome,
+    check_resume,
     data_stage,
+    learner_config,
     learner_id,
     learner_stage,
     model_stage,
@@ -103,11 +105,14 @@ def run_learner(
             "pass --resume to continue it, or delete that directory to start afresh.",
         )
     data = data_stage(DataInput(dataset_name, preset, dataset_size))
-    model = model_stage(
-        ModelInput(
-            data, preset, seed, device, train=needs_model(algorithm), overrides=dict(model_overrides or {})
-        )
+    model_input = ModelInput(
+        data, preset, seed, device, train=needs_model(algorithm), overrides=dict(model_overrides or {})
     )
+    if resume:  # before the model stage, which may train for hours
+        config = learner_config(algorithm, dataset_name, data.env, preset, overrides)
+        model_directory = model_input.directory if needs_model(algorithm) else None
+        check_resume(directory, config, model_directory, data.dataset.content_hash())
+    model = model_stage(model_input)
     return learner_stage(
         LearnerInput(
             algorithm,

@@ -54,7 +54,16 @@ from p3bench.p3.config import variant_suffix as p3_variant_suffix
 from p3bench.p3.diagnostics import guided_outcome, stage_shares
 from p3bench.p3.pool import save_pool, save_snapshots
 from p3bench.pools import MODULE_WEIGHTS, POOL_FILE, save_module_pool
-from p3bench.runs import RUN_RECORD, failures_recorded, finish_record, run_directory, run_id, start_record
+from p3bench.runs import (
+    RUN_RECORD,
+    config_differences,
+    failures_recorded,
+    finish_record,
+    read_record,
+    run_directory,
+    run_id,
+    start_record,
+)
 from p3bench.snapshots import SNAPSHOT_DIRECTORY
 
 #: Transitions of the locally built dataset that each preset uses (None: the dataset's default size).
@@ -62,6 +71,9 @@ PRESET_DATASET_SIZE: dict[str, int | None] = {"paper": None, "quick": 50_000}
 #: The pool weights of each pool kind (``pool.json``'s ``kind``).
 POOL_WEIGHTS = {"flat_mlp": "pool.pt", "modules": MODULE_WEIGHTS}
 SELECTION_RULES = ("fqe", "held_out", "online")
+#: Learner config fields a resume may change: the budget (continue with more updates or minutes) and how often
+#: it saves. Any other difference would mix two configs in one run.
+RESUMABLE_FIELDS = ("updates", "budget_minutes", "checkpoint_every")
 #: The selection stage's file beside a single run (a sweep writes one per cell under its results).
 SELECTION_FILE = "selection.json"
 #: The budget unit each baseline records.
@@ -346,7 +358,8 @@ def p3_learner_reference(p3_directory: Path) -> dict[str, Any]:
     if record.get("status") != "complete" or seconds is None:
         raise P3BenchError(
             f"No complete P3 run {p3_directory.name} to match the budget to (looked in {p3_directory}).",
-            "run P3 first on the same dataset, preset, size and seed (p3bench run --algo p3 ...), or pass "
+            "run P3 first on the same dataset, preset, size, seed and clip setting (p3bench run --algo p3 ...), or "
+            "pass "
             "--budget-minutes-per-candidate M.",
         )
     return {"run": p3_directory.name, "learner_wall_seconds": float(seconds)}
@@ -380,10 +393,45 @@ def _dataset_record(data: DataOutput) -> dict[str, Any]:
     }
 
 
+def check_resume(
+    directory: Path, config: Any, model_directory: Path | None, dataset_hash: str | None = None
+) -> None:
+    """Refuse to resume a checkpoint made under another learner config, model or dataset than this run's.
+
+    The record written when the checkpoint's run started says what it ran with; a field it predates counts as
+    its behaviour then (:func:`~p3bench.runs.config_differences`), and :data:`RESUMABLE_FIELDS` may change.
+    Nothing to check when the run has no checkpoint or no record.
+
+    :param model_directory: the ensemble this run would use (``None``: a model-free learner, not compared).
+    :raises P3BenchError: naming each difference, before any work.
+    """
+    if not (directory / "checkpoint.pt").exists() or not (directory / RUN_RECORD).exists():
+        return
+    record = read_record(directory)
+    differences = config_differences(record.get("config") or {}, config, ignore=RESUMABLE_FIELDS)
+    problems = [f"{key} {then!r} then, {now!r} now" for key, (then, now) in differences.items()]
+    recorded_model = (record.get("model") or {}).get("directory")
+    if model_directory is not None and recorded_model and Path(recorded_model).name != model_directory.name:
+        problems.append(f"model {Path(recorded_model).name} then, {model_directory.name} now")
+    recorded_data = (record.get("dataset") or {}).get("content_hash")
+    if dataset_hash is not None and recorded_data and recorded_data != dataset_hash:
+        problems.append(f"dataset {recorded_data[:12]} then, {dataset_hash[:12]} now")
+    if problems:
+        raise P3BenchError(
+            f"Run {directory.name}'s checkpoint was made under other settings: {'; '.join(problems)}.",
+            "resume it with the settings it started with, or move that directory aside to start afresh.",
+        )
+
+
 def learner_stage(spec: LearnerInput) -> RunOutcome:
     """Train the learner (or continue it), save its pool and write its run record."""
     directory, identifier = spec.directory, spec.identifier
     config = learner_config(spec.algorithm, spec.data.name, spec.data.env, spec.preset, spec.overrides)
+    dataset_record = _dataset_record(spec.data)
+    if spec.resume:
+        trained = spec.model.trained
+        model_directory = trained.directory if trained is not None and needs_model(spec.algorithm) else None
+        check_resume(directory, config, model_directory, dataset_record["content_hash"])
     directory.mkdir(parents=True, exist_ok=True)
     record = start_record(
         directory,
@@ -393,7 +441,7 @@ def learner_stage(spec: LearnerInput) -> RunOutcome:
             "preset": spec.preset,
             "seed": spec.seed,
             "device": spec.device,
-            "dataset": _dataset_record(spec.data),
+            "dataset": dataset_record,
             "model": spec.model.record,
             "config": config.as_dict(),
             "torch_threads": torch.get_num_threads(),

@@ -7,18 +7,23 @@ result: ``pool.pt`` (weights) and ``pool.json`` (every policy's metadata).
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from p3bench import paths
-from p3bench.common.files import read_json, write_json
+from p3bench.common.files import as_json_values, read_json, write_json
 from p3bench.common.provenance import machine_record, package_versions
 from p3bench.errors import P3BenchError
 
 RUN_RECORD = "run.json"
+
+#: Config fields whose behaviour before they existed is not their default: a stored config (a run record, an
+#: estimate) without the field ran with this value (model rollouts clipped nothing before session 28).
+PREDATED_BEHAVIOUR: dict[str, Any] = {"clip_observations": False}
 
 
 def run_id(algorithm: str, dataset: str, preset: str, seed: int, dataset_size: int | None = None) -> str:
@@ -102,3 +107,29 @@ def run_model_candidates(record: dict[str, Any]) -> list[Path]:
     if not recorded:
         return []
     return list(dict.fromkeys([Path(recorded), paths.models_dir() / Path(recorded).name]))
+
+
+def config_differences(
+    stored: dict[str, Any], config: Any, ignore: Iterable[str] = ()
+) -> dict[str, tuple[Any, Any]]:
+    """The fields where a stored config (``as_dict`` in a record) differs from the dataclass ``config``, as
+    ``{field: (stored, now)}``; empty when they agree.
+
+    A field the stored config predates counts as its default, which keeps the behaviour from before the field,
+    except those of :data:`PREDATED_BEHAVIOUR`, whose earlier behaviour differs from their default. Fields in
+    ``ignore`` (e.g. a budget that a resume may raise) are not compared.
+    """
+    defaults = {
+        field.name: field.default
+        for field in dataclasses.fields(config)
+        if field.default is not dataclasses.MISSING
+    }
+    defaults.update({k: v for k, v in PREDATED_BEHAVIOUR.items() if k in defaults})
+    before = {**as_json_values(defaults), **as_json_values(stored)}
+    now = as_json_values(dataclasses.asdict(config))
+    skipped = set(ignore)
+    return {
+        key: (before.get(key), value)
+        for key, value in now.items()
+        if key not in skipped and before.get(key) != value
+    } | {key: (value, None) for key, value in before.items() if key not in now and key not in skipped}

@@ -602,6 +602,10 @@ def test_bad_input_is_a_clear_error_before_any_work(capsys, p3bench_home):
         (["--algo", "td3bc", "--sweep", "--budget-minutes", "5"], "per candidate"),
         (["--algo", "td3bc", "--match-p3", "--budget-minutes", "5"], "pass only one of them"),
         (["--algo", "td3bc", "--match-p3", "2"], "No complete P3 run p3-hopper-random-paper-s0"),
+        (
+            ["--algo", "mopo", "--match-p3", "--no-clip-observations"],
+            "No complete P3 run p3-hopper-random-paper-s0-no-clip to match",
+        ),
         (["--algo", "p3", "--updates", "10"], "--updates does not apply to --algo p3"),
         (["--algo", "bc", "--updates", "0"], "updates must be >= 1"),
         (["--algo", "bc", "--budget-minutes", "-2"], "--budget-minutes must be a finite number > 0"),
@@ -666,6 +670,9 @@ def test_run_dispatches_baselines_with_record_pool_objectives_and_resume(tmp_pat
         "td3bc", name, "quick", resume=True, overrides={**tiny, "updates": 50}, model_overrides=caps
     )
     assert longer.record["budget"]["total_updates"] == 50  # resumed at 30, not restarted
+    wider = {**tiny, "hidden_sizes": (16, 16), "updates": 60}  # a resume never mixes two configs in one run
+    with pytest.raises(P3BenchError, match=r"hidden_sizes \[8, 8\] then, \[16, 16\] now"):
+        run_learner("td3bc", name, "quick", resume=True, overrides=wider, model_overrides=caps)
     # scalarized goes through the same dispatch (P3's own code)
     p3_tiny = {
         "perturbations": 2,

@@ -512,7 +512,8 @@ def test_a_model_estimate_stored_before_the_observation_clip_is_not_reused_as_a_
 
     from p3bench.common.files import as_json_values
     from p3bench.evaluation.estimators import parse_estimator
-    from p3bench.evaluation.run import PREDATED_BEHAVIOUR, _same_estimate
+    from p3bench.evaluation.run import _same_estimate
+    from p3bench.runs import PREDATED_BEHAVIOUR
 
     assert PREDATED_BEHAVIOUR == {"clip_observations": False}
     clipped = parse_estimator("model-heldout:gamma=1,horizon=1000")

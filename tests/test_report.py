@@ -42,9 +42,11 @@ def write_run(
     curves: list[dict] | None = None,
     model: dict | None = None,
     estimators: dict[str, int] | None = None,
+    estimator_configs: dict[str, dict] | None = None,
 ) -> Path:
     """A run directory with run.json, pool.json and evaluation.json of known per-episode scores ``[M][E]``
-    (``entry_values``: per-policy entry fields; ``curves``: the snapshot rows of a curves.json)."""
+    (``entry_values``: per-policy entry fields; ``curves``: the snapshot rows of a curves.json;
+    ``estimator_configs``: the stored config of a further estimator's estimate)."""
     directory = root / run_id
     directory.mkdir(parents=True)
     count = len(scores)
@@ -131,6 +133,7 @@ def write_run(
                 },
             },
             "wall_seconds": {"fqe": 96.4, **{f"offline:{spec}": 12.0 for spec in estimators or {}}},
+            "offline": {spec: {"config": config} for spec, config in (estimator_configs or {}).items()},
             "fqe": {
                 "config": {"hidden_sizes": [64, 64], "steps": 1000},
                 "values": [p["fqe_value"] for p in policies],
@@ -221,6 +224,52 @@ def test_every_row_says_whether_it_had_p3s_wall_clock_budget(runs: Path):
     assert verdicts[("TD3+BC", "held-out")] == "matched/no P3 run"
     ablations = {row.method: row.wall_budget for row in table_2_rows(results)}
     assert ablations["P3: no StateNorm"] == "matched"
+
+
+def test_an_estimator_row_is_named_by_what_it_computed_not_by_the_spec_it_was_asked_for(tmp_path: Path):
+    """The same spec stored before the observation clip (no ``clip_observations`` in its config: it ran
+    unclipped) and after it are two rules; a spec's field order does not make a third."""
+    import dataclasses
+
+    from p3bench.evaluation.estimators import canonical_spec, parse_estimator
+
+    spec = "model-heldout:horizon=1000,gamma=1"
+    clipped = dataclasses.asdict(parse_estimator(spec).config)
+    old = {key: value for key, value in clipped.items() if key != "clip_observations"}
+    runs, scores = tmp_path / "runs", [[10.0] * 4, [20.0] * 4, [30.0] * 4]
+    write_run(
+        runs,
+        "p3-hopper-random-quick-s0",
+        scores,
+        fqe=0,
+        online=2,
+        estimators={spec: 1},
+        estimator_configs={spec: old},
+    )
+    write_run(
+        runs,
+        "p3-hopper-random-quick-s1",
+        scores,
+        seed=1,
+        fqe=0,
+        online=2,
+        estimators={"model-heldout:gamma=1,horizon=1000": 2},
+        estimator_configs={"model-heldout:gamma=1,horizon=1000": clipped},
+    )
+    results, _ = collect_results([], runs)
+    write_report(results, tmp_path / "out")
+    rows = {row["selection"]: row for row in _csv_rows(tmp_path / "out" / "table1.csv")}
+    unclipped_rule = "offline pick (model-heldout:gamma=1,horizon=1000,clip_observations=false)"
+    clipped_rule = "offline pick (model-heldout:gamma=1,horizon=1000)"
+    assert (
+        float(rows[unclipped_rule]["score_mean"]) == 20.0 and float(rows[clipped_rule]["score_mean"]) == 30.0
+    )
+    assert rows[unclipped_rule]["seeds"] == "0" and rows[clipped_rule]["seeds"] == "1"
+    assert rows[clipped_rule]["selector"] == "model-heldout:gamma=1,horizon=1000, 12 s"
+    assert canonical_spec("lstdq-quick") == "lstdq-quick" and canonical_spec("nonsense:x=1") == "nonsense:x=1"
+    assert (
+        canonical_spec("fqe-quick:steps=500,hidden_sizes=32x32") == "fqe-quick:hidden_sizes=32x32,steps=500"
+    )
 
 
 def test_every_offline_estimator_is_a_rule_of_its_own_and_names_its_compute(tmp_path: Path):

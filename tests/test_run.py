@@ -211,6 +211,39 @@ def test_a_record_from_before_the_observation_clip_reads_as_unclipped():
     assert not hasattr(config_from_dict("td3bc", {}), "clip_observations")
 
 
+def test_a_checkpoint_resumes_only_under_the_config_model_and_data_it_started_with(tmp_path):
+    """The session-28 case: a MOPO start recorded before the clip existed must not resume as a clipped run;
+    more updates or minutes may, and so may a run with no checkpoint."""
+    import dataclasses
+
+    from p3bench.baselines.config import baseline_config
+    from p3bench.common.files import as_json_values, write_json
+    from p3bench.errors import P3BenchError
+    from p3bench.pipeline import check_resume
+
+    model = tmp_path / "models" / "hopper-random-0cfbca650bbb1094"
+    config = baseline_config("mopo", "hopper-random", "paper", uncertainty_penalty=0.3)
+    stored = as_json_values(dataclasses.asdict(config))
+    del stored["clip_observations"]  # the record predates the field: it ran unclipped
+    run = tmp_path / "mopo-hopper-random-paper-s0-lambda0.3"
+    run.mkdir()
+    record = {"config": stored, "model": {"directory": str(model)}, "dataset": {"content_hash": "ab" * 32}}
+    write_json(run / "run.json", record)
+    check_resume(run, config, model, "ab" * 32)  # no checkpoint yet: nothing to mix
+    (run / "checkpoint.pt").write_bytes(b"")
+    with pytest.raises(P3BenchError, match=r"other settings: clip_observations False then, True now\. Fix"):
+        check_resume(run, config, model, "ab" * 32)
+    unclipped = dataclasses.replace(config, clip_observations=False)
+    check_resume(run, dataclasses.replace(unclipped, updates=10, budget_minutes=90.0), model, "ab" * 32)
+    with pytest.raises(P3BenchError, match="rollout_length 5 then, 1 now"):
+        check_resume(run, dataclasses.replace(unclipped, rollout_length=1), model, "ab" * 32)
+    with pytest.raises(P3BenchError, match="model hopper-random-0cfbca650bbb1094 then, other now"):
+        check_resume(run, unclipped, tmp_path / "other", "ab" * 32)
+    check_resume(run, unclipped, None, "ab" * 32)  # a model-free learner: the model is not compared
+    with pytest.raises(P3BenchError, match="dataset abababababab then, cdcdcdcdcdcd now"):
+        check_resume(run, unclipped, model, "cd" * 32)
+
+
 def test_a_run_on_a_capped_model_has_its_own_run_id():
     from p3bench.pipeline import learner_id
 

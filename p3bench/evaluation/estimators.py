@@ -11,6 +11,7 @@ members of the learner's own ensemble). A spec may override fields:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,6 +23,7 @@ from p3bench.evaluation.fqe import FQE_PRESETS, FQEConfig, critic_step_flops, fi
 from p3bench.evaluation.lstdq import LSTDQ_PRESETS, LSTDQConfig, lstdq_values
 from p3bench.evaluation.model_based import MODEL_BASED_PRESETS, ModelBasedConfig, model_based_values
 from p3bench.pools import BatchedActor
+from p3bench.runs import config_differences
 from p3bench.tasks import unknown_name_error
 
 #: name -> (family, preset config)
@@ -108,6 +110,38 @@ def parse_estimator(spec: str) -> Estimator:
                 f"{key}={value!r} in {spec!r} is not a number.", "e.g. features=2048."
             ) from None
     return Estimator(spec, family, dataclasses.replace(config, **overrides))
+
+
+def _spec_text(value: Any) -> str:
+    """A config value as a spec writes it (``gamma=1``, ``clip_observations=false``, ``hidden_sizes=64x64``)."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if value is None:
+        return "none"
+    if isinstance(value, list | tuple):
+        return "x".join(str(part) for part in value)
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def canonical_spec(spec: str, stored_config: Mapping[str, Any] | None = None) -> str:
+    """One name for one computation: the estimator's name and each field where its config differs from that
+    name's preset, in the config's field order (``model-heldout:gamma=1,horizon=1000``).
+
+    With ``stored_config`` (an estimate's stored ``config``), the label says what was computed: a field the
+    estimate predates reads as it ran then (:func:`~p3bench.runs.config_differences`), so a model estimate
+    stored before the observation clip is ``...,clip_observations=false``, never the clipped spec's name.
+    An unknown name is returned as it is.
+    """
+    name = spec.partition(":")[0]
+    if name not in ESTIMATORS:
+        return spec
+    preset = ESTIMATORS[name][1]
+    config = (
+        dict(stored_config) if stored_config is not None else dataclasses.asdict(parse_estimator(spec).config)
+    )
+    differences = config_differences(config, preset)
+    fields = [f"{key}={_spec_text(value)}" for key, (value, _) in differences.items() if value is not None]
+    return name + (":" + ",".join(fields) if fields else "")
 
 
 def estimate_values(

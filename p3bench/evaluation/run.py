@@ -51,7 +51,7 @@ from p3bench.evaluation.model_based import ensemble_directory
 from p3bench.evaluation.real_env import RealEvaluation, episode_seeds, evaluate_in_real_env
 from p3bench.evaluation.selection import held_out_selection, offline_selection, online_selection
 from p3bench.pools import FLAT_MLP_WEIGHTS, MODULE_WEIGHTS, POOL_FILE, load_pool_actor
-from p3bench.runs import RUN_RECORD, read_record
+from p3bench.runs import RUN_RECORD, config_differences, read_record
 from p3bench.snapshots import SNAPSHOT_DIRECTORY
 from p3bench.tasks import get_task
 
@@ -179,24 +179,11 @@ def _check_own_ensemble(
             )
 
 
-#: Config fields whose behaviour before they existed is not their default: a stored estimate without the field
-#: computed this value (model rollouts clipped nothing before session 28), so it is not reused for the default.
-PREDATED_BEHAVIOUR: dict[str, Any] = {"clip_observations": False}
-
-
 def _same_estimate(kept: dict[str, Any], estimator: Estimator, dataset: OfflineDataset, seed: int) -> bool:
-    """A stored estimate is what this estimator would compute now: the same config, finite values, and for a
-    model-based one the same ensemble (a preset's meaning can change, e.g. its holdout). A config field that
-    the stored estimate predates counts as its default, which keeps the behaviour from before the field, except
-    those of :data:`PREDATED_BEHAVIOUR`, whose earlier behaviour differs from their default."""
-    defaults = {
-        field.name: field.default
-        for field in dataclasses.fields(estimator.config)
-        if field.default is not dataclasses.MISSING
-    }
-    defaults.update({k: v for k, v in PREDATED_BEHAVIOUR.items() if k in defaults})
-    stored = {**as_json_values(defaults), **(kept.get("config") or {})}
-    if stored != as_json_values(dataclasses.asdict(estimator.config)) or None in kept.get("values", [None]):
+    """A stored estimate is what this estimator would compute now: the same config
+    (:func:`~p3bench.runs.config_differences`), finite values, and for a model-based one the same ensemble (a
+    preset's meaning can change, e.g. its holdout)."""
+    if config_differences(kept.get("config") or {}, estimator.config) or None in kept.get("values", [None]):
         return False
     if estimator.family == "model":
         return kept.get("model_directory") == str(ensemble_directory(dataset, estimator.config, seed))

@@ -32,6 +32,7 @@ import pandas as pd
 
 from p3bench.baselines.config import CONFIG_CLASSES, GRID_FIELDS, default_candidate, published_updates
 from p3bench.errors import P3BenchError
+from p3bench.evaluation.estimators import canonical_spec
 from p3bench.report.results import (
     ALGORITHM_NAMES,
     BASELINE_ORDER,
@@ -59,10 +60,29 @@ def estimator_selection(spec: str) -> str:
     return f"offline pick ({spec})"
 
 
-def selection_key(selection: str) -> str:
-    """Where ``selection``'s record lives in ``evaluation.json``'s ``selections``."""
+def _estimator_keys(result: RunResult) -> dict[str, str]:
+    """Each further estimator's rule label -> its key in ``selections``. The label is the estimate's canonical
+    spec (:func:`~p3bench.evaluation.estimators.canonical_spec`) from its stored config, so that two runs'
+    rows share a label only when they computed the same thing (a model estimate stored before the observation
+    clip is ``...,clip_observations=false``, whatever spec it was asked for by)."""
+    evaluation = result.evaluation
+    stored = evaluation.get("offline") or {}
+    labels: dict[str, str] = {}
+    for key in evaluation.get("selections") or {}:
+        if key.startswith(ESTIMATOR_PREFIX):
+            spec = key[len(ESTIMATOR_PREFIX) :]
+            config = (stored.get(spec) or {}).get("config")
+            labels.setdefault(estimator_selection(canonical_spec(spec, config)), key)
+    return labels
+
+
+def selection_key(selection: str, result: RunResult | None = None) -> str:
+    """Where ``selection``'s record lives in ``evaluation.json``'s ``selections`` (a further estimator's: in
+    ``result``'s evaluation, by its label)."""
     if selection in SELECTION_KEYS:
         return SELECTION_KEYS[selection]
+    if result is not None and selection in (keys := _estimator_keys(result)):
+        return keys[selection]
     if selection.startswith("offline pick (") and selection.endswith(")"):
         return ESTIMATOR_PREFIX + selection[len("offline pick (") : -1]
     raise KeyError(selection)
@@ -78,10 +98,7 @@ def selection_rank(selection: str) -> tuple[int, str]:
 
 def estimator_selections(result: RunResult) -> list[str]:
     """The rule labels of the further offline estimators a run's evaluation holds, by name."""
-    keys = (result.evaluation.get("selections") or {}).keys()
-    return sorted(
-        estimator_selection(key[len(ESTIMATOR_PREFIX) :]) for key in keys if key.startswith(ESTIMATOR_PREFIX)
-    )
+    return sorted(_estimator_keys(result))
 
 
 #: The matrices of Table 1's Markdown, one per rule, the headline first.
@@ -163,7 +180,7 @@ def selected_score(result: RunResult, selection: str) -> SelectedScore | None:
             return None
         policy = evaluation["policies"][index]
         return SelectedScore(DEFAULT_CONFIG, index, float(policy["score_mean"]), list(policy["scores"]), 0)
-    chosen = selections.get(selection_key(selection))
+    chosen = selections.get(selection_key(selection, result))
     if chosen is None:
         return None
     scores = evaluation["policies"][chosen["policy"]]["scores"]
@@ -469,9 +486,10 @@ def selector_label(result: RunResult, selection: str) -> str | None:
         return f"FQE {sizes}, {config.get('steps')} steps" + (f", {wall:.0f} s" if wall is not None else "")
     if selection in SELECTION_KEYS or selection == DEFAULT_CONFIG:
         return None
-    key = selection_key(selection)
+    key = selection_key(selection, result)
     wall = walls.get(key)
-    return key[len(ESTIMATOR_PREFIX) :] + (f", {wall:.0f} s" if wall is not None else "")
+    label = selection[len("offline pick (") : -1]
+    return label + (f", {wall:.0f} s" if wall is not None else "")
 
 
 def provenance(row: TableRow) -> dict[str, Any]:
