@@ -1284,7 +1284,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="X",
         help="baselines: each candidate gets X (default 1: compute-matched) times the learner wall clock of "
-        "P3's run on the same dataset, preset, size and seed (run it first); X != 1 names the run ...-p3xX",
+        "P3's run on the same dataset, preset, size, seed and clip setting (run it first); X != 1 names the run "
+        "...-p3xX",
     )
     run.add_argument(
         "--ablation",

@@ -111,7 +111,7 @@ def run_learner(
     if resume:  # before the model stage, which may train for hours
         config = learner_config(algorithm, dataset_name, data.env, preset, overrides)
         model_directory = model_input.directory if needs_model(algorithm) else None
-        check_resume(directory, config, model_directory, data.dataset.content_hash())
+        check_resume(directory, config, model_directory, data.dataset.content_hash(), data.env)
     model = model_stage(model_input)
     return learner_stage(
         LearnerInput(

@@ -36,6 +36,7 @@ from p3bench.data.dataset import OfflineDataset
 from p3bench.data.names import parse_dataset_name
 from p3bench.data.registry import dataset_path, load_dataset
 from p3bench.dynamics.config import get_preset
+from p3bench.dynamics.termination import inert_fields
 from p3bench.dynamics.training import (
     METADATA_FILE,
     MODEL_FILE,
@@ -71,9 +72,10 @@ PRESET_DATASET_SIZE: dict[str, int | None] = {"paper": None, "quick": 50_000}
 #: The pool weights of each pool kind (``pool.json``'s ``kind``).
 POOL_WEIGHTS = {"flat_mlp": "pool.pt", "modules": MODULE_WEIGHTS}
 SELECTION_RULES = ("fqe", "held_out", "online")
-#: Learner config fields a resume may change: the budget (continue with more updates or minutes) and how often
-#: it saves. Any other difference would mix two configs in one run.
-RESUMABLE_FIELDS = ("updates", "budget_minutes", "checkpoint_every")
+#: Learner config fields a resume may change: the budget (continue with more or fewer updates or minutes, and
+#: where the minutes came from: P3's wall-clock multiple) and how often it saves. Any other difference would mix
+#: two configs in one run.
+RESUMABLE_FIELDS = ("updates", "budget_minutes", "budget_p3_multiple", "checkpoint_every")
 #: The selection stage's file beside a single run (a sweep writes one per cell under its results).
 SELECTION_FILE = "selection.json"
 #: The budget unit each baseline records.
@@ -394,12 +396,17 @@ def _dataset_record(data: DataOutput) -> dict[str, Any]:
 
 
 def check_resume(
-    directory: Path, config: Any, model_directory: Path | None, dataset_hash: str | None = None
+    directory: Path,
+    config: Any,
+    model_directory: Path | None,
+    dataset_hash: str | None = None,
+    env: str | None = None,
 ) -> None:
     """Refuse to resume a checkpoint made under another learner config, model or dataset than this run's.
 
     The record written when the checkpoint's run started says what it ran with; a field it predates counts as
-    its behaviour then (:func:`~p3bench.runs.config_differences`), and :data:`RESUMABLE_FIELDS` may change.
+    its behaviour then (:func:`~p3bench.runs.config_differences`), and :data:`RESUMABLE_FIELDS` may change, and
+    so may a field that changes nothing on ``env`` (:func:`~p3bench.dynamics.termination.inert_fields`).
     Nothing to check when the run has no checkpoint or no record.
 
     :param model_directory: the ensemble this run would use (``None``: a model-free learner, not compared).
@@ -408,7 +415,8 @@ def check_resume(
     if not (directory / "checkpoint.pt").exists() or not (directory / RUN_RECORD).exists():
         return
     record = read_record(directory)
-    differences = config_differences(record.get("config") or {}, config, ignore=RESUMABLE_FIELDS)
+    ignore = (*RESUMABLE_FIELDS, *inert_fields(env))
+    differences = config_differences(record.get("config") or {}, config, ignore=ignore)
     problems = [f"{key} {then!r} then, {now!r} now" for key, (then, now) in differences.items()]
     recorded_model = (record.get("model") or {}).get("directory")
     if model_directory is not None and recorded_model and Path(recorded_model).name != model_directory.name:
@@ -417,9 +425,15 @@ def check_resume(
     if dataset_hash is not None and recorded_data and recorded_data != dataset_hash:
         problems.append(f"dataset {recorded_data[:12]} then, {dataset_hash[:12]} now")
     if problems:
+        # a run that predates the clip ran unclipped, which is the -no-clip run id now
+        unclipped = differences.get("clip_observations") == (False, True)
         raise P3BenchError(
             f"Run {directory.name}'s checkpoint was made under other settings: {'; '.join(problems)}.",
-            "resume it with the settings it started with, or move that directory aside to start afresh.",
+            "it ran without the observation clip: rename that directory to the run id --no-clip-observations "
+            "gives (with -no-clip, before any -model- part) and resume with that flag, or move it aside to start "
+            "afresh."
+            if unclipped
+            else "resume it with the settings it started with, or move that directory aside to start afresh.",
         )
 
 
@@ -431,7 +445,7 @@ def learner_stage(spec: LearnerInput) -> RunOutcome:
     if spec.resume:
         trained = spec.model.trained
         model_directory = trained.directory if trained is not None and needs_model(spec.algorithm) else None
-        check_resume(directory, config, model_directory, dataset_record["content_hash"])
+        check_resume(directory, config, model_directory, dataset_record["content_hash"], spec.data.env)
     directory.mkdir(parents=True, exist_ok=True)
     record = start_record(
         directory,

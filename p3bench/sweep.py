@@ -58,10 +58,12 @@ from p3bench.pipeline import (
     LearnerInput,
     ModelInput,
     SelectionInput,
+    check_resume,
     data_done,
     data_stage,
     evaluation_done,
     evaluation_stage,
+    learner_config,
     learner_done,
     learner_id,
     learner_stage,
@@ -258,6 +260,16 @@ def _run_stages(
         overrides=dict(spec.model_overrides),
         progress=False,
     )
+    unfinished = [a for a in todo if (run_directory(identifiers[a]) / "checkpoint.pt").exists()]
+    dataset_hash = data.dataset.content_hash() if unfinished else None
+    for algorithm in unfinished:  # a checkpoint of other settings is refused before the model stage trains
+        directory = run_directory(identifiers[algorithm])
+        if not learner_done(directory):
+            config = learner_config(
+                algorithm, spec.dataset, data.env, spec.preset, spec.learner_overrides(algorithm)
+            )
+            ensemble = model_input.directory if needs_model(algorithm) else None
+            check_resume(directory, config, ensemble, dataset_hash, data.env)
     start = _timed("model", report)
     cached = model_done(model_input)
     model = model_stage(model_input)

@@ -267,6 +267,10 @@ def test_an_estimator_row_is_named_by_what_it_computed_not_by_the_spec_it_was_as
     assert rows[unclipped_rule]["seeds"] == "0" and rows[clipped_rule]["seeds"] == "1"
     assert rows[clipped_rule]["selector"] == "model-heldout:gamma=1,horizon=1000, 12 s"
     assert canonical_spec("lstdq-quick") == "lstdq-quick" and canonical_spec("nonsense:x=1") == "nonsense:x=1"
+    assert canonical_spec("model:gamma=0.9999999") == "model:gamma=0.9999999"  # never rounded into gamma=1
+    # on halfcheetah, which clips nothing, the old and the clipped estimate are one computation and one name
+    assert canonical_spec(spec, old, env="halfcheetah") == canonical_spec(spec, clipped, env="halfcheetah")
+    assert canonical_spec(spec, old, env="halfcheetah") == "model-heldout:gamma=1,horizon=1000"
     assert (
         canonical_spec("fqe-quick:steps=500,hidden_sizes=32x32") == "fqe-quick:hidden_sizes=32x32,steps=500"
     )

@@ -240,6 +240,14 @@ def test_a_checkpoint_resumes_only_under_the_config_model_and_data_it_started_wi
     with pytest.raises(P3BenchError, match="model hopper-random-0cfbca650bbb1094 then, other now"):
         check_resume(run, unclipped, tmp_path / "other", "ab" * 32)
     check_resume(run, unclipped, None, "ab" * 32)  # a model-free learner: the model is not compared
+    check_resume(
+        run, dataclasses.replace(unclipped, budget_p3_multiple=1.0), model, "ab" * 32
+    )  # minutes' source
+    check_resume(run, config, model, "ab" * 32, env="halfcheetah")  # the clip changes nothing there
+    with pytest.raises(
+        P3BenchError, match="rename that directory to the run id --no-clip-observations gives"
+    ):
+        check_resume(run, config, model, "ab" * 32, env="hopper")
     with pytest.raises(P3BenchError, match="dataset abababababab then, cdcdcdcdcdcd now"):
         check_resume(run, unclipped, model, "cd" * 32)
 

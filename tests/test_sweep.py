@@ -201,6 +201,29 @@ def test_each_stage_is_skipped_when_its_files_are_intact_and_redone_when_not(tmp
     assert data_stage(data_input).dataset.content_hash() == data.dataset.content_hash()
 
 
+def test_a_chain_refuses_a_checkpoint_of_other_settings_before_its_model_stage():
+    """A learner checkpoint made under another config fails the cell with the difference named, and no model
+    is trained for it (the model stage comes after the check)."""
+    from p3bench.common.files import write_json
+    from p3bench.runs import run_directory
+    from p3bench.sweep import ChainSpec, run_chain
+
+    spec = ChainSpec(
+        "hopper-random", 0, ("p3",), size=600, overrides={"p3": TINY}, model_overrides={"max_epochs": 1}
+    )
+    directory = run_directory(spec.run_ids()["p3"])
+    directory.mkdir(parents=True)
+    from p3bench.p3.config import p3_config
+
+    started = p3_config("hopper", "quick", **{**TINY, "perturbations": 99}).as_dict()
+    write_json(directory / "run.json", {"config": started, "status": "interrupted"})
+    (directory / "checkpoint.pt").write_bytes(b"")
+    result = run_chain(spec)
+    assert not result.finished and "other settings: perturbations 99 then, 2 now" in result.error
+    assert [name for name, _, _ in result.stages] == ["data"]
+    assert not (Path(os.environ["P3BENCH_HOME"]) / "models").exists()
+
+
 # --- the local executor ------------------------------------------------------------------------------------
 
 

@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 import torch
 
+from p3bench.errors import P3BenchError
 from p3bench.tasks import get_task
 
 TerminationFunction = Callable[[torch.Tensor], torch.Tensor]
@@ -63,6 +64,16 @@ def termination_function(task: str) -> TerminationFunction:
     :raises P3BenchError: for an unknown task, listing the valid names.
     """
     return TERMINATION_FUNCTIONS[get_task(task).name]
+
+
+def inert_fields(task: str | None) -> tuple[str, ...]:
+    """Config fields that change nothing on ``task``: ``clip_observations`` where the environment clips no
+    observation (halfcheetah), so that a config comparison (a resume, a stored estimate, a report row's name)
+    does not split identical computations on them. ``()`` for an unknown or absent task (compare everything)."""
+    try:
+        return ("clip_observations",) if task is not None and clip_function(task) is None else ()
+    except P3BenchError:
+        return ()
 
 
 def clip_function(task: str) -> ClipFunction | None:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from p3bench.data.dataset import OfflineDataset
+from p3bench.dynamics.termination import inert_fields
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.fqe import FQE_PRESETS, FQEConfig, critic_step_flops, fitted_q_evaluation
 from p3bench.evaluation.lstdq import LSTDQ_PRESETS, LSTDQConfig, lstdq_values
@@ -120,17 +121,20 @@ def _spec_text(value: Any) -> str:
         return "none"
     if isinstance(value, list | tuple):
         return "x".join(str(part) for part in value)
-    return f"{value:g}" if isinstance(value, float) else str(value)
+    if isinstance(value, float):  # exact: two values never share a name (repr round-trips), 1.0 reads 1
+        return str(int(value)) if value.is_integer() else repr(value)
+    return str(value)
 
 
-def canonical_spec(spec: str, stored_config: Mapping[str, Any] | None = None) -> str:
+def canonical_spec(spec: str, stored_config: Mapping[str, Any] | None = None, env: str | None = None) -> str:
     """One name for one computation: the estimator's name and each field where its config differs from that
     name's preset, in the config's field order (``model-heldout:gamma=1,horizon=1000``).
 
     With ``stored_config`` (an estimate's stored ``config``), the label says what was computed: a field the
     estimate predates reads as it ran then (:func:`~p3bench.runs.config_differences`), so a model estimate
-    stored before the observation clip is ``...,clip_observations=false``, never the clipped spec's name.
-    An unknown name is returned as it is.
+    stored before the observation clip is ``...,clip_observations=false``, never the clipped spec's name. On
+    ``env``, a field that changes nothing there is left out (:func:`~p3bench.dynamics.termination.inert_fields`:
+    the clip on halfcheetah). An unknown name is returned as it is.
     """
     name = spec.partition(":")[0]
     if name not in ESTIMATORS:
@@ -139,8 +143,8 @@ def canonical_spec(spec: str, stored_config: Mapping[str, Any] | None = None) ->
     config = (
         dict(stored_config) if stored_config is not None else dataclasses.asdict(parse_estimator(spec).config)
     )
-    differences = config_differences(config, preset)
-    fields = [f"{key}={_spec_text(value)}" for key, (value, _) in differences.items() if value is not None]
+    differences = config_differences(config, preset, ignore=inert_fields(env))
+    fields = [f"{key}={_spec_text(value)}" for key, (value, _) in differences.items()]
     return name + (":" + ",".join(fields) if fields else "")
 
 

@@ -29,6 +29,7 @@ from p3bench.common.files import as_json_values, read_json, write_json
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.names import parse_dataset_name
 from p3bench.data.registry import dataset_path, load_dataset
+from p3bench.dynamics.termination import inert_fields
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.curves import (
     CURVES_FILE,
@@ -179,11 +180,15 @@ def _check_own_ensemble(
             )
 
 
-def _same_estimate(kept: dict[str, Any], estimator: Estimator, dataset: OfflineDataset, seed: int) -> bool:
+def _same_estimate(
+    kept: dict[str, Any], estimator: Estimator, dataset: OfflineDataset, seed: int, env: str | None = None
+) -> bool:
     """A stored estimate is what this estimator would compute now: the same config
-    (:func:`~p3bench.runs.config_differences`), finite values, and for a model-based one the same ensemble (a
-    preset's meaning can change, e.g. its holdout)."""
-    if config_differences(kept.get("config") or {}, estimator.config) or None in kept.get("values", [None]):
+    (:func:`~p3bench.runs.config_differences`; on ``env``, fields that change nothing there are not compared:
+    :func:`~p3bench.dynamics.termination.inert_fields`), finite values, and for a model-based one the same
+    ensemble (a preset's meaning can change, e.g. its holdout)."""
+    differences = config_differences(kept.get("config") or {}, estimator.config, ignore=inert_fields(env))
+    if differences or None in kept.get("values", [None]):
         return False
     if estimator.family == "model":
         return kept.get("model_directory") == str(ensemble_directory(dataset, estimator.config, seed))
@@ -432,7 +437,7 @@ def evaluate_run(
     offline: dict[str, Any] = {}
     for estimator in extra:
         kept = previous.offline.get(estimator.spec) if previous is not None else None
-        if kept is not None and _same_estimate(kept, estimator, dataset, seed):
+        if kept is not None and _same_estimate(kept, estimator, dataset, seed, task.name):
             entry, values = dict(kept), _nan_for_none(kept["values"])
             reused["offline"].append(estimator.spec)
         else:

@@ -64,7 +64,7 @@ def _estimator_keys(result: RunResult) -> dict[str, str]:
     """Each further estimator's rule label -> its key in ``selections``. The label is the estimate's canonical
     spec (:func:`~p3bench.evaluation.estimators.canonical_spec`) from its stored config, so that two runs'
     rows share a label only when they computed the same thing (a model estimate stored before the observation
-    clip is ``...,clip_observations=false``, whatever spec it was asked for by)."""
+    clip is ``...,clip_observations=false`` on hopper and walker2d, whatever spec it was asked for by)."""
     evaluation = result.evaluation
     stored = evaluation.get("offline") or {}
     labels: dict[str, str] = {}
@@ -72,7 +72,8 @@ def _estimator_keys(result: RunResult) -> dict[str, str]:
         if key.startswith(ESTIMATOR_PREFIX):
             spec = key[len(ESTIMATOR_PREFIX) :]
             config = (stored.get(spec) or {}).get("config")
-            labels.setdefault(estimator_selection(canonical_spec(spec, config)), key)
+            label = canonical_spec(spec, config, evaluation.get("env"))
+            labels.setdefault(estimator_selection(label), key)
     return labels
 
 
