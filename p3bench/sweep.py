@@ -392,7 +392,15 @@ class CellPlan:
     @property
     def measured_seconds(self) -> float:
         """The estimated seconds of the stages still to run that have a measurement."""
-        return sum(self.estimates[stage].seconds or 0.0 for stage in self.todo)
+        return sum(self.stage_seconds().values())
+
+    def stage_seconds(self) -> dict[str, float]:
+        """:attr:`measured_seconds` by kind of stage: ``data``, ``model``, ``learners``, ``evaluations``."""
+        kinds = {"data": 0.0, "model": 0.0, "learners": 0.0, "evaluations": 0.0}
+        for stage in self.todo:
+            kind = stage if stage in ("data", "model") else stage.split()[-1] + "s"
+            kinds[kind] += self.estimates[stage].seconds or 0.0
+        return kinds
 
 
 def _stored_records(directories: Sequence[Path]) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
@@ -424,20 +432,29 @@ class Rates:
     transition, scaled to the dataset's size.
     """
 
-    def __init__(self, directories: Sequence[Path], gemm_gflops: float | None = None) -> None:
+    def __init__(
+        self, directories: Sequence[Path], gemm_gflops: float | None = None, cpu: str | None = None
+    ) -> None:
         """:param gemm_gflops: this machine's one-thread GEMM speed (default: measured, about 20 ms); a record
-        that states its machine's speed has its seconds rescaled by the ratio, one that does not is taken as
-        measured here (:meth:`speed_note` says how many were rescaled)."""
+        from another CPU model that states its machine's speed has its seconds rescaled by the ratio, one from
+        this CPU model or with no speed is taken as measured here (:meth:`speed_note` says how many were
+        rescaled).
+        :param cpu: this machine's CPU model (default: :func:`~p3bench.common.provenance.cpu_name`)."""
         self.records = _stored_records(directories)
         self.gemm_gflops = gemm_gflops if gemm_gflops is not None else provenance.gemm_gflops()
+        self.cpu = cpu if cpu is not None else provenance.cpu_name()
 
     def _speed_ratio(self, *holders: Mapping[str, Any]) -> float | None:
         """Seconds there x this = seconds here: the recorded machine's GEMM speed over this one's (the first
-        holder that records one: a model's own record, then its run's); ``None`` when none records it."""
+        holder that records one: a model's own record, then its run's); 1 for a record of this CPU model, whose
+        GEMM speed differs from this one's only by the load at the two moments (measured: 38-96 GFLOP/s on one
+        AMD EPYC beside 0-2 busy processes), so its seconds carry over as they are; ``None`` when none records
+        a speed."""
         for holder in holders:
-            speed = (holder.get("machine") or {}).get("gemm_gflops_1_thread")
+            machine = holder.get("machine") or {}
+            speed = machine.get("gemm_gflops_1_thread")
             if speed:
-                return float(speed) / self.gemm_gflops
+                return 1.0 if machine.get("cpu") == self.cpu else float(speed) / self.gemm_gflops
         return None
 
     def _rescaled(self, values: list[tuple[float, float | None]], source: str) -> Estimate:
@@ -447,17 +464,23 @@ class Rates:
     def speed_note(self) -> str:
         """One line: how many stored records were rescaled to this machine's speed, and by how much."""
         ratios = [self._speed_ratio(record) for record, _ in self.records]
-        known = [ratio for ratio in ratios if ratio is not None]
+        same = sum((record.get("machine") or {}).get("cpu") == self.cpu for record, _ in self.records)
+        other = [
+            ratio
+            for ratio, (record, _) in zip(ratios, self.records, strict=True)
+            if ratio is not None and (record.get("machine") or {}).get("cpu") != self.cpu
+        ]
         note = (
-            f"machine: {len(known)} of {len(ratios)} stored run(s) record their machine's GEMM speed and are "
-            f"rescaled to this one's ({self.gemm_gflops:.0f} GFLOP/s on one thread)"
+            f"machine: {len(other)} of {len(ratios)} stored run(s) record another CPU's GEMM speed and are "
+            f"rescaled to this one's ({self.gemm_gflops:.0f} GFLOP/s on one thread now)"
         )
-        if known:
-            note += f"; they ran at x{_mean(known):.2f} of it"
-        if len(known) < len(ratios):
-            note += (
-                "; the others' seconds are taken as measured here (records before session 23 state no speed)"
-            )
+        if other:
+            note += f"; they ran at x{_mean(other):.2f} of it"
+        if same:
+            note += f"; {same} ran on this CPU model ({self.cpu}) and are taken as measured"
+        unknown = len(ratios) - len(other) - same
+        if unknown:
+            note += f"; {unknown} state no speed and are taken as measured (records before session 23)"
         return note
 
     def _matching(self, algorithm: str, preset: str) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
@@ -733,8 +756,11 @@ def print_plan(
         f"results under {config.results}",
         file=stream,
     )
-    rows = [["cell", "state", "cached", "core-h", "not measured (not in core-h)"]]
+    rows = [
+        ["cell", "state", "cached", "core-h", "model", "learners", "evals", "not measured (not in core-h)"]
+    ]
     total = 0.0
+    by_kind = {"model": 0.0, "learners": 0.0, "evaluations": 0.0}
     sources: dict[str, dict[str, list[str]]] = {}
     for plan in plans:
         todo, seconds = plan.todo, plan.measured_seconds
@@ -743,18 +769,23 @@ def print_plan(
             source = plan.estimates[stage].source
             sources.setdefault(stage, {}).setdefault(source, []).append(plan.spec.cell)
         cached = [stage for stage, value in plan.cached.items() if value]
+        kinds = plan.stage_seconds()
+        for kind in by_kind:
+            by_kind[kind] += kinds[kind]
         rows.append(
             [
                 plan.spec.cell,
                 "done" if plan.done else f"{len(todo)} stage(s) to run",
                 "everything" if not todo else ", ".join(cached) or "nothing",
                 f"{seconds / 3600:.2f}",
+                *(f"{kinds[kind] / 3600:.2f}" for kind in by_kind),
                 ", ".join(plan.unmeasured),
             ]
         )
     print(_table(rows), file=stream)
     print(
-        f"estimate: {total / 3600:.2f} core-hours for the measured stages (1 torch thread per chain)",
+        f"estimate: {total / 3600:.2f} core-hours for the measured stages (1 torch thread per chain): "
+        + ", ".join(f"{kind} {seconds / 3600:.2f}" for kind, seconds in by_kind.items()),
         file=stream,
     )
     for stage, by_source in sources.items():

@@ -388,13 +388,19 @@ def test_the_plan_shows_cells_cache_and_core_hours_from_stored_records(monkeypat
         assert cell in plan
     total = float(plan.split("estimate: ")[1].split()[0])
     assert total > 1.0  # the paper-preset learners of the stored runs take tens of minutes each
+    # the total by kind of stage, and each cell's row splits its core-hours the same way
+    kinds = re.search(r"model ([\d.]+), learners ([\d.]+), evaluations ([\d.]+)", plan)
+    assert kinds is not None and abs(sum(map(float, kinds.groups())) - total) < 0.05, plan
+    row = next(line.split() for line in plan.splitlines() if line.startswith("hopper-random-s0"))
+    numbers = [float(value) for value in row if re.fullmatch(r"\d+\.\d\d", value)]
+    assert len(numbers) == 4 and abs(sum(numbers[1:]) - numbers[0]) < 0.02, row
     assert "p3 learner: measured on this dataset (" in plan  # hopper-random's stored runs
     # the sweep trains to early stopping: its model cost comes from the stored early-stopped models
     # (reports/issue15/runs: hopper-random's, halfcheetah-medium-replay's, ...), not from the epoch-capped ones
     stored = re.search(r"model: scaled by size from (\d+) early-stopped model\(s\)", plan)
     assert stored is not None and int(stored.group(1)) >= 1, plan
     assert "measured on other datasets" in plan  # walker2d-medium has no stored P3 run
-    assert "stored run(s) record their machine's GEMM speed" in plan  # how seconds from other CPUs carry over
+    assert "stored run(s) record another CPU's GEMM speed" in plan  # how seconds from other CPUs carry over
     # each baseline candidate gets P3's wall clock: a grid of 3 costs (at most) 3 P3 learners
     assert "td3bc learner: at most 3 candidate(s) x 1 x P3's learner" in plan
     assert "bc learner: at most 1 candidate(s) x 1 x P3's learner" in plan and "data: no measurement" in plan
@@ -490,28 +496,36 @@ def test_model_cost_comes_from_early_stopped_models_and_capped_ones_are_a_floor(
 
 def test_measured_seconds_are_rescaled_by_the_recorded_machine_speed():
     """Seconds measured on another CPU carry over as a ratio of GEMM speeds (the machines vary here): a run
-    from a machine twice as fast as this one costs twice its seconds here; a record with no machine speed is
-    taken as it is, and the plan says how many were rescaled."""
+    from a machine twice as fast as this one costs twice its seconds here; a record of this CPU model (whose
+    GEMM speed differs only by the load of the moment) or with no machine speed is taken as it is, and the plan
+    says how many were rescaled."""
     from p3bench.sweep import Rates
 
-    def record(seconds: float, gemm: float | None, model_gemm: float | None = None) -> tuple[dict, None]:
-        machine = {"gemm_gflops_1_thread": gemm} if gemm else {}
+    def record(
+        seconds: float, gemm: float | None, model_gemm: float | None = None, cpu: str = "Other CPU"
+    ) -> tuple[dict, None]:
+        machine = {"gemm_gflops_1_thread": gemm, "cpu": cpu} if gemm else {}
         model = {"directory": f"m{seconds}", "wall_time_s": seconds, "stopped_by": "early_stopping"}
         if model_gemm:
             model["machine"] = {"gemm_gflops_1_thread": model_gemm}
         run = {"algorithm": "p3", "preset": "paper", "dataset": {"name": "hopper-random", "size": 1000}}
         return {**run, "machine": machine, "model": model, "budget": {"learner_wall_seconds": seconds}}, None
 
-    rates = Rates([], gemm_gflops=50.0)
+    rates = Rates([], gemm_gflops=50.0, cpu="This CPU")
     rates.records = [record(100.0, 100.0)]
     learner = rates.learner("p3", "paper", "hopper-random", 1000)
     assert learner.seconds == pytest.approx(200.0)
     assert (
-        rates.speed_note().startswith("machine: 1 of 1 stored run(s)") and "x2.00 of it" in rates.speed_note()
+        rates.speed_note().startswith("machine: 1 of 1 stored run(s) record another CPU's")
+        and "x2.00 of it" in rates.speed_note()
     )
     rates.records.append(record(300.0, None))  # an old record: no machine speed, taken as measured here
     assert rates.learner("p3", "paper", "hopper-random", 1000).seconds == pytest.approx((200.0 + 300.0) / 2)
-    assert "1 of 2 stored run(s)" in rates.speed_note() and "taken as measured here" in rates.speed_note()
+    assert "1 of 2 stored run(s)" in rates.speed_note() and "1 state no speed" in rates.speed_note()
+    # this CPU model, measured while the machine was busier (GEMM 25 against 50 now): seconds as they are
+    rates.records = [record(400.0, 25.0, cpu="This CPU")]
+    assert rates.learner("p3", "paper", "hopper-random", 1000).seconds == pytest.approx(400.0)
+    assert "1 ran on this CPU model (This CPU) and are taken as measured" in rates.speed_note()
     # a model states the machine that trained it, which may not be its run's: the model's own speed wins
     rates.records = [record(100.0, 100.0, model_gemm=25.0)]
     assert rates.model("paper", 2000).seconds == pytest.approx(100.0 * 2 * 0.5)
