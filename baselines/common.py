@@ -22,6 +22,7 @@ from torch import nn
 from tqdm import tqdm
 
 from p3bench.common.files import atomic_path
+from p3bench.common.sb3 import silence_logger
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.policies import BehaviorPolicy
 from p3bench.envs.rollouts import policy_returns
@@ -502,6 +503,7 @@ def train_sb3_sweep(
                 deadline is not None and clock.elapsed >= deadline
             ):
                 steps = member.steps_for(agent, member_updates)
+                silence_logger(agent)
                 agent.learn(steps, callback=callback, reset_num_timesteps=current is None)
             stopped_by = callback.stopped_by
             if stopped_by is None:

@@ -11,7 +11,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import pickle
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -247,7 +249,10 @@ def test_mopo_resume_continues_from_its_checkpoint(tmp_path):
     saved_updates = int(state["current"]["agent"].split("-")[-1].removesuffix(".zip"))
     assert saved_updates >= 20
     resumed_model = AnalyticModel(2, 1, reward)
+    temporary = Path(tempfile.gettempdir())
+    logs_before = set(temporary.glob("SB3-*"))
     trained = train_mopo(data, "halfcheetah", resumed_model, config, 0, "cpu", path, resume=True)
+    assert set(temporary.glob("SB3-*")) == logs_before  # SB3's logger leaves no /tmp/SB3-<time> folder
     policies, members = trained.policies, trained.members
     assert [member["lambda"] for member in members] == [0.1, 0.3] and len(policies) == 2
     assert [member["updates"] for member in members] == [60, 60]

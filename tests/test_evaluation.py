@@ -102,6 +102,16 @@ def test_online_and_held_out_selection_with_their_costs():
     assert offline.policy == 0 and offline.selection_real_steps == 0 and offline.return_mean == 10.0
     with pytest.raises(P3BenchError):
         held_out_selection(evaluation, selection_episodes=5)
+    # one candidate (BC): nothing to choose, so every rule takes it at 0 real steps, reported on all E episodes
+    single = replace(
+        evaluation,
+        returns=evaluation.returns[1:2],
+        lengths=evaluation.lengths[1:2],
+        terminated=evaluation.terminated[1:2],
+    )
+    for rule in (online_selection(single), held_out_selection(single, selection_episodes=2)):
+        assert rule.policy == 0 and rule.selection_real_steps == 0 and rule.selection_episodes == []
+        assert rule.report_episodes == [0, 1, 2, 3, 4] and rule.return_mean == 20.0
 
 
 def synthetic_dataset(terminal: bool, size: int = 1000, reward: float = 2.0) -> OfflineDataset:
@@ -522,3 +532,11 @@ def test_a_model_estimate_stored_before_the_observation_clip_is_not_reused_as_a_
     del old_config["clip_observations"]
     kept = {"config": old_config, "values": [1.0, 2.0]}
     assert not _same_estimate(kept, clipped, dataset=None, seed=0)  # refused on the config, before the model
+    # asked for by what it computed (any spelling), the same stored estimate is found; the clipped one is not
+    from p3bench.evaluation.run import _stored_estimate
+
+    stored = {"model-heldout:gamma=1,horizon=1000": kept}
+    unclipped = parse_estimator("model-heldout:horizon=1000,clip_observations=false,gamma=1")
+    assert _stored_estimate(stored, unclipped, "hopper") is kept
+    assert _stored_estimate(stored, clipped, "hopper") is kept  # its own spec: then refused on its config
+    assert _stored_estimate(stored, parse_estimator("model-heldout:gamma=1"), "hopper") is None

@@ -43,6 +43,7 @@ def write_run(
     model: dict | None = None,
     estimators: dict[str, int] | None = None,
     estimator_configs: dict[str, dict] | None = None,
+    machine: dict | None = None,
 ) -> Path:
     """A run directory with run.json, pool.json and evaluation.json of known per-episode scores ``[M][E]``
     (``entry_values``: per-policy entry fields; ``curves``: the snapshot rows of a curves.json;
@@ -75,6 +76,7 @@ def write_run(
                 **(budget or {}),
             },
             **({"model": model} if model is not None else {}),
+            **({"machine": machine} if machine is not None else {}),
         },
     )
     entries = [
@@ -302,6 +304,60 @@ def test_every_offline_estimator_is_a_rule_of_its_own_and_names_its_compute(tmp_
     assert "### Offline pick (lstdq-quick), 0 real steps to select" in markdown
 
 
+def test_every_row_says_whether_its_rollouts_clipped_and_when_a_second_bought_less(tmp_path: Path):
+    """The observation clip is a column (and a matrix mark), not a Table 2 variant; a baseline whose records
+    read a GEMM speed under half of P3's says so beside "matched"; one candidate costs no real steps."""
+    from p3bench.report.tables import UNCLIPPED_MARK, table_1_rows
+
+    runs = tmp_path / "runs"
+    unclipped = {**p3_config("hopper", "quick").as_dict(), "clip_observations": False}
+    write_run(
+        runs,
+        "p3-hopper-random-quick-s0",
+        [[1.0] * 4, [2.0] * 4],
+        config=unclipped,
+        machine={"gemm_gflops_1_thread": 90.0},
+    )
+    write_run(
+        runs,
+        "mopo-hopper-random-quick-s0",
+        [[1.0] * 4, [3.0] * 4],
+        algorithm="mopo",
+        config={"budget_scope": "candidate"},
+        machine={"gemm_gflops_1_thread": 40.0},
+    )
+    write_run(
+        runs,
+        "td3bc-hopper-random-quick-s0",
+        [[1.0] * 4, [3.0] * 4],
+        algorithm="td3bc",
+        config={},
+        machine={"gemm_gflops_1_thread": 80.0},
+    )
+    results, _ = collect_results([], runs)
+    rows = {(row.method, row.selection): row for row in table_1_rows(results)}
+    assert rows[("P3", OFFLINE)].wall_budget == "reference"  # still P3 itself, not an ablation of Table 2
+    assert rows[("MOPO", OFFLINE)].wall_budget == "matched; GEMM x0.44 of P3's"
+    assert rows[("TD3+BC", OFFLINE)].wall_budget == "matched"  # 80 against 90: within 1.5x, no note
+    write_report(results, tmp_path / "out")
+    csv_rows = {(row["method"], row["selection"]): row for row in _csv_rows(tmp_path / "out" / "table1.csv")}
+    # P3 unclipped by its config, MOPO by a record from before the field (it ran unclipped), TD3+BC: no rollouts
+    assert [csv_rows[(method, OFFLINE)]["model_rollouts"] for method in ("P3", "MOPO", "TD3+BC")] == [
+        "unclipped",
+        "unclipped",
+        "–",
+    ]
+    markdown = (tmp_path / "out" / "table1.md").read_text()
+    p3_mopo_td3bc = f"| 1.0 ± 0.0{UNCLIPPED_MARK} | 1.0 ± 0.0{UNCLIPPED_MARK} | 1.0 ± 0.0 |"
+    assert p3_mopo_td3bc in markdown
+    # a second P3 seed: its cell is over seeds, so the one-seed cells of the same matrix are marked
+    write_run(runs, "p3-hopper-random-quick-s1", [[1.0] * 4, [2.0] * 4], seed=1, config=unclipped)
+    results, _ = collect_results([], runs)
+    write_report(results, tmp_path / "again")
+    markdown = (tmp_path / "again" / "table1.md").read_text()
+    assert f"| 1.0 ± 0.0{UNCLIPPED_MARK} | 1.0 ± 0.0¹{UNCLIPPED_MARK} | 1.0 ± 0.0¹ |" in markdown
+
+
 def test_every_row_says_how_its_model_was_trained(tmp_path: Path):
     runs = tmp_path / "runs"
     stopped = {
@@ -423,7 +479,7 @@ def test_runs_on_generator_1_and_2_data_are_separate_labelled_rows(runs: Path, t
     assert (by_generator["1"]["n"], float(by_generator["2"]["score_mean"])) == ("3", 50.0)
     markdown = (tmp_path / "out" / "table1.md").read_text()
     assert "| hopper-random (50k, quick, generator 1) | 21.0 ± 9.4 |" in markdown
-    assert "| hopper-random (50k, quick, generator 2) | 50.0 ± 0.0 |" in markdown
+    assert "| hopper-random (50k, quick, generator 2) | 50.0 ± 0.0¹ |" in markdown  # one seed beside three
 
 
 def test_table_2_holds_p3_and_its_ablations(runs: Path, tmp_path: Path):

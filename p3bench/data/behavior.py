@@ -39,6 +39,7 @@ from tqdm import tqdm
 
 from p3bench import paths
 from p3bench.common.files import atomic_path, read_json, write_json
+from p3bench.common.sb3 import silence_logger
 from p3bench.data.policies import BehaviorPolicy, export_sb3_policy, file_sha256, load_policy, save_policy
 from p3bench.data.rollouts import evaluate_returns
 from p3bench.errors import P3BenchError
@@ -477,6 +478,7 @@ def train_behavior(
     with tqdm(
         total=config.total_steps, initial=int(model.num_timesteps), desc=f"behavior {env}", unit="step"
     ) as bar:
+        silence_logger(model)
         while model.num_timesteps < config.total_steps:
             chunk = min(config.checkpoint_interval, config.total_steps - model.num_timesteps)
             model.learn(total_timesteps=chunk, reset_num_timesteps=False, progress_bar=False)

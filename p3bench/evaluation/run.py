@@ -38,7 +38,7 @@ from p3bench.evaluation.curves import (
     evaluate_curves,
     has_snapshots,
 )
-from p3bench.evaluation.estimators import Estimator, check_estimators, estimate_values
+from p3bench.evaluation.estimators import Estimator, canonical_spec, check_estimators, estimate_values
 from p3bench.evaluation.fqe import FQEConfig, FQEResult, fitted_q_evaluation
 from p3bench.evaluation.fqe import fqe_config as preset_config
 from p3bench.evaluation.metrics import (
@@ -178,6 +178,19 @@ def _check_own_ensemble(
                 f"{Path(learned).name}.",
                 f"{hint}, or use model_seed_offset=1 for an ensemble of another seed.",
             )
+
+
+def _stored_estimate(stored: dict[str, Any], estimator: Estimator, env: str) -> dict[str, Any] | None:
+    """The stored estimate of the same computation as ``estimator``: under its own spec, else under any spec
+    with the same canonical name (:func:`~p3bench.evaluation.estimators.canonical_spec`: ``model-heldout`` of
+    a pre-clip evaluation is ``model-heldout:clip_observations=false`` asked for now)."""
+    if estimator.spec in stored:
+        return stored[estimator.spec]
+    wanted = canonical_spec(estimator.spec, None, env)
+    return next(
+        (entry for spec, entry in stored.items() if canonical_spec(spec, entry.get("config"), env) == wanted),
+        None,
+    )
 
 
 def _same_estimate(
@@ -436,7 +449,7 @@ def evaluate_run(
     }
     offline: dict[str, Any] = {}
     for estimator in extra:
-        kept = previous.offline.get(estimator.spec) if previous is not None else None
+        kept = _stored_estimate(previous.offline, estimator, task.name) if previous is not None else None
         if kept is not None and _same_estimate(kept, estimator, dataset, seed, task.name):
             entry, values = dict(kept), _nan_for_none(kept["values"])
             reused["offline"].append(estimator.spec)

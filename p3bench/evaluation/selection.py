@@ -74,15 +74,27 @@ def _report(
     )
 
 
+def _only_candidate(evaluation: RealEvaluation, method: str) -> Selection | None:
+    """A set of one candidate has nothing to choose: its only policy, reported on all E episodes, at 0 real
+    steps to select (so that BC is not charged for a choice it does not make); ``None`` for two or more."""
+    if evaluation.returns.shape[0] != 1:
+        return None
+    return _report(evaluation, method, 0, [], list(range(evaluation.returns.shape[1])), 0)
+
+
 def online_selection(evaluation: RealEvaluation) -> Selection:
-    """The policy with the best mean real return over all E episodes, reported on those same episodes."""
+    """The policy with the best mean real return over all E episodes, reported on those same episodes (one
+    candidate: :func:`_only_candidate`)."""
+    if (only := _only_candidate(evaluation, "online")) is not None:
+        return only
     policy = int(np.argmax(evaluation.returns.mean(1)))
     episodes = list(range(evaluation.returns.shape[1]))
     return _report(evaluation, "online", policy, episodes, episodes, evaluation.real_steps)
 
 
 def held_out_selection(evaluation: RealEvaluation, selection_episodes: int) -> Selection:
-    """Choose on episodes ``0..K-1`` of every policy; report on the chosen policy's episodes ``K..E-1``.
+    """Choose on episodes ``0..K-1`` of every policy; report on the chosen policy's episodes ``K..E-1`` (one
+    candidate: :func:`_only_candidate`).
 
     :param selection_episodes: K, with ``1 <= K < E`` so that at least one fresh episode remains.
     """
@@ -93,6 +105,8 @@ def held_out_selection(evaluation: RealEvaluation, selection_episodes: int) -> S
             f"{episodes}.",
             "pass --selection-episodes K with K below --episodes E (e.g. E = 10, K = 3).",
         )
+    if (only := _only_candidate(evaluation, "held-out")) is not None:
+        return only
     chosen = list(range(selection_episodes))
     policy = int(np.argmax(evaluation.returns[:, chosen].mean(1)))
     return _report(

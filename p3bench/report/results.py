@@ -21,7 +21,7 @@ from typing import Any
 from p3bench import paths
 from p3bench.common.files import read_json
 from p3bench.errors import P3BenchError
-from p3bench.runs import RUN_RECORD
+from p3bench.runs import PREDATED_BEHAVIOUR, RUN_RECORD
 
 EVALUATION_FILE = "evaluation.json"
 POOL_FILE = "pool.json"
@@ -51,7 +51,10 @@ ABLATION_SWITCHES = {
 P3_ALGORITHMS = ("p3", "scalarized")
 P3_OWN_VERSION = "P3: our version"
 #: Config fields that record bookkeeping, not what the learner does.
-NEUTRAL_CONFIG_FIELDS = ("checkpoint_every", "snapshot_fractions")
+#: Config fields that do not make a P3 run a variant of Table 2: how often it saves, its snapshots, and the
+#: observation clip, which is a property of the model rollouts shown on every row (``Model rollouts``,
+#: :func:`rollout_clip_label`), not one of the paper's ablations.
+NEUTRAL_CONFIG_FIELDS = ("checkpoint_every", "snapshot_fractions", "clip_observations")
 
 
 def transitions_label(size: float) -> str:
@@ -186,6 +189,31 @@ class RunResult:
     def policy_scores(self) -> list[float]:
         """Every policy's mean real normalized score, in pool order."""
         return [float(policy["score_mean"]) for policy in self.evaluation.get("policies", [])]
+
+
+#: The learners whose candidates come from model rollouts (the observation clip applies to them).
+MODEL_ROLLOUT_ALGORITHMS = ("p3", "scalarized", "mopo", "morel")
+
+
+def rollout_clip_label(result: RunResult) -> str | None:
+    """Whether a run's model rollouts clipped predicted joint velocities as the environment does: ``clipped``,
+    ``unclipped`` (``clip_observations`` false, or a record from before the clip existed: it ran without), or
+    ``None`` where the question does not arise (a model-free learner, or a task that clips nothing)."""
+    from p3bench.data.names import parse_dataset_name
+    from p3bench.dynamics.termination import inert_fields
+
+    if result.algorithm not in MODEL_ROLLOUT_ALGORITHMS:
+        return None
+    try:
+        env = parse_dataset_name(str(result.dataset.get("name"))).env
+    except P3BenchError:
+        return None
+    if "clip_observations" in inert_fields(env):
+        return None
+    config = result.record.get("config") or {}
+    return (
+        "clipped" if config.get("clip_observations", PREDATED_BEHAVIOUR["clip_observations"]) else "unclipped"
+    )
 
 
 def p3_config_changes(record: dict[str, Any]) -> list[str]:

@@ -39,6 +39,7 @@ from p3bench.report.results import (
     P3_OWN_VERSION,
     DatasetSetting,
     RunResult,
+    rollout_clip_label,
     transitions_label,
 )
 from p3bench.report.statistics import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE, Spread, summarize
@@ -107,7 +108,7 @@ SELECTION_TITLES = {
     OFFLINE: "Offline pick (FQE, 0 real steps to select): the headline",
     HELD_OUT: "Held-out online pick (chosen on K episodes per candidate, reported on fresh episodes)",
     DEFAULT_CONFIG: "Published-default config alone (no selection)",
-    ORACLE: "Oracle best-of-pool (online selection reported on its own episodes: an upper bound, not a pick)",
+    ORACLE: "Oracle best-of-pool (online selection reported on its own episodes: biased upwards, not a pick)",
 }
 #: Table 2's row order: the paper's, then any other variant alphabetically, P3 itself last.
 ABLATION_ORDER = (
@@ -245,16 +246,14 @@ def _build_rows(
             score = selected_score(result, selection)
             if score is not None:
                 groups.setdefault((result.setting, method, selection), []).append((result, score))
-    reference_walls = {
-        (result.setting, result.seed): _budget_value(result.record, "learner_wall_seconds")
-        for result in results
-        if result.variant == P3_OWN_VERSION
+    references = {
+        (result.setting, result.seed): result for result in results if result.variant == P3_OWN_VERSION
     }
     rows = []
     for (setting, method, selection), members in groups.items():
         members = sorted(members, key=lambda member: (member[0].seed, member[0].run_id))
         wall_budget = _joined(
-            [wall_budget_label(run, reference_walls.get((setting, run.seed))) for run, _ in members]
+            [wall_budget_label(run, references.get((setting, run.seed))) for run, _ in members]
         )
         if len(members) > 1:
             spread = summarize([score.score for _, score in members], "seeds")
@@ -331,28 +330,36 @@ WALL_REFERENCE, WALL_MATCHED, WALL_FINISHED_FIRST, WALL_NO_REFERENCE = (
 )
 
 
-def wall_budget_label(result: RunResult, reference_seconds: float | None) -> str:
+def wall_budget_label(result: RunResult, reference: RunResult | None) -> str:
     """Issue #7's fairness rule, per candidate (issue 16): does every candidate of a run get at least P3's
     wall-clock budget on the same data and seed?
 
     Learner time only: a shared, cached dynamics model is trained once for all of them. ``matched``: every
     candidate had at least P3's learner time; ``finished its updates first``: stopped by its own (published)
-    update budget in less; else ``unmatched (N% of P3)`` for the shortest candidate. P3's own run is the
-    ``reference``.
+    update budget in less; else ``unmatched (N% of P3)`` for the shortest candidate. P3's own run
+    (``reference``) says ``P3 (reference)``. Seconds are not work: where the two records' one-thread GEMM speed
+    differs by more than 1.5x (the machine's load at their start, or another CPU), the label adds the ratio,
+    e.g. ``matched; GEMM x0.45 of P3's``, so that a reader can see a second of one run buy less than the other's.
     """
     if result.variant == P3_OWN_VERSION:
         return WALL_REFERENCE
     walls = candidate_walls(result)
+    reference_seconds = None if reference is None else _budget_value(reference.record, "learner_wall_seconds")
     if reference_seconds is None or not walls:
         return WALL_NO_REFERENCE
     own = min(walls)  # issue 16: every candidate gets at least P3's wall clock
-    if own >= reference_seconds:
-        return WALL_MATCHED
     budget = result.record.get("budget") or {}
     stopped = budget.get("stopped_by_policy") or [budget.get("stopped_by")]
-    if all(stop == "updates" for stop in stopped):
-        return WALL_FINISHED_FIRST
-    return f"unmatched ({own / reference_seconds:.0%} of P3)"
+    if own >= reference_seconds:
+        label = WALL_MATCHED
+    elif all(stop == "updates" for stop in stopped):
+        label = WALL_FINISHED_FIRST
+    else:
+        label = f"unmatched ({own / reference_seconds:.0%} of P3)"
+    speeds = [(run.record.get("machine") or {}).get("gemm_gflops_1_thread") for run in (result, reference)]
+    if all(speeds) and not 1 / 1.5 <= speeds[0] / speeds[1] <= 1.5:
+        label += f"; GEMM x{speeds[0] / speeds[1]:.2f} of P3's"
+    return label
 
 
 def candidate_walls(result: RunResult) -> list[float]:
@@ -519,6 +526,7 @@ def provenance(row: TableRow) -> dict[str, Any]:
         "model_minutes": _mean_or_none([_minutes(record, "model_wall_seconds") for record in records]),
         "selector": _joined([selector_label(run, row.selection) for run in row.runs]),
         "model_training": _joined([model_training_label(record.get("model")) for record in records]),
+        "model_rollouts": _joined([rollout_clip_label(run) or MISSING for run in row.runs]),
         "model_holdout_mse": _mean_or_none([_elite_holdout_mse(record.get("model")) for record in records]),
         "model_u_error_spearman": _mean_or_none(
             [(record.get("model") or {}).get("uncertainty_error_spearman") for record in records]
@@ -568,6 +576,7 @@ DISPLAY_COLUMNS = (
     "Learner (min)",
     "Model (min)",
     "Model training",
+    "Model rollouts",
     "Model holdout MSE",
     "Spearman(u, error)",
     "Wall vs P3",
@@ -616,6 +625,7 @@ def display_record(row: TableRow) -> dict[str, str]:
                 _fixed(info["learner_minutes"]),
                 _fixed(info["model_minutes"]),
                 info["model_training"],
+                info["model_rollouts"],
                 _fixed(info["model_holdout_mse"], 4),
                 _fixed(info["model_u_error_spearman"], 2),
                 row.wall_budget,
@@ -661,6 +671,7 @@ def csv_record(row: TableRow) -> dict[str, str]:
         "learner_minutes": _exact(info["learner_minutes"]),
         "model_minutes": _exact(info["model_minutes"]),
         "model_training": info["model_training"],
+        "model_rollouts": info["model_rollouts"],
         "model_holdout_mse": _exact(info["model_holdout_mse"]),
         "model_u_error_spearman": _exact(info["model_u_error_spearman"]),
         "wall_vs_p3": row.wall_budget,
@@ -724,6 +735,25 @@ def latex_table(caption: str, label: str, header: Sequence[str], rows: Sequence[
     return "\n".join(lines) + "\n"
 
 
+#: The marks of a matrix cell (explained under "At a glance"): its ± is over one seed's report episodes, not
+#: over seeds; its model rollouts did not clip the predicted velocities as the environment does.
+EPISODES_MARK, UNCLIPPED_MARK = "¹", "†"
+MATRIX_NOTE = (
+    "Cells are mean ± std over seeds, or, for a cell of one seed, over its selected policy's report episodes; "
+    f"where one matrix holds both kinds, the one-seed cells are marked {EPISODES_MARK} ('n' and 'over' below say "
+    f"which for every row). {UNCLIPPED_MARK}: model rollouts without the environment's observation clip (runs "
+    "before session 28 on hopper and walker2d; column 'Model rollouts' below)."
+)
+
+
+def _matrix_cell(row: TableRow, mark_episodes: bool) -> str:
+    """``mean ± std`` with the marks of :data:`MATRIX_NOTE`."""
+    marks = EPISODES_MARK if mark_episodes and row.spread.over == "episodes" else ""
+    if any(rollout_clip_label(run) == "unclipped" for run in row.runs):
+        marks += UNCLIPPED_MARK
+    return f"{_fixed(row.spread.mean)} ± {_fixed(row.spread.std)}{marks}"
+
+
 def _matrix(rows: Sequence[TableRow], by_setting_rows: bool) -> tuple[list[str], list[list[str]]]:
     """The paper's layout: settings x methods (Table 1) or variants x settings (Table 2), cells mean ± std; a
     column is a method alone when every row has the same selection rule."""
@@ -734,9 +764,8 @@ def _matrix(rows: Sequence[TableRow], by_setting_rows: bool) -> tuple[list[str],
         return row.method if one_rule else row.column_label
 
     columns = list(dict.fromkeys(label_of(row) for row in rows))
-    cells = {
-        (row.setting, label_of(row)): f"{_fixed(row.spread.mean)} ± {_fixed(row.spread.std)}" for row in rows
-    }
+    mixed = len({row.spread.over for row in rows}) > 1
+    cells = {(row.setting, label_of(row)): _matrix_cell(row, mixed) for row in rows}
     setting_names = [setting.label for setting in settings]
     if by_setting_rows:
         order = sorted(
@@ -787,7 +816,7 @@ def render_score_table(
         "_Generated by `p3bench report` from stored evaluations; do not edit by hand._\n",
     ]
     if rows and by_setting_rows:  # Table 1: one matrix per selection rule, the headline first
-        parts.append("## At a glance (mean ± std)\n")
+        parts += ["## At a glance (mean ± std)\n", f"{MATRIX_NOTE}\n"]
         for selection in sorted({row.selection for row in rows}, key=selection_rank):
             chosen = [row for row in rows if row.selection == selection]
             header, matrix = _matrix(chosen, by_setting_rows)
@@ -798,7 +827,7 @@ def render_score_table(
             parts += [f"### {title}\n", markdown_table(header, matrix)]
     elif rows:
         header, matrix = _matrix(rows, by_setting_rows)
-        parts += ["## At a glance (mean ± std)\n", markdown_table(header, matrix)]
+        parts += ["## At a glance (mean ± std)\n", f"{MATRIX_NOTE}\n", markdown_table(header, matrix)]
     else:
         parts.append(f"{empty_note}\n")
     parts += ["## Every row, with provenance\n", markdown_table(DISPLAY_COLUMNS, body), f"{caption}\n"]
@@ -843,6 +872,7 @@ def _csv_columns() -> list[str]:
         "learner_minutes",
         "model_minutes",
         "model_training",
+        "model_rollouts",
         "model_holdout_mse",
         "model_u_error_spearman",
         "wall_vs_p3",
