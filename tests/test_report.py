@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -358,6 +359,17 @@ def test_every_row_says_whether_its_rollouts_clipped_and_when_a_second_bought_le
     assert f"| 1.0 ± 0.0{UNCLIPPED_MARK} | 1.0 ± 0.0¹{UNCLIPPED_MARK} | 1.0 ± 0.0¹ |" in markdown
 
 
+def test_two_runs_of_one_seed_in_one_row_are_a_clear_error(tmp_path: Path, capsys):
+    """A clipped rerun beside the unclipped run of the same seed would be averaged as two seeds: refused."""
+    runs = tmp_path / "runs"
+    write_run(runs, "p3-hopper-random-quick-s0", [[1.0] * 4])
+    write_run(runs, "p3-hopper-random-quick-s0-no-clip", [[2.0] * 4])
+    assert main(["report", "--runs-dir", str(runs), "-o", str(tmp_path / "out")]) == 1
+    error = capsys.readouterr().err
+    assert "has two runs of one seed (p3-hopper-random-quick-s0, p3-hopper-random-quick-s0-no-clip)" in error
+    assert error.count("\n") == 1 and not (tmp_path / "out" / "table1.md").exists()
+
+
 def test_every_row_says_how_its_model_was_trained(tmp_path: Path):
     runs = tmp_path / "runs"
     stopped = {
@@ -646,6 +658,7 @@ def test_learning_curves_draw_the_best_snapshot_and_p3s_mean_or_the_default(runs
         ]
 
     p3 = runs / "p3-hopper-random-quick-s0"
+    shutil.rmtree(runs / "mopo-hopper-random-quick-s0")  # the grid run below is MOPO's seed 0 now
     write_json(
         p3 / "curves.json", {"unit": "policy updates", "snapshots": rows([0, 1], [[1, 3], [5, 9]], [30, 60])}
     )

@@ -252,6 +252,15 @@ def _build_rows(
     rows = []
     for (setting, method, selection), members in groups.items():
         members = sorted(members, key=lambda member: (member[0].seed, member[0].run_id))
+        seeds = [run.seed for run, _ in members]
+        if len(set(seeds)) < len(seeds):  # a spread over "seeds" would count one seed twice
+            twice = sorted(run.run_id for run, _ in members if seeds.count(run.seed) > 1)
+            raise P3BenchError(
+                f"{method} on {setting.label} has two runs of one seed ({', '.join(twice)}), which a row "
+                "would average as if they were seeds.",
+                "move one of them out of the runs directory (e.g. a run of an older protocol into an archive "
+                "folder), or report them from separate directories.",
+            )
         wall_budget = _joined(
             [wall_budget_label(run, references.get((setting, run.seed))) for run, _ in members]
         )
