@@ -22,8 +22,9 @@ from p3bench.errors import P3BenchError
 RUN_RECORD = "run.json"
 
 #: Config fields whose behaviour before they existed is not their default: a stored config (a run record, an
-#: estimate) without the field ran with this value (model rollouts clipped nothing before session 28).
-PREDATED_BEHAVIOUR: dict[str, Any] = {"clip_observations": False}
+#: estimate) without the field ran with this value (model rollouts clipped nothing before session 28; the
+#: scalarization ablation kept the last 2 T_l policies of each weight vector before session 29).
+PREDATED_BEHAVIOUR: dict[str, Any] = {"clip_observations": False, "scalarization_pool": "trajectory"}
 
 
 def run_id(algorithm: str, dataset: str, preset: str, seed: int, dataset_size: int | None = None) -> str:

@@ -689,4 +689,6 @@ def test_run_dispatches_baselines_with_record_pool_objectives_and_resume(tmp_pat
         "hidden_sizes": (8, 8),
     }
     scalarized = run_learner("scalarized", name, "quick", overrides=p3_tiny, model_overrides=caps)
-    assert scalarized.record["config"]["scalarization"] is True and scalarized.record["pool_size"] == 4
+    assert (
+        scalarized.record["config"]["scalarization"] is True and scalarized.record["pool_size"] == 2
+    )  # A.9: n

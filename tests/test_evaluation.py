@@ -525,7 +525,7 @@ def test_a_model_estimate_stored_before_the_observation_clip_is_not_reused_as_a_
     from p3bench.evaluation.run import _same_estimate
     from p3bench.runs import PREDATED_BEHAVIOUR
 
-    assert PREDATED_BEHAVIOUR == {"clip_observations": False}
+    assert PREDATED_BEHAVIOUR["clip_observations"] is False
     clipped = parse_estimator("model-heldout:gamma=1,horizon=1000")
     assert clipped.config.clip_observations is True
     old_config = as_json_values(dataclasses.asdict(clipped.config))

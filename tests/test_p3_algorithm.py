@@ -129,11 +129,24 @@ def test_sequential_extension_continues_from_the_v_plus_phase():
     "switch", ["scalarization", "pareto_extension", "behavior_cloning", "rank_shaping", "state_normalization"]
 )
 def test_ablations_keep_the_budget_and_pool_size(switch):
+    """Every ablation spends P3's budget; each keeps P3's pool size except scalarization, whose pool is A.9's n
+    final policies (``scalarization_pool="trajectory"``: P3's size, the last 2 T_l of each)."""
     value = switch == "scalarization"
     config = dataclasses.replace(TINY, **{switch: value})
     result = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), config, seed=1).run()
     updates = sum(len(record["stages"]) for record in result.history)
-    assert updates == TINY.total_updates and len(result.entries) == TINY.pool_size
+    assert updates == TINY.total_updates and len(result.entries) == config.pool_size
+    if switch != "scalarization":
+        assert config.pool_size == TINY.pool_size
+        return
+    n, last = TINY.reference_count, TINY.updates_per_policy - 1
+    assert sorted((e["policy"], e["update"]) for e in result.entries) == [(i, last) for i in range(n)]
+    dense = dataclasses.replace(config, scalarization_pool="trajectory")
+    trajectory = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), dense, seed=1).run()
+    assert len(trajectory.entries) == dense.pool_size == TINY.pool_size
+    # the same run: the final policies are the trajectory pool's last ones
+    final_rows = [i for i, e in enumerate(trajectory.entries) if e["update"] == last]
+    torch.testing.assert_close(trajectory.parameters[final_rows], result.parameters)
 
 
 @pytest.mark.parametrize(("every", "behavior_cloning"), [(1, True), (2, True), (2, False)])

@@ -524,6 +524,13 @@ def test_variant_labels_name_every_change_from_the_preset():
     }
     record = {"algorithm": "p3", "preset": "quick", "dataset": {"name": "hopper-random"}, "config": config}
     assert p3_config_changes(record) == ["kappa=2", "no RankShaping"]
+    # the scalarization ablation: A.9's pool is plain "scalarization"; a record from before the field kept the
+    # last 2 T_l of each weight vector, a variant of its own
+    scalarized = {**p3_config("hopper", "quick").as_dict(), "scalarization": True}
+    record = {**record, "algorithm": "scalarized", "config": scalarized}
+    assert p3_config_changes(record) == ["scalarization"]
+    del scalarized["scalarization_pool"]
+    assert p3_config_changes(record) == ["scalarization", "trajectory pool"]
 
 
 def test_regeneration_is_byte_identical(runs: Path, tmp_path: Path):

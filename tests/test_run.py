@@ -201,6 +201,9 @@ def test_a_record_from_before_the_observation_clip_reads_as_unclipped():
     assert record.pop("clip_observations") is True
     assert P3Config.from_dict(record).clip_observations is False
     assert P3Config.from_dict(P3Config().as_dict()) == P3Config()
+    # scalarized runs before session 29 kept the last 2 T_l policies of each weight vector
+    assert record.pop("scalarization_pool") == "final"
+    assert P3Config.from_dict(record).scalarization_pool == "trajectory"
     # a new baseline run clips by default (its config is built from the preset, not read from a record)
     for algorithm in ("mopo", "morel"):
         assert baseline_config(algorithm, "hopper-random", "paper").clip_observations is True

@@ -382,11 +382,12 @@ class ParetoPolicyPool:
                 if state.update == 0 or phase != self._schedule(state.update - 1):
                     self._enter_phase(state, phase)
                 outcome = self._update(state, generator)
-                if phase != "guided":  # Alg. 1 line 12: store pi_i before the update of line 13
+                if phase == "guided":
+                    self._store_guided_candidates(state, outcome)
+                elif not config.final_pool_only or state.update == total - 1:
+                    # Alg. 1 line 12: store pi_i before the update of line 13 (A.9's scalarization: once, last)
                     for branch in range(outcome["previous"].shape[0]):
                         self._store(state, outcome, branch)
-                else:
-                    self._store_guided_candidates(state, outcome)
                 record = {
                     "update": state.update,
                     "phase": phase,

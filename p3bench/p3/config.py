@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from p3bench.errors import P3BenchError
+from p3bench.runs import PREDATED_BEHAVIOUR
 from p3bench.snapshots import DEFAULT_FRACTIONS, check_fractions
 from p3bench.tasks import get_task, unknown_name_error
 
@@ -19,6 +20,11 @@ EXTENSION_STARTS = ("from-pareto-policy", "sequential")
 #: ``1 / (k sigma_R)`` with sigma_R the std of the 2k values used, and no ``1 / nu``. ``paper`` stays the
 #: default until the runs on hopper-random and halfcheetah-random decide (issue 15, item 3).
 STEP_RULES = ("paper", "ars")
+
+#: What the scalarization ablation's pool holds: ``final`` (default, A.9: "we train 5 policies ... and report the
+#: best score among them"): the n policies as they enter their last update, one per weight vector;
+#: ``trajectory``: the last 2 T_l policies of each, P3's pool size (every scalarized run before session 29).
+SCALARIZATION_POOLS = ("final", "trajectory")
 
 #: The ablations of Table 2 that ``p3bench run --ablation`` names, each as the P3 config fields it changes.
 ABLATIONS: dict[str, dict[str, Any]] = {
@@ -61,6 +67,8 @@ class P3Config:
         updates 0, m, 2m, ... < T_g; update 0 is the start, which with behaviour cloning is one policy shared by
         the n (stored once, as ``policy`` -1, ``phase`` ``"start"``). Each is stored with the objective
         estimate of the ES step taken from it.
+    :param scalarization_pool: with ``scalarization``, one of :data:`SCALARIZATION_POOLS`: ``final`` (A.9's n
+        policies, default) or ``trajectory`` (the last 2 T_l of each; a denser pool than the paper's ablation).
     :param snapshot_fractions: fractions of :attr:`total_updates` at which the population is kept for the
         learning curves (issue 16, item 3; :mod:`p3bench.snapshots`); ``()``: none. Bookkeeping: it does not
         change the pool.
@@ -94,6 +102,7 @@ class P3Config:
     checkpoint_every: int = 5
     step_rule: str = "paper"
     guided_candidate_every: int = 0
+    scalarization_pool: str = "final"
     snapshot_fractions: tuple[float, ...] = DEFAULT_FRACTIONS
     clip_observations: bool = True
 
@@ -103,6 +112,8 @@ class P3Config:
             raise unknown_name_error("extension start", self.extension_start, list(EXTENSION_STARTS))
         if self.step_rule not in STEP_RULES:
             raise unknown_name_error("ES step rule", self.step_rule, list(STEP_RULES))
+        if self.scalarization_pool not in SCALARIZATION_POOLS:
+            raise unknown_name_error("scalarization pool", self.scalarization_pool, list(SCALARIZATION_POOLS))
         if self.guided_candidate_every < 0:
             raise P3BenchError(
                 f"guided_candidate_every must be >= 0, got {self.guided_candidate_every}.",
@@ -147,9 +158,16 @@ class P3Config:
         return self.reference_count * per_policy - shared_start
 
     @property
+    def final_pool_only(self) -> bool:
+        """The pool is the n policies entering their last update (the scalarization ablation, A.9)."""
+        return self.scalarization and self.scalarization_pool == "final"
+
+    @property
     def pool_size(self) -> int:
-        """Policies stored by Algorithm 1 line 12 (2 T_l per reference vector), plus :attr:`candidate_count`."""
-        return self.reference_count * 2 * self.extension_updates + self.candidate_count
+        """Policies stored by Algorithm 1 line 12 (2 T_l per reference vector; n for :attr:`final_pool_only`),
+        plus :attr:`candidate_count`."""
+        stored = 1 if self.final_pool_only else 2 * self.extension_updates
+        return self.reference_count * stored + self.candidate_count
 
     def as_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -157,8 +175,11 @@ class P3Config:
     @classmethod
     def from_dict(cls, payload: dict[str, Any]) -> P3Config:
         values = dict(payload)
-        # a record written before the observation clip existed (session 28) ran without it
-        values.setdefault("clip_observations", False)
+        # a record written before a field existed ran with its behaviour then (e.g. no observation clip)
+        names = {field.name for field in dataclasses.fields(cls)}
+        for key, value in PREDATED_BEHAVIOUR.items():
+            if key in names:
+                values.setdefault(key, value)
         for key in ("hidden_sizes", "snapshot_fractions"):
             if key in values:
                 values[key] = tuple(values[key])

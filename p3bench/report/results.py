@@ -230,6 +230,10 @@ def p3_config_changes(record: dict[str, Any]) -> list[str]:
     changes: list[str] = []
     if record.get("algorithm") == "scalarized" or config.get("scalarization"):
         changes.append("scalarization")
+        # A.9's pool is the n final policies; a denser one (every run before session 29) is another variant
+        pool = config.get("scalarization_pool", PREDATED_BEHAVIOUR["scalarization_pool"])
+        if pool != "final":
+            changes.append(f"{pool} pool")
     for field, label in ABLATION_SWITCHES.items():
         if config.get(field) is False:
             changes.append(label)
@@ -240,7 +244,13 @@ def p3_config_changes(record: dict[str, Any]) -> list[str]:
         reference = p3_config(env, str(record.get("preset"))).as_dict()
     except P3BenchError:
         reference = {}
-    handled = {"scalarization", "extension_start", *ABLATION_SWITCHES, *NEUTRAL_CONFIG_FIELDS}
+    handled = {
+        "scalarization",
+        "scalarization_pool",
+        "extension_start",
+        *ABLATION_SWITCHES,
+        *NEUTRAL_CONFIG_FIELDS,
+    }
     for field in sorted(set(config) & set(reference) - handled):
         if config[field] != reference[field]:
             changes.append(f"{field}={_compact(config[field])}")
