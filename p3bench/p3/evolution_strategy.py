@@ -26,7 +26,13 @@ import torch
 
 
 def centered_ranks(values: torch.Tensor) -> torch.Tensor:
-    """Centered ranks over the last dimension: ``rank / (count - 1) - 0.5`` in [-0.5, 0.5] (ties by order)."""
+    """Centered ranks over the last dimension: ``rank / (count - 1) - 0.5`` in [-0.5, 0.5].
+
+    Equal values get distinct ranks in ``argsort``'s order (not stable: arbitrary but deterministic on one
+    machine), as OpenAI-ES's ``compute_centered_ranks`` does; so a tied antithetic pair adds ``+-1 / (2k - 1)``
+    of noise to its direction instead of nothing. Ties arise mostly at the objective floor of Eq. (6)
+    (:data:`~p3bench.p3.normalization.OBJECTIVE_FLOOR`). Kept so that runs stay comparable (README, "P3").
+    """
     count = values.shape[-1]
     ranks = torch.empty_like(values)
     order = values.argsort(dim=-1)
