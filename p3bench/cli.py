@@ -8,14 +8,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from p3bench import __version__, paths
-from p3bench.errors import P3BenchError
+from p3bench.errors import P3BenchError, Terminated
 
 
 class _Parser(argparse.ArgumentParser):
@@ -1552,10 +1554,17 @@ def _check_before_work(arguments: argparse.Namespace) -> None:
         check_executor(arguments.executor, arguments.address, arguments.gpus)
 
 
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script; returns the exit status."""
+    """Entry point of the console script; returns the exit status. A SIGTERM unwinds as Ctrl-C does
+    (:class:`~p3bench.errors.Terminated`), so that worker processes are ended with it."""
     arguments = build_parser().parse_args(argv)
     np.set_printoptions(precision=3, suppress=True)
+    on_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if on_main else None
     try:
         _check_before_work(arguments)
         arguments.function(arguments)
@@ -1567,12 +1576,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except P3BenchError as error:
         print(f"p3bench: error: {error}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as error:
+        how = "terminated (SIGTERM)" if isinstance(error, Terminated) else "interrupted"
         print(
-            "p3bench: interrupted; nothing half-written was kept. Rerun the same command to continue.",
+            f"p3bench: {how}; nothing half-written was kept. Rerun the same command to continue.",
             file=sys.stderr,
         )
-        return 130
+        return 143 if isinstance(error, Terminated) else 130
+    finally:
+        if on_main:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
     return 0
 
 

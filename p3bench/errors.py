@@ -1,4 +1,5 @@
-"""The one error type that the CLI turns into a one-line message and a non-zero exit."""
+"""The one error type that the CLI turns into a one-line message and a non-zero exit, and the stop a SIGTERM
+becomes."""
 
 from __future__ import annotations
 
@@ -18,3 +19,9 @@ class P3BenchError(Exception):
 
 class DatasetError(P3BenchError):
     """A dataset file is missing, malformed, or does not fit its environment."""
+
+
+class Terminated(KeyboardInterrupt):
+    """A SIGTERM (``kill PID``, a job scheduler, a session that ends), raised in the main thread so that it
+    unwinds as Ctrl-C does: worker processes are ended, nothing half-written is kept and the run record says
+    ``interrupted``. The CLI exits 143 (128 + SIGTERM)."""

@@ -44,6 +44,7 @@ from p3bench.common.workers import (
     check_spawn_allowed,
     describe_exit,
     environment_of_children,
+    exit_with_parent,
     start_ignoring_interrupts,
     worker_count,
 )
@@ -870,6 +871,7 @@ def _chain_process(spec: ChainSpec, connection: Any) -> None:
     import torch
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    exit_with_parent()  # a killed driver ends its chains, not only at their next stage
     torch.set_num_threads(1)
     result = run_chain(
         spec,

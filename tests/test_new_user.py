@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import h5py
@@ -201,18 +202,23 @@ def test_a_workers_own_error_is_raised_as_it_is():
         run_tasks(_fail_on_one, [(0,), (1,)], workers=2, description="test")
 
 
-@pytest.mark.parametrize("delay", [0.0, 1.0], ids=["while-it-starts", "while-it-collects"])
-def test_killing_a_data_build_worker_ends_the_build_cleanly(tmp_path, delay):
-    # killed the moment it exists (still importing) or while collecting; CI once saw a BrokenPipeError
-    # traceback, and a kill at start-up left multiprocessing's "leaked semaphore" warnings (session 25)
-    home = tmp_path / "home"
-    process = subprocess.Popen(
+def _start_long_build(home: Path) -> subprocess.Popen:
+    """``p3bench data build`` of 2M transitions on 2 workers (minutes), its output captured."""
+    return subprocess.Popen(
         [*CLI, "data", "build", "hopper-random", "--size", "2000000", "--workers", "2"],
         env={**os.environ, "P3BENCH_HOME": str(home), "OMP_NUM_THREADS": "1"},
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+
+
+@pytest.mark.parametrize("delay", [0.0, 1.0], ids=["while-it-starts", "while-it-collects"])
+def test_killing_a_data_build_worker_ends_the_build_cleanly(tmp_path, delay):
+    # killed the moment it exists (still importing) or while collecting; CI once saw a BrokenPipeError
+    # traceback, and a kill at start-up left multiprocessing's "leaked semaphore" warnings (session 25)
+    home = tmp_path / "home"
+    process = _start_long_build(home)
     try:
         victim = _wait_for_children(process.pid, 2)[0]
         time.sleep(delay)
@@ -278,6 +284,120 @@ def test_a_script_without_a_main_guard_is_refused_before_any_process_starts(tmp_
     )
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.strip() == "64"
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every spawned process under ``pid``, at any depth (a sweep's chains and their own workers)."""
+    found = []
+    for child in _spawned_children(pid):
+        found += [child, *_descendants(child)]
+    return found
+
+
+def _running(pid: int) -> bool:
+    """``pid`` exists and is not a zombie (an orphan's new parent may be slow to reap it, or never do)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _assert_gone_within(pids: list[int], seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and any(_running(pid) for pid in pids):
+        time.sleep(0.1)
+    left = [pid for pid in pids if _running(pid)]
+    for pid in left:  # not beside the rest of the suite
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"orphaned worker processes {left} still run {seconds} s after their parent was killed"
+
+
+def _kill_then_expect_gone(driver: subprocess.Popen, find: Callable[[], list[int]]) -> None:
+    """Find ``driver``'s workers, kill it with SIGKILL, and check that they end within seconds."""
+    try:
+        processes = find()
+        driver.kill()
+        driver.wait(timeout=30)
+    finally:
+        driver.kill()
+    _assert_gone_within(processes, 15.0)
+
+
+def test_a_worker_ends_when_its_parent_is_killed_even_in_the_middle_of_a_task():
+    # a task that never reports back: before session 30 its worker ran on as an orphan until the task ended
+    driver = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import time\n"
+            "from p3bench.common.workers import run_tasks\n"
+            "run_tasks(time.sleep, [(120,), (120,)], 2, 'test')\n",
+        ],
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+
+    def workers() -> list[int]:
+        found = _wait_for_children(driver.pid, 2)
+        time.sleep(2.0)  # into their task
+        return found
+
+    _kill_then_expect_gone(driver, workers)
+
+
+def test_a_sweep_driver_killed_with_sigkill_ends_its_chains_and_their_workers(tmp_path):
+    home = tmp_path / "home"
+    driver = subprocess.Popen(
+        [
+            *CLI,
+            "sweep",
+            "--datasets",
+            "hopper-random",
+            "--seeds",
+            "0",
+            "--preset",
+            "quick",
+            "--size",
+            "2000000",  # a data stage of minutes, in which the chain has nothing to send its driver
+            "--algos",
+            "p3",
+            "--workers",
+            "1",
+            "--results",
+            str(tmp_path / "results"),
+        ],
+        env={**os.environ, "P3BENCH_HOME": str(home), "OMP_NUM_THREADS": "1"},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+    def chain_processes() -> list[int]:
+        deadline = time.monotonic() + 120
+        while not (home / "sweep-logs" / "hopper-random-s0.log").exists():  # the chain has begun its stages
+            assert driver.poll() is None and time.monotonic() < deadline, "the chain never started"
+            time.sleep(0.1)
+        time.sleep(1.0)
+        found = _descendants(driver.pid)
+        assert found, "no chain process under the sweep"
+        return found
+
+    _kill_then_expect_gone(driver, chain_processes)
+
+
+def test_sigterm_during_a_build_ends_its_workers_and_prints_one_line(tmp_path):
+    home = tmp_path / "home"
+    process = _start_long_build(home)
+    try:
+        workers = _wait_for_children(process.pid, 2)
+        time.sleep(1.0)
+        process.terminate()  # SIGTERM to the driver alone, as `kill PID` or a scheduler sends it
+        _, err = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 143
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("p3bench: terminated (SIGTERM)"), err
+    assert not list(home.rglob("*.hdf5")), "a half-written dataset was left"
+    _assert_gone_within(workers, 15.0)
 
 
 def test_ctrl_c_during_a_build_prints_one_line_and_no_worker_traceback(tmp_path):

@@ -174,6 +174,28 @@ def _send(channel: Connection, message: Any) -> None:
         os._exit(0)
 
 
+def exit_with_parent() -> None:
+    """In a spawned process: end it (``os._exit(1)``) the moment its parent has gone, even in the middle of a
+    long task.
+
+    A worker otherwise notices a dead parent only at its next send or receive on their pipe, which for a sweep
+    chain is the end of a stage (a learner can run for hours): a driver killed with ``kill -9``, or by a
+    session that ends, left its chains computing as orphans beside the next command (seen in session 30).
+    ``multiprocessing.parent_process().join()`` returns when the parent exits, however it exits (it waits on
+    the read end of a pipe whose write end only the parent holds); a daemon thread waits in it. Files are written atomically (:mod:`p3bench.common.files`), so the abrupt exit leaves nothing
+    half-written; the next run resumes from the last checkpoint. Nothing happens outside a spawned process.
+    """
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()
+        os._exit(1)
+
+    threading.Thread(target=watch, name="p3bench-parent-watch", daemon=True).start()
+
+
 def _serve(
     function: Callable[..., Any],
     initializer: Callable[..., None] | None,
@@ -183,6 +205,7 @@ def _serve(
     """A worker: answer the tasks the parent sends on ``channel``, one at a time, until it sends ``None``."""
     global _progress_channel
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends us
+    exit_with_parent()
     _progress_channel = channel
     if initializer is not None:
         initializer(*initargs)
