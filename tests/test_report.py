@@ -305,6 +305,38 @@ def test_every_offline_estimator_is_a_rule_of_its_own_and_names_its_compute(tmp_
     assert "### Offline pick (lstdq-quick), 0 real steps to select" in markdown
 
 
+def test_the_selection_table_scores_every_pick_against_the_online_best_and_the_chance_of_a_random_pass(
+    tmp_path: Path,
+):
+    from p3bench.report.selection import selection_records, selection_summary
+
+    runs = tmp_path / "runs"
+    # a spread pool: only the best (30) and 27 are within 5 points of it; FQE picks 10 (fails), the model 27
+    spread = [[10.0] * 4, [20.0] * 4, [27.0] * 4, [30.0] * 4]
+    write_run(runs, "p3-hopper-random-quick-s0", spread, fqe=0, online=3, estimators={"model": 2})
+    # a flat pool: every candidate within reach, so any pick passes
+    flat = [[31.0] * 4, [32.0] * 4, [33.0] * 4]
+    write_run(runs, "p3-hopper-random-quick-s1", flat, seed=1, fqe=0, online=2, estimators={"model": 0})
+    write_run(runs, "bc-hopper-random-quick-s0", [[5.0] * 4], algorithm="bc", config={})  # one candidate
+    results, _ = collect_results([], runs)
+    records = selection_records(results)
+    assert [(r["seed"], r["selector"], r["pick"], r["gap"], r["passes"]) for r in records] == [
+        ("0", OFFLINE, "10.0", "20.0", "no"),
+        ("0", "offline pick (model)", "27.0", "3.0", "yes"),
+        ("1", OFFLINE, "31.0", "2.0", "yes"),
+        ("1", "offline pick (model)", "31.0", "2.0", "yes"),
+    ]
+    assert [r["random_pick_passes"] for r in records] == ["0.500", "0.500", "1.000", "1.000"]
+    assert {r["method"] for r in records} == {"P3: our version"}  # BC's single policy is no selection
+    assert records[0]["spearman_rho"] == "-0.50"  # FQE's stored rank agreement
+    assert selection_summary(records) == {OFFLINE: (1, 2), "offline pick (model)": (2, 2)}
+    write_report(results, tmp_path / "out")
+    markdown = (tmp_path / "out" / "selection.md").read_text()
+    assert "| offline pick (model) | 27.0 (–) pass | 31.0 (–) pass | 2 of 2 |" in markdown
+    assert "30.0 / 0.500" in markdown and "33.0 / 1.000" in markdown
+    assert _csv_rows(tmp_path / "out" / "selection.csv")[1]["gap"] == "3.0"
+
+
 def test_every_row_says_whether_its_rollouts_clipped_and_when_a_second_bought_less(tmp_path: Path):
     """The observation clip is a column (and a matrix mark), not a Table 2 variant; a baseline whose records
     read a GEMM speed under half of P3's says so beside "matched"; one candidate costs no real steps."""
@@ -538,7 +570,7 @@ def test_regeneration_is_byte_identical(runs: Path, tmp_path: Path):
     assert main(["report", "--runs-dir", str(runs), "-o", str(first)]) == 0
     assert main(["report", "--runs-dir", str(runs), "-o", str(second)]) == 0
     files = sorted(path.relative_to(first) for path in first.rglob("*") if path.is_file())
-    assert len(files) == 9 and files == sorted(
+    assert len(files) == 12 and files == sorted(  # tables 1, 2 and the selection table, 3 figures
         path.relative_to(second) for path in second.rglob("*") if path.is_file()
     )
     for name in files:

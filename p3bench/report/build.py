@@ -5,6 +5,7 @@ Layout of the output directory::
     table1.md  table1.csv  table1.tex     Table 1 (learners per dataset setting)
     table2.md  table2.csv  table2.tex     Table 2 (P3's ablations)
     fqe_compute.{md,csv,tex}              only when a run was evaluated with several FQE configs
+    selection.{md,csv,tex}                every offline pick against its set's online best (issue 14)
     figures/fig3_curves_<setting>.png     Fig. 3: learning curves (one per setting with curves.json)
     figures/fig3_compute.png              score against compute across methods (issue 16, item 3)
     figures/fig4_objective_space_<setting>.png   Figs. 1 and 4 (one per dataset setting)
@@ -30,6 +31,7 @@ from p3bench.report.plots import (
     save_figure,
 )
 from p3bench.report.results import RunResult
+from p3bench.report.selection import render_selection_table, selection_records
 from p3bench.report.tables import (
     TABLE_1_TITLE,
     TABLE_2_TITLE,
@@ -71,7 +73,8 @@ def _write_table(directory: Path, stem: str, table: RenderedTable) -> list[Path]
 
 
 def write_report(results: Sequence[RunResult], output_dir: str | Path) -> ReportOutcome:
-    """Write Tables 1 and 2, the FQE compute table (when there is one) and Figs. 1/4, 3, 5 and 6.
+    """Write Tables 1 and 2, the FQE compute table (when there is one), the selection table and Figs. 1/4, 3,
+    5 and 6.
 
     :param results: the runs (see :func:`p3bench.report.results.collect_results`).
     :param output_dir: where to write (created if needed).
@@ -111,6 +114,12 @@ def write_report(results: Sequence[RunResult], output_dir: str | Path) -> Report
         outcome.notes.append(
             "FQE compute table skipped: no run has fqe_tradeoff.json or evaluations with several FQE configs"
         )
+
+    choices = selection_records(results)
+    if choices:
+        outcome.written += _write_table(directory, "selection", render_selection_table(choices))
+    else:
+        outcome.notes.append("Selection table skipped: no evaluated set of 2 or more candidates")
 
     figures = directory / FIGURES_DIR
     settings = sorted({result.setting for result in results}, key=setting_sort_key)
