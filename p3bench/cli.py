@@ -381,6 +381,23 @@ def command_model_info(arguments: argparse.Namespace) -> None:
             print("\n".join(f"  {line}" for line in _model_card_lines(entry.metadata)))
 
 
+def command_model_card(arguments: argparse.Namespace) -> None:
+    from p3bench.common.files import read_json
+    from p3bench.data.registry import load_dataset
+    from p3bench.dynamics.training import METADATA_FILE, refresh_card
+
+    path = Path(arguments.directory) / METADATA_FILE
+    if not path.is_file():
+        raise P3BenchError(
+            f"{arguments.directory} holds no stored model ({METADATA_FILE}).", "pass a model directory."
+        )
+    meta = read_json(path)
+    dataset = load_dataset(meta["dataset_name"], int(meta["train_size"]) + int(meta["holdout_size"]))
+    meta = refresh_card(arguments.directory, dataset)
+    print(f"{Path(arguments.directory).name}: card recomputed and stored in {path}")
+    print("\n".join(f"  {line}" for line in _model_card_lines(meta)))
+
+
 def _dataset_of(directory: Path) -> str:
     """The dataset name of a model directory ``<dataset>-<16 hex digits of key>``."""
     return directory.name.rsplit("-", 1)[0]
@@ -424,9 +441,21 @@ def _model_card_lines(meta: dict) -> list[str]:
     return [
         f"holdout MSE per output dimension (standardized; ds = s' - s): {per_dimension}",
         f"Spearman(u, error) {meta['uncertainty_error_spearman']:.3f}",
-        f"open-loop MSE / Var(s) along the data ({open_loop['starts']} starts, {open_loop['diverged']} diverged): "
-        f"{errors}",
+        f"open-loop MSE / Var(s) along the data ({open_loop['starts']} starts, {open_loop['diverged']} diverged"
+        f"{_clip_note(open_loop, meta.get('env'))}): {errors}",
     ]
+
+
+def _clip_note(open_loop: dict, env: str | None) -> str:
+    """How the card's open-loop rollout treated the observation clip that the model envs apply (session 28):
+    a card made before then did not clip, which on hopper and walker2d overstates the rollouts' drift."""
+    from p3bench.dynamics.termination import clip_function
+
+    if "clipped" in open_loop:
+        return ", clipped as the model envs clip" if open_loop["clipped"] else ""
+    if env is None or clip_function(env) is None:
+        return ""
+    return ", unclipped: the card predates the clip that the model envs now apply"
 
 
 def _baseline_overrides(arguments: argparse.Namespace) -> dict:
@@ -1229,6 +1258,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--dir", help="list this folder of model directories instead of the cache (e.g. reports/models)"
     )
     model_info.set_defaults(function=command_model_info)
+    model_card = model.add_parser(
+        "card", help="recompute a stored model's card with today's code (e.g. the clipped open-loop error)"
+    )
+    model_card.add_argument("directory", help="a model directory (with metadata.json)")
+    model_card.set_defaults(function=command_model_card)
 
     run = commands.add_parser("run", help="run a learner on a dataset and save its pool")
     run.add_argument("--algo", default="p3", help="p3, scalarized, mopo, morel, td3bc or bc")

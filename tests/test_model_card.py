@@ -196,3 +196,26 @@ def test_the_card_is_in_the_metadata_and_in_model_info(capsys):
     assert "holdout MSE per output dimension" in printed and "ds2" in printed
     assert f"({open_loop['starts']} starts, {open_loop['diverged']} diverged)" in printed
     assert "h=100" in printed and "Spearman(u, error)" in printed
+
+
+def test_a_stored_card_is_recomputed_on_the_training_holdout_and_only_for_its_own_data(capsys, tmp_path):
+    dataset = drift_dataset(episodes=6)
+    trained = training.load_or_train(dataset, TINY, seed=0, progress=False)
+    card = trained.metadata["card"]
+    path = trained.directory / training.METADATA_FILE
+    stale = {
+        **trained.metadata,
+        "card": {**card, "open_loop": {**card["open_loop"], "normalized_mse": [9.0] * 4}},
+    }
+    stale["card"]["open_loop"].pop("clipped")  # as a card made before session 28
+    training.write_json(path, stale)
+    refreshed = training.refresh_card(trained.directory, dataset)
+    assert refreshed["card"] == card  # the same holdout split, the same numbers
+    stored = training.read_json(path)
+    assert stored["card"] == card and {k: v for k, v in stored.items() if k != "card"} == {
+        k: v for k, v in trained.metadata.items() if k != "card"
+    }
+    with pytest.raises(training.P3BenchError, match="trained on data of hash"):
+        training.refresh_card(trained.directory, drift_dataset(episodes=6, seed=1))
+    assert main(["model", "card", str(tmp_path)]) == 1
+    assert "holds no stored model" in capsys.readouterr().err

@@ -465,6 +465,37 @@ def load_model(
     return TrainedModel(model, directory, read_json(directory / METADATA_FILE))
 
 
+def refresh_card(directory: str | Path, dataset: OfflineDataset) -> dict[str, Any]:
+    """Recompute a stored model's card (:func:`p3bench.dynamics.card.model_card`) with today's code, on the
+    holdout split it was trained with, and store it in its ``metadata.json`` (atomically; nothing else
+    changes). For cards made before the card learned something, e.g. before the open-loop rollout applied the
+    environment's observation clip (session 28), which overstated how far hopper and walker2d rollouts drift.
+
+    :raises P3BenchError: when ``dataset`` is not the data the model was trained on (its content hash).
+    """
+    trained = load_model(directory, dataset=dataset)
+    meta = dict(trained.metadata)
+    if dataset.content_hash() != meta["dataset_hash"]:
+        raise P3BenchError(
+            f"The model in {trained.directory} was trained on data of hash {meta['dataset_hash'][:12]}, not on "
+            f"this {meta['dataset_name']} ({dataset.content_hash()[:12]}).",
+            "build the dataset the model was trained on (its generator version and size), or leave the card.",
+        )
+    config = EnsembleConfig.from_dict(meta["config"])
+    _, holdout_rows = _split(len(dataset), config, int(meta["seed"]))
+    inputs, targets = transition_arrays(dataset)
+    meta["card"] = model_card(
+        trained.model,
+        dataset,
+        holdout_rows,
+        torch.from_numpy(inputs[holdout_rows]),
+        torch.from_numpy(targets[holdout_rows]),
+        int(meta["seed"]),
+    )
+    write_json(trained.directory / METADATA_FILE, meta)
+    return meta
+
+
 def load_or_train(
     dataset: OfflineDataset,
     config: EnsembleConfig | None = None,
