@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from p3bench import __version__, paths
+from p3bench.common.workers import raise_terminated
 from p3bench.errors import P3BenchError, Terminated
 
 
@@ -1588,17 +1589,15 @@ def _check_before_work(arguments: argparse.Namespace) -> None:
         check_executor(arguments.executor, arguments.address, arguments.gpus)
 
 
-def _raise_terminated(signum: int, frame: object) -> None:
-    raise Terminated
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status. A SIGTERM unwinds as Ctrl-C does
     (:class:`~p3bench.errors.Terminated`), so that worker processes are ended with it."""
     arguments = build_parser().parse_args(argv)
     np.set_printoptions(precision=3, suppress=True)
+    # not where SIGTERM is ignored (as a parent may arrange), nor off the main thread (no handlers there)
     on_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_terminated) if on_main else None
+    on_main = on_main and signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN
+    previous = signal.signal(signal.SIGTERM, raise_terminated) if on_main else None
     try:
         _check_before_work(arguments)
         arguments.function(arguments)
@@ -1611,6 +1610,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"p3bench: error: {error}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as error:
+        if on_main:
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not escape this handler
         how = "terminated (SIGTERM)" if isinstance(error, Terminated) else "interrupted"
         print(
             f"p3bench: {how}; nothing half-written was kept. Rerun the same command to continue.",

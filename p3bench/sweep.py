@@ -45,6 +45,7 @@ from p3bench.common.workers import (
     describe_exit,
     environment_of_children,
     exit_with_parent,
+    quiet_on_termination,
     start_ignoring_interrupts,
     worker_count,
 )
@@ -866,6 +867,7 @@ class LiveTable:
 # --- executors -------------------------------------------------------------------------------------------
 
 
+@quiet_on_termination
 def _chain_process(spec: ChainSpec, connection: Any) -> None:
     """A local chain process: 1 torch thread, Ctrl-C left to the parent; stage names, then the result."""
     import torch

@@ -193,6 +193,35 @@ def test_a_worker_that_cannot_be_started_is_a_one_line_error(monkeypatch):
     assert "\n" not in str(error.value) and "test build" in str(error.value)
 
 
+def test_a_sigterm_while_a_worker_is_being_started_waits_until_it_has_started(monkeypatch):
+    # the session-22 window, for SIGTERM: a Terminated raised between the spawn and the write of the child's
+    # start-up data left a child that died with "EOFError: Ran out of input"
+    import multiprocessing.resource_tracker
+    import multiprocessing.util
+
+    from p3bench.common.workers import raise_terminated, start_ignoring_interrupts
+    from p3bench.errors import Terminated
+
+    multiprocessing.resource_tracker.ensure_running()  # its own launch spawns too: not the window under test
+    spawn = multiprocessing.util.spawnv_passfds
+
+    def spawn_then_terminate(*arguments, **keywords):
+        pid = spawn(*arguments, **keywords)
+        os.kill(os.getpid(), signal.SIGTERM)  # handled at the next bytecode, inside process.start()
+        return pid
+
+    monkeypatch.setattr(multiprocessing.util, "spawnv_passfds", spawn_then_terminate)
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    process = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(0.1,))
+    try:
+        with pytest.raises(Terminated):
+            start_ignoring_interrupts(process)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    process.join(timeout=60)
+    assert process.exitcode == 0  # it got its start-up data and ran
+
+
 def test_no_tasks_start_no_workers():
     assert run_tasks(_fail_on_one, [], workers=2, description="test") == []
 
@@ -342,6 +371,33 @@ def test_a_worker_ends_when_its_parent_is_killed_even_in_the_middle_of_a_task():
         return found
 
     _kill_then_expect_gone(driver, workers)
+
+
+def test_a_worker_whose_parent_is_killed_unwinds_and_leaves_no_partial_file(tmp_path):
+    target = tmp_path / "result.json"
+    driver = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys\n"
+            "from p3bench.common.workers import run_tasks\n"
+            "from tests.worker_tasks import write_slowly\n"
+            "run_tasks(write_slowly, [(sys.argv[1],)], 1, 'test', environment={'OMP_NUM_THREADS': '1'})\n",
+            str(target),
+        ],
+        cwd=Path(__file__).resolve().parents[1],
+    )
+
+    def worker() -> list[int]:
+        deadline = time.monotonic() + 60
+        while not list(tmp_path.glob(".result.json.*.partial")):  # inside the atomic write
+            assert driver.poll() is None and time.monotonic() < deadline, "the task never started"
+            time.sleep(0.1)
+        return _spawned_children(driver.pid)
+
+    _kill_then_expect_gone(driver, worker)
+    # it unwound (Terminated) instead of vanishing: the atomic write removed its temporary file
+    assert not list(tmp_path.iterdir()), sorted(tmp_path.iterdir())
 
 
 def test_a_sweep_driver_killed_with_sigkill_ends_its_chains_and_their_workers(tmp_path):

@@ -308,7 +308,7 @@ def test_every_offline_estimator_is_a_rule_of_its_own_and_names_its_compute(tmp_
 def test_the_selection_table_scores_every_pick_against_the_online_best_and_the_chance_of_a_random_pass(
     tmp_path: Path,
 ):
-    from p3bench.report.selection import selection_records, selection_summary
+    from p3bench.report.selection import render_selection_table, selection_records, selection_summary
 
     runs = tmp_path / "runs"
     # a spread pool: only the best (30) and 27 are within 5 points of it; FQE picks 10 (fails), the model 27
@@ -332,9 +332,20 @@ def test_the_selection_table_scores_every_pick_against_the_online_best_and_the_c
     assert selection_summary(records) == {OFFLINE: (1, 2), "offline pick (model)": (2, 2)}
     write_report(results, tmp_path / "out")
     markdown = (tmp_path / "out" / "selection.md").read_text()
-    assert "| offline pick (model) | 27.0 (–) pass | 31.0 (–) pass | 2 of 2 |" in markdown
+    # against random picks' expectation (0.5 + 1.0), and on the one set that a random pick mostly fails
+    assert "| offline pick (model) | 27.0 (–) pass | 31.0 (–) pass | 2 of 2 (1.5) | 1 of 1 |" in markdown
+    assert (
+        "| offline pick (FQE) | 10.0 (-0.50) fail | 31.0 (-0.40) pass | 1 of 2 (1.5) | 0 of 1 |" in markdown
+    )
     assert "30.0 / 0.500" in markdown and "33.0 / 1.000" in markdown
     assert _csv_rows(tmp_path / "out" / "selection.csv")[1]["gap"] == "3.0"
+    # two sets of one label (the same method and seed, another model) are two columns, named by run
+    write_run(runs, "p3-hopper-random-quick-s0-model-e70", flat, fqe=2, online=2)
+    results, _ = collect_results([], runs)
+    markdown = render_selection_table(selection_records(results)).markdown
+    header = markdown.split("\n| selector |")[1].split("\n")[0]
+    assert "P3: our version s0 (p3-hopper-random-quick-s0)" in header
+    assert "P3: our version s0 (p3-hopper-random-quick-s0-model-e70)" in header
 
 
 def test_every_row_says_whether_its_rollouts_clipped_and_when_a_second_bought_less(tmp_path: Path):

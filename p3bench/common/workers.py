@@ -14,19 +14,21 @@ from __future__ import annotations
 
 import ast
 import contextlib
+import functools
 import multiprocessing
 import multiprocessing.connection
 import os
 import signal
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-from p3bench.errors import P3BenchError
+from p3bench.errors import P3BenchError, Terminated
 
 #: How often the parent calls ``on_wait`` while it waits for results, at the least.
 POLL_SECONDS = 0.5
@@ -130,24 +132,34 @@ def start_ignoring_interrupts(process: multiprocessing.process.BaseProcess) -> N
     # started the tracker first). So the tracker is started before the window.
     from multiprocessing import resource_tracker
 
+    # A SIGTERM is deferred in the same way (the CLI raises Terminated from it at any bytecode; it is not
+    # blocked, since a child would inherit the mask and then ignore its own terminate()).
     resource_tracker.ensure_running()
     on_main = threading.current_thread() is threading.main_thread()
     interrupted: list[int] = []
-    handler = (
-        signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum)) if on_main else None
+    handlers = (
+        {
+            number: signal.signal(number, lambda signum, frame: interrupted.append(signum))
+            for number in (signal.SIGINT, signal.SIGTERM)
+        }
+        if on_main
+        else {}
     )
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         process.start()
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)  # a Ctrl-C held back arrives here: recorded
-        if on_main:
-            signal.signal(signal.SIGINT, handler if handler is not None else signal.SIG_DFL)
-    if interrupted:
+        for number, handler in handlers.items():
+            signal.signal(number, handler if handler is not None else signal.SIG_DFL)
+    for number in dict.fromkeys(interrupted):
+        handler = handlers.get(number)
         if callable(handler):
-            handler(signal.SIGINT, None)  # what the Ctrl-C would have done: KeyboardInterrupt by default
-        elif handler in (signal.SIG_DFL, None):
+            handler(number, None)  # what the signal would have done: KeyboardInterrupt / Terminated
+        elif number == signal.SIGINT and handler in (signal.SIG_DFL, None):
             raise KeyboardInterrupt
+        elif number == signal.SIGTERM and handler in (signal.SIG_DFL, None):
+            signal.raise_signal(signal.SIGTERM)  # the default action: end this process
 
 
 #: In a worker process: its pipe to the parent (:func:`report_progress` sends on it). In this process, while
@@ -174,28 +186,60 @@ def _send(channel: Connection, message: Any) -> None:
         os._exit(0)
 
 
+#: Seconds a worker whose parent has gone may take to unwind (``finally`` blocks, the run record) before it
+#: is ended regardless.
+UNWIND_SECONDS = 10.0
+
+
+def raise_terminated(signum: int, frame: object) -> None:
+    """A SIGTERM handler: raise :class:`~p3bench.errors.Terminated` (it unwinds as Ctrl-C does)."""
+    raise Terminated
+
+
 def exit_with_parent() -> None:
-    """In a spawned process: end it (``os._exit(1)``) the moment its parent has gone, even in the middle of a
-    long task.
+    """In a spawned process: end it the moment its parent has gone, even in the middle of a long task.
 
     A worker otherwise notices a dead parent only at its next send or receive on their pipe, which for a sweep
     chain is the end of a stage (a learner can run for hours): a driver killed with ``kill -9``, or by a
     session that ends, left its chains computing as orphans beside the next command (seen in session 30).
     ``multiprocessing.parent_process().join()`` returns when the parent exits, however it exits (it waits on
-    the read end of a pipe whose write end only the parent holds); a daemon thread waits in it. Files are written atomically (:mod:`p3bench.common.files`), so the abrupt exit leaves nothing
-    half-written; the next run resumes from the last checkpoint. Nothing happens outside a spawned process.
+    the read end of a pipe whose write end only the parent holds); a daemon thread waits in it, then sends
+    this process a SIGTERM, which (from here on) raises :class:`~p3bench.errors.Terminated` in the main thread:
+    it unwinds as Ctrl-C does, so ``finally`` blocks run, a temporary file of :mod:`p3bench.common.files` is
+    removed and a learner's run record says ``interrupted``; after :data:`UNWIND_SECONDS` the process ends
+    regardless (``os._exit(1)``). A parent's ``terminate()`` unwinds a worker the same way. Call it from the
+    worker's main thread, and catch ``Terminated`` at the top of the worker (:func:`quiet_on_termination`).
+    Nothing happens outside a spawned process.
     """
     parent = multiprocessing.parent_process()
     if parent is None:
         return
+    signal.signal(signal.SIGTERM, raise_terminated)
 
     def watch() -> None:
         parent.join()
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(UNWIND_SECONDS)
         os._exit(1)
 
     threading.Thread(target=watch, name="p3bench-parent-watch", daemon=True).start()
 
 
+def quiet_on_termination(function: Callable[..., None]) -> Callable[..., None]:
+    """A worker's target that, once :class:`~p3bench.errors.Terminated` has unwound it, exits with status 1
+    instead of printing a traceback that nobody reads (its parent has gone, or ended it)."""
+
+    @functools.wraps(function)
+    def target(*arguments: Any) -> None:
+        try:
+            function(*arguments)
+        except Terminated:
+            os._exit(1)
+
+    return target
+
+
+@quiet_on_termination
 def _serve(
     function: Callable[..., Any],
     initializer: Callable[..., None] | None,

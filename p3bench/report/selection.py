@@ -4,8 +4,9 @@ that set's online best, and how hard each set is to pick from.
 A pick *passes* when its score is within :data:`PASS_POINTS` normalized points of the online best (the oracle
 best-of-pool: the candidate with the highest mean over all its report episodes). Beside each set stands the
 share of its candidates that pass: the chance that a pick made uniformly at random passes. A set on which
-nearly every candidate passes (a pool of near-identical policies) cannot tell selectors apart, and the
-scoreboard says so instead of counting it as evidence.
+nearly every candidate passes (a pool of near-identical policies) cannot tell selectors apart; so beside each
+selector's count of passes stands the count that random picks would expect on the same sets (the sum of their
+shares), and the count on the sets where that chance is at most :data:`INFORMATIVE_SHARE`.
 
 One tidy record per (run, selector), written by ``p3bench report`` as ``selection.{md,csv,tex}``; the Markdown
 adds a matrix (selectors x candidate sets) with each selector's count of passes.
@@ -30,10 +31,13 @@ from p3bench.report.tables import (
     selection_key,
     setting_sort_key,
     to_csv,
+    variant_sort_key,
 )
 
 #: Issue 14's bar: an offline pick within this many normalized points of the online best passes.
 PASS_POINTS = 5.0
+#: A set on which a random pick passes with at most this chance is one that can tell selectors apart.
+INFORMATIVE_SHARE = 0.5
 SELECTION_TITLE = (
     "Offline selection: every 0-real-step pick against its candidate set's online best (issue 14)"
 )
@@ -57,6 +61,15 @@ def _set_label(record: dict[str, str]) -> str:
     return f"{record['dataset']} {record['method']} s{record['seed']}"
 
 
+def _column_labels(records: list[dict[str, str]]) -> dict[str, str]:
+    """Run id -> its column label; runs that share a label (two MOPO-style grids of one seed: another budget,
+    no clip) get their run id appended."""
+    runs = dict.fromkeys(record["run"] for record in records)
+    labels = {record["run"]: _set_label(record) for record in records}
+    clashes = {label for label in labels.values() if list(labels.values()).count(label) > 1}
+    return {run: f"{labels[run]} ({run})" if labels[run] in clashes else labels[run] for run in runs}
+
+
 def _spearman(result: RunResult, selection: str) -> float | None:
     """The selector's Spearman rho against the mean undiscounted real return over the whole set."""
     evaluation = result.evaluation
@@ -74,7 +87,13 @@ def selection_records(results: Sequence[RunResult]) -> list[dict[str, str]]:
     method, seed and selector order."""
     records = []
     ordered = sorted(
-        results, key=lambda result: (setting_sort_key(result.setting), result.variant, result.seed)
+        results,
+        key=lambda result: (
+            setting_sort_key(result.setting),
+            variant_sort_key(result.variant),
+            result.seed,
+            result.run_id,
+        ),
     )
     for result in ordered:
         policies = result.evaluation.get("policies") or []
@@ -108,32 +127,40 @@ def selection_records(results: Sequence[RunResult]) -> list[dict[str, str]]:
 
 
 def _matrix(records: list[dict[str, str]]) -> tuple[list[str], list[list[str]]]:
-    """Selectors x candidate sets: ``pick (rho)`` with a pass mark; the last column counts the passes."""
-    pools: dict[str, dict[str, str]] = {}
-    for record in records:
-        pools.setdefault(_set_label(record), record)
+    """Selectors x candidate sets (one column per run): ``pick (rho)`` with a pass mark; then each selector's
+    passes against what random picks would expect on the same sets, and its passes on the informative sets."""
+    labels = _column_labels(records)
+    first = {record["run"]: record for record in reversed(records)}
     selectors = sorted({record["selector"] for record in records}, key=lambda s: (s != OFFLINE, s))
-    cells = {(record["selector"], _set_label(record)): record for record in records}
-    header = ["selector", *pools, f"within {PASS_POINTS:g} points"]
+    cells = {(record["selector"], record["run"]): record for record in records}
+    header = [
+        "selector",
+        *labels.values(),
+        f"within {PASS_POINTS:g} points (random picks would expect)",
+        f"on sets a random pick passes at most {INFORMATIVE_SHARE:.0%} of the time",
+    ]
     rows = [
         [
             "online best / share of candidates within reach",
-            *(f"{pool['online_best']} / {pool['random_pick_passes']}" for pool in pools.values()),
+            *(f"{first[run]['online_best']} / {first[run]['random_pick_passes']}" for run in labels),
+            "",
             "",
         ]
     ]
     for selector in selectors:
-        row, passed, scored = [selector], 0, 0
-        for label in pools:
-            record = cells.get((selector, label))
+        row, passed, scored, expected, hard_passed, hard = [selector], 0, 0, 0.0, 0, 0
+        for run in labels:
+            record = cells.get((selector, run))
             if record is None:
                 row.append(MISSING)
                 continue
-            scored += 1
-            passed += record["passes"] == "yes"
-            mark = "pass" if record["passes"] == "yes" else "fail"
-            row.append(f"{record['pick']} ({record['spearman_rho']}) {mark}")
-        row.append(f"{passed} of {scored}")
+            passes = record["passes"] == "yes"
+            share = float(record["random_pick_passes"])
+            scored, passed, expected = scored + 1, passed + passes, expected + share
+            if share <= INFORMATIVE_SHARE:
+                hard, hard_passed = hard + 1, hard_passed + passes
+            row.append(f"{record['pick']} ({record['spearman_rho']}) {'pass' if passes else 'fail'}")
+        row += [f"{passed} of {scored} ({expected:.1f})", f"{hard_passed} of {hard}"]
         rows.append(row)
     return header, rows
 
@@ -145,7 +172,9 @@ def render_selection_table(records: list[dict[str, str]]) -> RenderedTable:
         "correlation with the candidates' mean undiscounted real return. Pass: within "
         f"{PASS_POINTS:g} points of the online best (the oracle best-of-pool). Share within reach: the fraction "
         "of the set's candidates within those points of the online best, i.e. the chance that a uniformly "
-        "random pick passes; a set where it is near 1 cannot tell selectors apart."
+        "random pick passes; a set where it is near 1 cannot tell selectors apart. Each selector's count of "
+        "passes is shown beside the count random picks would expect on the same sets (the sum of their "
+        f"shares), and beside its passes on the sets where that chance is at most {INFORMATIVE_SHARE:.0%}."
     )
     header, rows = _matrix(records) if records else (["selector"], [])
     body = [[record[column] for column in SELECTION_COLUMNS] for record in records]
