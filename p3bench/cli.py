@@ -1124,7 +1124,8 @@ def _add_evaluation_options(parser: argparse.ArgumentParser) -> None:
         "--estimators",
         default="",
         help="';'-separated further offline estimators, each with its own 0-real-step pick (e.g. 'lstdq'; "
-        "see 'p3bench ope-check')",
+        "see 'p3bench ope-check'); a stored evaluation's estimates not named here are kept while its real "
+        "episodes are reused",
     )
     parser.add_argument(
         "--curve-episodes",

@@ -605,7 +605,7 @@ class EvaluationOutput:
 
 def evaluation_done(spec: EvaluationInput) -> bool:
     """``evaluation.json`` parses and belongs to this pool (its size) and these settings (E, K, seed, FQE, the
-    further estimators), and the run's snapshots, when it has any, are scored in ``curves.json`` at these
+    further estimators among its own), and the run's snapshots, when it has any, are scored in ``curves.json`` at these
     settings."""
     try:
         payload = read_json(spec.directory / EVALUATION_FILE)
@@ -621,7 +621,8 @@ def evaluation_done(spec: EvaluationInput) -> bool:
         and payload.get("selection_episodes") == spec.selection_episodes
         and payload.get("seed") == spec.seed
         and (payload.get("fqe") or {}).get("config") == wanted
-        and sorted(payload.get("offline") or {}) == sorted(spec.estimators)
+        # these estimators at least: one added by hand later (``eval --estimators``) is kept, not a reason to redo
+        and set(spec.estimators) <= set(payload.get("offline") or {})
         and (payload.get("curves") or {}).get("episodes") == curves
         and (curves is None or (spec.directory / CURVES_FILE).exists())
     )

@@ -379,7 +379,18 @@ def test_a_second_evaluation_reuses_what_matches_and_computes_only_the_new_estim
     stored = read_json(directory / "evaluation.json")
     del stored["offline"][changed]["config"]["row_chunk"]
     (directory / "evaluation.json").write_text(__import__("json").dumps(stored))
-    assert evaluate_run(directory, estimators=(changed,), **options)["reused"]["offline"] == []
+    recomputed = evaluate_run(directory, estimators=(changed,), **options)
+    # recomputed; the two estimates it does not name are kept as they were (adding one keeps the others)
+    assert sorted(recomputed["reused"]["offline"]) == sorted([first_spec, second_spec])
+    assert recomputed["offline"][first_spec]["values"] == first["offline"][first_spec]["values"]
+    assert f"offline:{second_spec}" in recomputed["selections"]
+    # a kept estimate that no longer holds (here: its values lost) is dropped, not carried
+    stored = read_json(directory / "evaluation.json")
+    stored["offline"][second_spec]["values"][0] = None
+    (directory / "evaluation.json").write_text(__import__("json").dumps(stored))
+    pruned = evaluate_run(directory, estimators=(changed,), **options)
+    assert second_spec not in pruned["offline"] and f"offline:{second_spec}" not in pruned["selections"]
+    assert first_spec in pruned["offline"]
     for key in ("selections", "metrics", "policies", "real_environment"):
         kept = (
             {name: value for name, value in second[key].items() if name != f"offline:{second_spec}"}

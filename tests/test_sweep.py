@@ -8,6 +8,7 @@ and a head plus a worker node started with ``ray start``) returns results equal 
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import io
 import json
@@ -185,6 +186,11 @@ def test_each_stage_is_skipped_when_its_files_are_intact_and_redone_when_not(tmp
     assert evaluation_done(evaluation_input)
     other_settings = EvaluationInput(outcome.directory, 3, 1, "quick", workers=1, progress=False)
     assert not evaluation_done(other_settings)  # the file is another evaluation's
+    # an estimator asked for is missing: not done; one added by hand later does not undo the stage
+    added = dataclasses.replace(evaluation_input, estimators=("lstdq:features=16,transitions=none",))
+    assert not evaluation_done(added)
+    evaluation_stage(added)
+    assert evaluation_done(added) and evaluation_done(evaluation_input)
     selection_input = SelectionInput((outcome.directory,), tmp_path / "selection.json")
     assert not selection_done(selection_input)
     rows = selection_stage(selection_input).rows

@@ -208,6 +208,41 @@ def _same_estimate(
     return True
 
 
+def _carried_estimates(
+    stored: dict[str, dict[str, Any]],
+    asked: list[Estimator],
+    dataset: OfflineDataset,
+    seed: int,
+    env: str,
+    gamma: float,
+    progress: bool,
+) -> list[Estimator]:
+    """The stored estimates (of an evaluation whose real episodes are reused) that ``--estimators`` does not
+    name, as estimators to keep: adding one estimator keeps the others. One that no longer holds (another
+    config or ensemble than its spec gives now, or a spec no longer understood) is dropped, and said so."""
+    asked_names = {canonical_spec(estimator.spec, None, env) for estimator in asked}
+    kept, dropped = [], []
+    for spec, entry in stored.items():
+        if canonical_spec(spec, entry.get("config"), env) in asked_names:
+            continue
+        try:
+            (estimator,) = check_estimators([spec], gamma=gamma, undiscounted=True)
+        except P3BenchError:
+            dropped.append(spec)
+            continue
+        if _same_estimate(entry, estimator, dataset, seed, env):
+            kept.append(estimator)
+        else:
+            dropped.append(spec)
+    if progress and (kept or dropped):
+        print(
+            f"p3bench: kept {len(kept)} stored estimate(s) not named by --estimators"
+            + (f"; dropped {len(dropped)} that no longer hold: {', '.join(dropped)}" if dropped else ""),
+            file=sys.stderr,
+        )
+    return kept
+
+
 def _nan_for_none(values: list[Any]) -> np.ndarray:
     return np.array([np.nan if value is None else value for value in values], dtype=np.float64)
 
@@ -398,6 +433,7 @@ def evaluate_run(
     }
     if previous is not None:
         real = previous.real
+        extra += _carried_estimates(previous.offline, extra, dataset, seed, task.name, config.gamma, progress)
         if progress:
             print(
                 f"p3bench: reusing the real episodes (and what else matches) of {directory / EVALUATION_FILE}; "
