@@ -329,6 +329,7 @@ def test_the_selection_table_scores_every_pick_against_the_online_best_and_the_c
     assert [r["random_pick_passes"] for r in records] == ["0.500", "0.500", "1.000", "1.000"]
     assert {r["method"] for r in records} == {"P3: our version"}  # BC's single policy is no selection
     assert records[0]["spearman_rho"] == "-0.50"  # FQE's stored rank agreement
+    assert records[0]["selector_compute"] == "FQE 64x64, 1000 steps, 96 s"  # which FQE, at what cost
     assert selection_summary(records) == {OFFLINE: (1, 2), "offline pick (model)": (2, 2)}
     write_report(results, tmp_path / "out")
     markdown = (tmp_path / "out" / "selection.md").read_text()
