@@ -442,7 +442,13 @@ def _model_card_lines(meta: dict) -> list[str]:
     return [
         f"holdout MSE per output dimension (standardized; ds = s' - s): {per_dimension}",
         f"Spearman(u, error) {meta['uncertainty_error_spearman']:.3f}",
-        f"open-loop MSE / Var(s) along the data ({open_loop['starts']} starts, {open_loop['diverged']} diverged"
+        f"open-loop MSE / Var(s) along the data ({open_loop['starts']} starts"
+        + (
+            f" ({open_loop['starts_from_training_rows']} of them outside the holdout)"
+            if open_loop.get("starts_from_training_rows")
+            else ""
+        )
+        + f", {open_loop['diverged']} diverged"
         f"{_clip_note(open_loop, meta.get('env'))}): {errors}",
     ]
 

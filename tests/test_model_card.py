@@ -194,7 +194,14 @@ def test_the_card_is_in_the_metadata_and_in_model_info(capsys):
     assert main(["model", "info"]) == 0
     printed = capsys.readouterr().out
     assert "holdout MSE per output dimension" in printed and "ds2" in printed
-    assert f"({open_loop['starts']} starts, {open_loop['diverged']} diverged)" in printed
+    outside = open_loop["starts_from_training_rows"]
+    assert (
+        f"({open_loop['starts']} starts ({outside} of them outside the holdout), {open_loop['diverged']} diverged)"
+        in printed
+    )
+    # 6 episodes of 120 steps: 21 rows of each start a whole 100-step window, 126 in all, fewer than 512; the
+    # holdout's own are topped up with every other such row, none twice
+    assert open_loop["starts"] == 6 * 21 and 0 < outside < open_loop["starts"]
     assert "h=100" in printed and "Spearman(u, error)" in printed
 
 

@@ -183,14 +183,31 @@ def model_card(
 ) -> dict[str, Any]:
     """The card of the module docstring for a trained model (elites first) and its holdout split; the open-loop
     rollout applies the task's observation clip as the model envs do (``open_loop["clipped"]``; cards made
-    before session 28 have no such key and did not clip)."""
+    before session 28 have no such key and did not clip). Where fewer than :data:`OPEN_LOOP_STARTS` holdout
+    rows start a whole window, the starts are topped up with other rows of the data
+    (``open_loop["starts_from_training_rows"]``; cards before session 30 have no such key and were not)."""
     env = dataset.metadata.get("env")
     clip = clip_function(env) if env in TASKS else None
     candidates = open_loop_starts(dataset, np.asarray(holdout_rows, dtype=np.int64), max(HORIZONS))
     if candidates.size > OPEN_LOOP_STARTS:
         generator = np.random.default_rng([seed, 4])
         candidates = np.sort(generator.choice(candidates, OPEN_LOOP_STARTS, replace=False))
+    topped_up = 0
+    if candidates.size < OPEN_LOOP_STARTS:
+        # few holdout rows begin a 100-step window where episodes are short (random data: 7 of 5,000 on
+        # hopper-random); the windows are mostly trained-on rows anyway (see the module docstring), so the
+        # starts are topped up from the other rows rather than leaving E(100) to a handful of windows
+        others = np.setdiff1d(np.arange(len(dataset), dtype=np.int64), candidates)
+        others = open_loop_starts(dataset, others, max(HORIZONS))
+        if others.size:
+            generator = np.random.default_rng([seed, 5])
+            extra = generator.choice(
+                others, min(others.size, OPEN_LOOP_STARTS - candidates.size), replace=False
+            )
+            topped_up = int(extra.size)
+            candidates = np.sort(np.concatenate([candidates, extra]))
+    open_loop = open_loop_error(model, dataset, candidates, clip=clip)
     return {
         "holdout_mse_per_dimension": holdout_mse_per_dimension(model, holdout_inputs, holdout_targets),
-        "open_loop": {**open_loop_error(model, dataset, candidates, clip=clip), "clipped": clip is not None},
+        "open_loop": {**open_loop, "clipped": clip is not None, "starts_from_training_rows": topped_up},
     }
