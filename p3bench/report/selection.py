@@ -14,6 +14,7 @@ adds a matrix (selectors x candidate sets) with each selector's count of passes.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
@@ -66,10 +67,9 @@ def _set_label(record: dict[str, str]) -> str:
 def _column_labels(records: list[dict[str, str]]) -> dict[str, str]:
     """Run id -> its column label; runs that share a label (two MOPO-style grids of one seed: another budget,
     no clip) get their run id appended."""
-    runs = dict.fromkeys(record["run"] for record in records)
     labels = {record["run"]: _set_label(record) for record in records}
-    clashes = {label for label in labels.values() if list(labels.values()).count(label) > 1}
-    return {run: f"{labels[run]} ({run})" if labels[run] in clashes else labels[run] for run in runs}
+    counts = Counter(labels.values())
+    return {run: f"{label} ({run})" if counts[label] > 1 else label for run, label in labels.items()}
 
 
 def _spearman(result: RunResult, selection: str) -> float | None:
@@ -133,7 +133,7 @@ def _matrix(records: list[dict[str, str]]) -> tuple[list[str], list[list[str]]]:
     """Selectors x candidate sets (one column per run): ``pick (rho)`` with a pass mark; then each selector's
     passes against what random picks would expect on the same sets, and its passes on the informative sets."""
     labels = _column_labels(records)
-    first = {record["run"]: record for record in reversed(records)}
+    sets = {record["run"]: record for record in records}  # a run's records share its online best and share
     selectors = sorted({record["selector"] for record in records}, key=lambda s: (s != OFFLINE, s))
     cells = {(record["selector"], record["run"]): record for record in records}
     header = [
@@ -145,7 +145,7 @@ def _matrix(records: list[dict[str, str]]) -> tuple[list[str], list[list[str]]]:
     rows = [
         [
             "online best / share of candidates within reach",
-            *(f"{first[run]['online_best']} / {first[run]['random_pick_passes']}" for run in labels),
+            *(f"{sets[run]['online_best']} / {sets[run]['random_pick_passes']}" for run in labels),
             "",
             "",
         ]
