@@ -48,7 +48,7 @@ from p3bench.dynamics.training import (
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.curves import CURVES_FILE, DEFAULT_CURVE_EPISODES, has_snapshots
 from p3bench.evaluation.fqe import fqe_config
-from p3bench.evaluation.run import EVALUATION_FILE, evaluate_run
+from p3bench.evaluation.run import EVALUATION_FILE, estimates_current, evaluate_run, learner_model_seed
 from p3bench.p3.algorithm import ParetoPolicyPool, PoolResult
 from p3bench.p3.config import p3_config
 from p3bench.p3.config import variant_suffix as p3_variant_suffix
@@ -605,11 +605,12 @@ class EvaluationOutput:
 
 def evaluation_done(spec: EvaluationInput) -> bool:
     """``evaluation.json`` parses and belongs to this pool (its size) and these settings (E, K, seed, FQE, the
-    further estimators among its own), and the run's snapshots, when it has any, are scored in ``curves.json`` at these
+    further estimators among its own at today's configs), and the run's snapshots, when it has any, are scored in ``curves.json`` at these
     settings."""
     try:
         payload = read_json(spec.directory / EVALUATION_FILE)
         entries = read_json(spec.directory / POOL_FILE).get("entries", [])
+        record = read_json(spec.directory / RUN_RECORD) if (spec.directory / RUN_RECORD).exists() else {}
     except (OSError, json.JSONDecodeError):
         return False
     wanted = as_json_values(fqe_config(spec.fqe_preset).as_dict())
@@ -621,8 +622,15 @@ def evaluation_done(spec: EvaluationInput) -> bool:
         and payload.get("selection_episodes") == spec.selection_episodes
         and payload.get("seed") == spec.seed
         and (payload.get("fqe") or {}).get("config") == wanted
-        # these estimators at least: one added by hand later (``eval --estimators``) is kept, not a reason to redo
-        and set(spec.estimators) <= set(payload.get("offline") or {})
+        # these estimators at least, each as it computes today (one added by hand later with ``eval --estimators``
+        # is kept, not a reason to redo; one stored under another config, e.g. before the clip, is redone)
+        and estimates_current(
+            payload.get("offline") or {},
+            spec.estimators,
+            payload.get("env"),
+            spec.dataset,
+            learner_model_seed(record, spec.seed),
+        )
         and (payload.get("curves") or {}).get("episodes") == curves
         and (curves is None or (spec.directory / CURVES_FILE).exists())
     )

@@ -443,6 +443,77 @@ def test_the_learners_own_ensemble_is_checked_against_the_run_record_before_any_
     assert not (directory / "evaluation.json").exists()
 
 
+def test_a_seed_1_runs_other_ensemble_counts_from_its_own_model_seed_whatever_the_evaluation_seed(
+    p3bench_home,
+):
+    """``model`` (offset 1) must never be the learner's own ensemble: for a seed-1 run evaluated with the
+    default ``--seed 0`` it is seed 2, and ``model-heldout`` (offset 0) is the learner's seed-1 ensemble."""
+    from p3bench.evaluation.estimators import parse_estimator
+    from p3bench.evaluation.model_based import ensemble_directory
+    from p3bench.evaluation.run import _check_own_ensemble, learner_model_seed
+
+    directory, result = fake_run(p3bench_home)
+    dataset = load_dataset("hopper-random", size=600)
+    heldout, other = parse_estimator("model-heldout"), parse_estimator("model")
+    own = ensemble_directory(dataset, heldout.config, 1)
+    record = {"seed": 1, "model": {"seed": 1, "directory": str(own)}}
+    model_seed = learner_model_seed(record, seed=0)
+    assert model_seed == 1
+    assert learner_model_seed({"seed": 3}, seed=0) == 3 and learner_model_seed({}, seed=5) == 5
+    assert ensemble_directory(dataset, heldout.config, model_seed) == own
+    assert ensemble_directory(dataset, other.config, model_seed) == ensemble_directory(
+        dataset, heldout.config, 2
+    )
+    assert ensemble_directory(dataset, other.config, model_seed) != own
+    _check_own_ensemble([heldout, other], record, dataset, model_seed)  # the own ensemble is found: no error
+    with pytest.raises(P3BenchError, match="not the run's own ensemble"):
+        _check_own_ensemble([heldout], record, dataset, 0)  # what the evaluation's seed 0 used to resolve to
+
+
+def test_a_non_finite_estimate_is_never_the_offline_pick_and_none_finite_is_refused():
+    returns = np.array([[1.0, 1.0], [5.0, 5.0], [3.0, 3.0]])
+    lengths = np.full((3, 2), 10)
+    evaluation = RealEvaluation("hopper", returns, lengths, np.ones((3, 2), bool), np.arange(2), 0.0, 0.0, 1)
+    assert offline_selection(evaluation, np.array([np.nan, 1.0, 2.0])).policy == 2
+    assert offline_selection(evaluation, np.array([1.0, np.inf, np.nan])).policy == 0
+    assert offline_selection(evaluation, np.array([2.0, 2.0, -np.inf])).policy == 0  # ties: the lowest index
+    with pytest.raises(P3BenchError, match="no finite value for any of the 3 policies"):
+        offline_selection(evaluation, np.array([np.nan, np.nan, np.inf]), "fqe")
+
+
+def test_gamma_1_estimators_stand_beside_fqe_but_fqe_at_gamma_1_takes_no_discounted_one():
+    from p3bench.evaluation.estimators import check_estimators
+
+    assert len(check_estimators(["model:gamma=1", "lstdq-quick"], gamma=0.99, undiscounted=True)) == 2
+    with pytest.raises(P3BenchError, match=r"different discounts \(0.99, 1.0\)"):
+        check_estimators(
+            ["lstdq-quick"], gamma=1.0, undiscounted=True
+        )  # its truth would be the gamma-1 return
+    with pytest.raises(P3BenchError, match="different discounts"):
+        check_estimators(["lstdq-quick", "model:gamma=1"])
+
+
+def test_an_evaluation_stage_is_done_only_when_its_estimates_are_todays_computations():
+    """A name alone does not make an estimate current: one stored before the observation clip, under the same
+    spec, is another computation and is redone; one stored under another spelling of the same one is not."""
+    import dataclasses
+
+    from p3bench.common.files import as_json_values
+    from p3bench.evaluation.estimators import parse_estimator
+    from p3bench.evaluation.run import estimates_current
+
+    spec = "model-heldout:gamma=1,horizon=1000"
+    config = as_json_values(dataclasses.asdict(parse_estimator(spec).config))
+    current = {spec: {"config": config, "values": [1.0, 2.0]}}
+    assert estimates_current(current, (spec,), "hopper")
+    assert estimates_current(current, ("model-heldout:horizon=1000,gamma=1",), "hopper")
+    assert not estimates_current(current, (spec, "lstdq-quick"), "hopper")  # one missing
+    before_clip = {key: value for key, value in config.items() if key != "clip_observations"}
+    assert not estimates_current({spec: {"config": before_clip, "values": [1.0, 2.0]}}, (spec,), "hopper")
+    assert not estimates_current({spec: {"config": config, "values": [1.0, None]}}, (spec,), "hopper")
+    assert not estimates_current(current, ("model:not_a_field=1",), "hopper")
+
+
 def test_fqe_tradeoff_milestones_equal_shorter_runs(p3bench_home):
     directory, result = fake_run(p3bench_home)
     save_pool(directory, result)
@@ -542,7 +613,9 @@ def test_a_model_estimate_stored_before_the_observation_clip_is_not_reused_as_a_
     old_config = as_json_values(dataclasses.asdict(clipped.config))
     del old_config["clip_observations"]
     kept = {"config": old_config, "values": [1.0, 2.0]}
-    assert not _same_estimate(kept, clipped, dataset=None, seed=0)  # refused on the config, before the model
+    assert not _same_estimate(
+        kept, clipped, dataset=None, model_seed=0
+    )  # refused on the config, before the model
     # asked for by what it computed (any spelling), the same stored estimate is found; the clipped one is not
     from p3bench.evaluation.run import _stored_estimate
 

@@ -146,6 +146,9 @@ def test_estimator_specs_parse_and_refuse_clearly():
         parse_estimator("lstdq:features=lots")
     with pytest.raises(P3BenchError, match="not FIELD=VALUE"):
         parse_estimator("lstdq:colour=red")
+    assert parse_estimator("model:clip_observations=no").config.clip_observations is False
+    with pytest.raises(P3BenchError, match="clip_observations='flase' .* is not true or false"):
+        parse_estimator("model:clip_observations=flase")  # a typo must not read as false
 
 
 def test_discounted_returns_of_the_real_evaluator():
@@ -381,6 +384,10 @@ def test_model_based_settings_are_checked_in_one_line():
             "aggregate=min takes the lowest member's return, which needs member_per=episode",
         ),
         ("model:aggregate=min,member_per=episode,rollouts=4", "needs rollouts >= 5 (got 4)"),
+        (
+            "model:aggregate=min,member_per=episode,prediction=ensemble-mean",
+            "prediction=ensemble-mean steps every rollout with the members' mean",
+        ),
     ]:
         with pytest.raises(
             P3BenchError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")

@@ -76,6 +76,10 @@ class Estimate:
         }
 
 
+#: how a spec writes a yes/no field (anything else is refused: ``clip_observations=flase`` must not read false)
+BOOLEAN_TEXT = {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}
+
+
 def _converted(field: dataclasses.Field, text: str) -> Any:
     kind = str(field.type)
     if kind == "str":
@@ -83,7 +87,9 @@ def _converted(field: dataclasses.Field, text: str) -> Any:
     if "tuple" in kind:
         return tuple(int(part) for part in text.split("x"))
     if "bool" in kind:
-        return text.lower() in ("1", "true", "yes")
+        if text.lower() not in BOOLEAN_TEXT:
+            raise ValueError(f"{text!r} is not true or false")
+        return BOOLEAN_TEXT[text.lower()]
     if "int" in kind and "float" not in kind:
         return None if text.lower() == "none" else int(text)
     return float(text)
@@ -107,8 +113,11 @@ def parse_estimator(spec: str) -> Estimator:
         try:
             overrides[key] = _converted(fields[key], value)
         except ValueError:
+            kind = str(fields[key].type)
             raise P3BenchError(
-                f"{key}={value!r} in {spec!r} is not a number.", "e.g. features=2048."
+                f"{key}={value!r} in {spec!r} is not "
+                + ("true or false." if "bool" in kind else "a number."),
+                f"e.g. {key}={_spec_text(not getattr(config, key)) if 'bool' in kind else _spec_text(getattr(config, key))}.",
             ) from None
     return Estimator(spec, family, dataclasses.replace(config, **overrides))
 
@@ -155,10 +164,13 @@ def estimate_values(
     seed: int = 0,
     progress: bool = True,
     env: str | None = None,
+    model_seed: int | None = None,
 ) -> Estimate:
     """``V_hat`` of every policy of ``actor`` on ``dataset`` (on ``actor.device``), at 0 real steps.
 
     :param env: the task, for model-based estimators (default: the dataset's ``env`` attribute).
+    :param model_seed: for model-based estimators, the seed their ``model_seed_offset`` counts from (the
+        learner's ensemble seed when scoring its pool; default: ``seed``).
     """
     if estimator.family == "fqe":
         assert isinstance(estimator.config, FQEConfig)
@@ -177,7 +189,9 @@ def estimate_values(
             raise P3BenchError(
                 f"Estimator {estimator.spec} needs the dataset's environment.", "pass env= (e.g. 'hopper')."
             )
-        outcome = model_based_values(dataset, str(env), actor, estimator.config, seed=seed, progress=progress)
+        outcome = model_based_values(
+            dataset, str(env), actor, estimator.config, seed=seed, progress=progress, model_seed=model_seed
+        )
         details = {
             "model_directory": outcome.model_directory,
             "model_wall_seconds": outcome.model_wall_seconds,
@@ -200,9 +214,10 @@ def check_estimators(
         is the undiscounted real return, which it stores anyway, and which is what a pool is ranked by).
     """
     estimators = [parse_estimator(spec) for spec in specs]
-    gammas = {estimator.gamma for estimator in estimators} | ({gamma} if gamma is not None else set())
-    if undiscounted and len(gammas) > 1:
-        gammas.discard(1.0)
+    own = {estimator.gamma for estimator in estimators}
+    if undiscounted:  # an estimator at gamma 1 stands beside any gamma; the given one is never dropped
+        own.discard(1.0)
+    gammas = own | ({gamma} if gamma is not None else set())
     if len(gammas) > 1:
         raise P3BenchError(
             f"The estimators use different discounts ({', '.join(map(str, sorted(gammas)))}).",

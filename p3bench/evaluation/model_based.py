@@ -2,9 +2,11 @@
 learned dynamics ensemble, from the dataset's initial states (DOPE's "MB" estimator, Fu et al. 2021; issue 14).
 
 The ensemble is the suite's own (Appendix A.5, one random elite's Gaussian per step, the task's termination
-function), trained on the estimator's dataset with ``model_preset`` and seed ``seed + model_seed_offset``.
+function), trained on the estimator's dataset with ``model_preset`` and seed ``model_seed + model_seed_offset``,
+where ``model_seed`` is the seed of the learner's own ensemble when a run's pool is scored (``p3bench eval``
+reads it from the run's record, whatever the evaluation's own ``--seed``), else the evaluation's seed.
 The offset matters when the estimator scores a model-based learner's pool: a learner that maximized the return
-of *its* model (seed ``seed``) is scored by an ensemble it never saw (a different bootstrap, initialization and
+of *its* model (seed ``model_seed``) is scored by an ensemble it never saw (a different bootstrap, initialization and
 holdout split), so errors it exploited in its own model are less likely to be rewarded again. With offset 0
 the estimator reuses the learner's model, which is only an honest baseline for a model-free learner.
 
@@ -42,7 +44,8 @@ class ModelBasedConfig:
     :param rollouts: model rollouts per policy.
     :param horizon: steps per rollout; at gamma 0.99, 0.99^500 < 0.007, so 500 steps hold > 99% of the weight.
     :param model_preset: the ensemble's preset (:data:`p3bench.dynamics.config.PRESETS`).
-    :param model_seed_offset: the ensemble's seed is the evaluation's seed plus this (see the module docstring).
+    :param model_seed_offset: the ensemble's seed is the learner's ensemble seed (or, with no learner, the
+        evaluation's seed) plus this (see the module docstring).
     :param model_max_epochs: an epoch cap for the ensemble (``None``: the preset's, i.e. early stopping for
         ``paper``).
     :param model_precision: the ensemble's ``training_precision`` (``float32``, or ``bfloat16`` for a model
@@ -58,8 +61,9 @@ class ModelBasedConfig:
         500-step rollouts add up as a random walk (issue 14's walker2d bench).
     :param member_per: when a rollout draws the member that steps it: every ``step`` (appendix A.5, as the
         learners' rollouts: a policy optimized on this ensemble is tuned to that mixture) or once per
-        ``episode`` (PETS's TS-infinity: each rollout is one member's trajectory, and V_hat the mean over
-        members of each member's return).
+        ``episode`` (PETS's TS-infinity: each rollout is one member's trajectory, the member drawn at random
+        per rollout; V_hat is the mean over the rollouts, so a member's weight is its share of the draws, and
+        only ``aggregate=min`` gives every member an equal share).
     :param aggregate: how a policy's rollouts make ``V_hat``: their ``mean``, or ``min``, the lowest of the
         members' own means (needs ``member_per=episode``; each member then steps an equal share of a policy's
         rollouts, ``rollouts >= members``): a pessimistic pick, which rewards a policy only as far as every member
@@ -112,6 +116,12 @@ class ModelBasedConfig:
             raise P3BenchError(
                 f"model: aggregate={self.aggregate!r} is not one of {', '.join(AGGREGATES)}.",
                 "e.g. model:aggregate=min,member_per=episode.",
+            )
+        if self.aggregate == "min" and self.prediction == "ensemble-mean":
+            raise P3BenchError(
+                "model: aggregate=min takes the lowest member's return, but prediction=ensemble-mean steps every "
+                "rollout with the members' mean, so there is no member to take the lowest of.",
+                "use prediction=sample or prediction=mean with aggregate=min.",
             )
         if self.aggregate == "min" and self.member_per != "episode":
             raise P3BenchError(
@@ -171,9 +181,10 @@ def ensemble_config(config: ModelBasedConfig) -> EnsembleConfig:
     return get_preset(config.model_preset, **overrides)
 
 
-def ensemble_directory(dataset: OfflineDataset, config: ModelBasedConfig, seed: int) -> Path:
-    """Where the ensemble this estimator rolls out in is (or will be) cached; nothing is trained."""
-    return model_directory(dataset, ensemble_config(config), seed + config.model_seed_offset)
+def ensemble_directory(dataset: OfflineDataset, config: ModelBasedConfig, model_seed: int) -> Path:
+    """Where the ensemble this estimator rolls out in is (or will be) cached, counting its seed offset from
+    ``model_seed`` (see the module docstring); nothing is trained."""
+    return model_directory(dataset, ensemble_config(config), model_seed + config.model_seed_offset)
 
 
 def model_based_values(
@@ -183,16 +194,22 @@ def model_based_values(
     config: ModelBasedConfig,
     seed: int = 0,
     progress: bool = True,
+    model_seed: int | None = None,
 ) -> ModelBasedResult:
     """Model-based ``V_hat`` of every policy of ``actor`` (a :class:`~p3bench.pools.BatchedActor`) on ``dataset``.
 
-    Trains (or loads the cached) ensemble of ``(dataset, model_preset, seed + model_seed_offset)`` first.
+    Trains (or loads the cached) ensemble of ``(dataset, model_preset, model_seed + model_seed_offset)`` first.
+
+    :param seed: seeds the rollouts (start states, member draws, samples).
+    :param model_seed: the seed the ensemble's offset counts from: the learner's own ensemble seed when scoring
+        a run's pool (default: ``seed``).
     """
+    base = seed if model_seed is None else model_seed
     started = time.perf_counter()
     trained = load_or_train(
         dataset,
         ensemble_config(config),
-        seed=seed + config.model_seed_offset,
+        seed=base + config.model_seed_offset,
         device=actor.device,
         progress=progress,
     )

@@ -38,7 +38,13 @@ from p3bench.evaluation.curves import (
     evaluate_curves,
     has_snapshots,
 )
-from p3bench.evaluation.estimators import Estimator, canonical_spec, check_estimators, estimate_values
+from p3bench.evaluation.estimators import (
+    Estimator,
+    canonical_spec,
+    check_estimators,
+    estimate_values,
+    parse_estimator,
+)
 from p3bench.evaluation.fqe import FQEConfig, FQEResult, fitted_q_evaluation
 from p3bench.evaluation.fqe import fqe_config as preset_config
 from p3bench.evaluation.metrics import (
@@ -145,8 +151,19 @@ class _Previous:
     curves: dict[str, Any] | None
 
 
+def learner_model_seed(record: dict[str, Any], seed: int) -> int:
+    """The seed a model-based estimator's ``model_seed_offset`` counts from when it scores this run's pool: the
+    seed of the learner's own ensemble (its record's ``model.seed``, else the run's seed), so that offset 1 is
+    never the learner's own ensemble whatever ``--seed`` the evaluation uses; ``seed`` for a record without one."""
+    model = record.get("model") or {}
+    for value in (model.get("seed"), record.get("seed")):
+        if value is not None:
+            return int(value)
+    return seed
+
+
 def _check_own_ensemble(
-    estimators: list[Estimator], record: dict[str, Any], dataset: OfflineDataset, seed: int
+    estimators: list[Estimator], record: dict[str, Any], dataset: OfflineDataset, model_seed: int
 ) -> None:
     """A model-based estimator with seed offset 0 means "the learner's own ensemble" (``model-heldout``): it
     must find the model the run's record names, or it would train another one (core-hours) and call it that."""
@@ -157,7 +174,7 @@ def _check_own_ensemble(
         config = estimator.config
         if estimator.family != "model" or getattr(config, "model_seed_offset", 1) != 0:
             continue
-        wanted = ensemble_directory(dataset, config, seed)
+        wanted = ensemble_directory(dataset, config, model_seed)
         if wanted.name != Path(learned).name:
             source = (
                 read_json(Path(learned) / "metadata.json")
@@ -180,7 +197,7 @@ def _check_own_ensemble(
             )
 
 
-def _stored_estimate(stored: dict[str, Any], estimator: Estimator, env: str) -> dict[str, Any] | None:
+def _stored_estimate(stored: dict[str, Any], estimator: Estimator, env: str | None) -> dict[str, Any] | None:
     """The stored estimate of the same computation as ``estimator``: under its own spec, else under any spec
     with the same canonical name (:func:`~p3bench.evaluation.estimators.canonical_spec`: ``model-heldout`` of
     a pre-clip evaluation is ``model-heldout:clip_observations=false`` asked for now)."""
@@ -194,17 +211,42 @@ def _stored_estimate(stored: dict[str, Any], estimator: Estimator, env: str) -> 
 
 
 def _same_estimate(
-    kept: dict[str, Any], estimator: Estimator, dataset: OfflineDataset, seed: int, env: str | None = None
+    kept: dict[str, Any],
+    estimator: Estimator,
+    dataset: OfflineDataset | None,
+    model_seed: int,
+    env: str | None = None,
 ) -> bool:
     """A stored estimate is what this estimator would compute now: the same config
     (:func:`~p3bench.runs.config_differences`; on ``env``, fields that change nothing there are not compared:
     :func:`~p3bench.dynamics.termination.inert_fields`), finite values, and for a model-based one the same
-    ensemble (a preset's meaning can change, e.g. its holdout)."""
+    ensemble (a preset's meaning can change, e.g. its holdout; not compared without ``dataset``)."""
     differences = config_differences(kept.get("config") or {}, estimator.config, ignore=inert_fields(env))
     if differences or None in kept.get("values", [None]):
         return False
-    if estimator.family == "model":
-        return kept.get("model_directory") == str(ensemble_directory(dataset, estimator.config, seed))
+    if estimator.family == "model" and dataset is not None:
+        return kept.get("model_directory") == str(ensemble_directory(dataset, estimator.config, model_seed))
+    return True
+
+
+def estimates_current(
+    stored: dict[str, Any],
+    specs: tuple[str, ...],
+    env: str | None,
+    dataset: OfflineDataset | None = None,
+    model_seed: int = 0,
+) -> bool:
+    """Every spec has a stored estimate (``evaluation.json``'s ``offline``) of the computation it names now:
+    what :func:`evaluate_run` would reuse rather than recompute. A name alone is not enough: ``model-heldout``
+    stored before the observation clip is another computation than ``model-heldout`` today."""
+    for spec in specs:
+        try:
+            estimator = parse_estimator(spec)
+        except P3BenchError:
+            return False
+        kept = _stored_estimate(stored, estimator, env)
+        if kept is None or not _same_estimate(kept, estimator, dataset, model_seed, env):
+            return False
     return True
 
 
@@ -212,7 +254,7 @@ def _carried_estimates(
     stored: dict[str, dict[str, Any]],
     asked: list[Estimator],
     dataset: OfflineDataset,
-    seed: int,
+    model_seed: int,
     env: str,
     gamma: float,
     progress: bool,
@@ -230,7 +272,7 @@ def _carried_estimates(
         except P3BenchError:
             dropped.append(spec)
             continue
-        if _same_estimate(entry, estimator, dataset, seed, env):
+        if _same_estimate(entry, estimator, dataset, model_seed, env):
             kept.append(estimator)
         else:
             dropped.append(spec)
@@ -364,7 +406,8 @@ def evaluate_run(
     :param selection_episodes: K, the episodes held-out selection chooses on (``1 <= K < E``).
     :param fqe_config: an :class:`~p3bench.evaluation.fqe.FQEConfig` or a preset name (``paper``, ``quick``).
     :param device: where the policy forwards and FQE run (MuJoCo always runs on the CPU).
-    :param seed: seeds the episodes' reset seeds and FQE's random numbers.
+    :param seed: seeds the episodes' reset seeds, FQE's and the estimators' random numbers. A model-based
+        estimator's ensemble seed counts from the learner's ensemble seed instead (:func:`learner_model_seed`).
     :param workers: MuJoCo worker processes (default: both cores).
     :param dataset: the dataset for FQE (default: the run's, from ``run.json``).
     :param estimators: further off-policy estimators (:mod:`~p3bench.evaluation.estimators` specs, e.g.
@@ -394,7 +437,8 @@ def evaluate_run(
     if env is None:
         raise P3BenchError(f"Cannot tell the environment of run {directory}.", "pass a dataset with an env.")
     task = get_task(env)
-    _check_own_ensemble(extra, record, dataset, seed)
+    model_seed = learner_model_seed(record, seed)
+    _check_own_ensemble(extra, record, dataset, model_seed)
     actor, entries = load_pool_actor(directory, device)
     if actor.policy_count == 0:
         raise P3BenchError(f"Run {directory} has an empty pool.", "rerun it: the learner stored no policies.")
@@ -433,7 +477,9 @@ def evaluate_run(
     }
     if previous is not None:
         real = previous.real
-        extra += _carried_estimates(previous.offline, extra, dataset, seed, task.name, config.gamma, progress)
+        extra += _carried_estimates(
+            previous.offline, extra, dataset, model_seed, task.name, config.gamma, progress
+        )
         if progress:
             print(
                 f"p3bench: reusing the real episodes (and what else matches) of {directory / EVALUATION_FILE}; "
@@ -486,11 +532,13 @@ def evaluate_run(
     offline: dict[str, Any] = {}
     for estimator in extra:
         kept = _stored_estimate(previous.offline, estimator, task.name) if previous is not None else None
-        if kept is not None and _same_estimate(kept, estimator, dataset, seed, task.name):
+        if kept is not None and _same_estimate(kept, estimator, dataset, model_seed, task.name):
             entry, values = dict(kept), _nan_for_none(kept["values"])
             reused["offline"].append(estimator.spec)
         else:
-            other = estimate_values(estimator, dataset, actor, seed=seed, progress=progress, env=task.name)
+            other = estimate_values(
+                estimator, dataset, actor, seed=seed, progress=progress, env=task.name, model_seed=model_seed
+            )
             entry, values = other.as_dict(), other.values
         selections[f"offline:{estimator.spec}"] = offline_selection(real, values, estimator.spec).as_dict()
         # an undiscounted estimator's own truth is the undiscounted return

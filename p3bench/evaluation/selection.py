@@ -9,7 +9,8 @@
 - *offline* (paper A.4 with FQE, Algorithm 3 line 9): the argmax of an offline estimate; it costs no real
   steps, and is reported on all E episodes.
 
-Ties go to the lowest pool index.
+Ties go to the lowest pool index. A non-finite estimate (a diverged critic, a lost value) is never the offline
+pick: ``np.argmax`` would return the first NaN.
 """
 
 from __future__ import annotations
@@ -120,6 +121,14 @@ def held_out_selection(evaluation: RealEvaluation, selection_episodes: int) -> S
 
 
 def offline_selection(evaluation: RealEvaluation, estimates: np.ndarray, method: str = "fqe") -> Selection:
-    """The argmax of an offline value estimate (no real steps), reported on all E episodes."""
-    policy = int(np.argmax(np.asarray(estimates)))
+    """The argmax of an offline value estimate (no real steps) over its finite values, reported on all E
+    episodes."""
+    values = np.asarray(estimates, dtype=np.float64)
+    finite = np.isfinite(values)
+    if not finite.any():
+        raise P3BenchError(
+            f"The {method} estimate has no finite value for any of the {values.size} policies, so it picks none.",
+            "rerun the estimator (e.g. with more steps or a smaller learning rate), or leave it out.",
+        )
+    policy = int(np.argmax(np.where(finite, values, -np.inf)))
     return _report(evaluation, method, policy, [], list(range(evaluation.returns.shape[1])), 0)
