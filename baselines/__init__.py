@@ -40,7 +40,13 @@ BASELINES = ("mopo", "morel", "td3bc", "bc")
 #: Baselines that need the dynamics model to learn (the others use it, when cached, only for objectives).
 MODEL_BASED = ("mopo", "morel")
 
-__all__ = ["BASELINES", "MODEL_BASED", "BaselineResult", "baseline_config", "train_baseline"]
+__all__ = ["BASELINES", "MODEL_BASED", "BaselineResult", "baseline_config", "needs_model", "train_baseline"]
+
+
+def needs_model(algorithm: str) -> bool:
+    """Whether the learner learns in the dynamics model (P3, scalarized, MOPO, MOReL), so trains it when it is
+    missing, and its results stand on that model (the model-free TD3+BC and BC do not)."""
+    return algorithm not in BASELINES or algorithm in MODEL_BASED
 
 
 def train_baseline(

@@ -311,6 +311,9 @@ class SB3Member:
     :param steps_for: environment steps that ``learn`` still needs, from the agent's current state, to reach a
         given update count (an upper bound: the budget callback stops it exactly).
     :param saves_replay: whether the checkpoint includes the replay buffer (off-policy learners).
+    :param start_details: what ``build`` measured about a sweep value's start (e.g. its behaviour-cloning
+        loss), asked right after ``build``; kept in the checkpoint, so a member restored in another process
+        still reports it, and written into the member's accounting.
     """
 
     build: Callable[[float], Any]
@@ -318,6 +321,7 @@ class SB3Member:
     updates_done: Callable[[Any], int]
     steps_for: Callable[[Any, int], int]
     saves_replay: bool
+    start_details: Callable[[float], dict[str, Any]] | None = None
 
 
 def keep_snapshots(
@@ -449,15 +453,21 @@ def train_sb3_sweep(
             )
             started = clock.elapsed - current["wall_seconds"]
             snapshots: list[dict[str, Any]] = list(current.get("snapshots", []))
+            details = dict(current.get("details", {}))
         else:
             agent = member.build(value)
             started = clock.elapsed
             snapshots = []
+            details = member.start_details(value) if member.start_details is not None else {}
         deadline = clock.member_deadline(started, len(values) - index)
         member_seconds = None if deadline is None else deadline - started
 
         def save(
-            agent: Any, index: int = index, started: float = started, snapshots: list = snapshots
+            agent: Any,
+            index: int = index,
+            started: float = started,
+            snapshots: list = snapshots,
+            details: dict = details,
         ) -> None:
             done = member.updates_done(agent)
             files = {"agent": f"member{index}-agent-{done}.zip"}
@@ -472,6 +482,7 @@ def train_sb3_sweep(
                 "index": index,
                 "wall_seconds": clock.elapsed - started,
                 "snapshots": snapshots,
+                "details": details,
                 **files,
             }
             write_state()
@@ -516,6 +527,7 @@ def train_sb3_sweep(
         policy = export_sb3_policy(agent)
         state["finished"].append(
             {
+                **details,
                 "policy": policy_state(policy),
                 "snapshots": snapshots,
                 sweep_key: float(value),

@@ -310,8 +310,19 @@ def train_morel(
     def steps_for(agent: PPO, updates: int) -> int:
         return (max(updates - iterations(agent), 0) + 1) * config.envs * config.steps_per_env
 
+    def start_details(pessimism: float) -> dict[str, Any]:
+        details: dict[str, Any] = {"behavior_cloning_loss": cloning_losses[pessimism]}
+        if pessimism in warmups:
+            details["value_warmup_loss"], details["value_warmup_model_steps"] = warmups[pessimism]
+        return details
+
     member = SB3Member(
-        build=build, restore=restore, updates_done=iterations, steps_for=steps_for, saves_replay=False
+        build=build,
+        restore=restore,
+        updates_done=iterations,
+        steps_for=steps_for,
+        saves_replay=False,
+        start_details=start_details,
     )
     trained = train_sb3_sweep(
         "MOReL",
@@ -323,12 +334,9 @@ def train_morel(
         checkpoint_path,
         resume,
     )
-    for item in trained.members:
+    for item in trained.members:  # the start's details come from the checkpoint, so a resumed member has them
         item["threshold"] = halting_threshold(max_disagreement, item["pessimism"])
-        if item["pessimism"] in cloning_losses:
-            item["behavior_cloning_loss"] = cloning_losses[item["pessimism"]]
-        if item["pessimism"] in warmups:  # the warm-up's model steps count in the member's budget
-            item["value_warmup_loss"], item["value_warmup_model_steps"] = warmups[item["pessimism"]]
+        if "value_warmup_model_steps" in item:  # the warm-up's model steps count in the member's budget
             item["model_steps"] += item["value_warmup_model_steps"]
     trained.extra["max_disagreement"] = max_disagreement
     return trained

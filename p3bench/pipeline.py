@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 
-from p3bench.baselines import BASELINES, MODEL_BASED, BaselineResult, baseline_config, train_baseline
+from p3bench.baselines import BASELINES, BaselineResult, baseline_config, needs_model, train_baseline
 from p3bench.baselines.config import candidate_grid, default_candidate, published_updates
 from p3bench.common.files import as_json_values, read_json, write_json
 from p3bench.data.build import build_dataset, is_built, plan_build
@@ -279,11 +279,6 @@ def model_suffix(model_overrides: Mapping[str, Any]) -> str:
         if value is not None
     ]
     return "-model-" + "-".join(parts) if parts else ""
-
-
-def needs_model(algorithm: str) -> bool:
-    """Whether the learner trains the model when it is missing (P3, scalarized, MOPO, MOReL)."""
-    return algorithm not in BASELINES or algorithm in MODEL_BASED
 
 
 @dataclass(frozen=True)

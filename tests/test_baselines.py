@@ -265,6 +265,44 @@ def test_mopo_resume_continues_from_its_checkpoint(tmp_path):
 
 
 # -- MOReL -------------------------------------------------------------------------------------------------------
+def test_a_resumed_morel_member_keeps_its_starts_cloning_loss_and_warm_up_model_steps(tmp_path):
+    """A member restored from the checkpoint in another process never runs ``build``, which measured its
+    behaviour-cloning loss and its critic's warm-up: both travel in the checkpoint, and the warm-up's model
+    steps still count in the member's model steps."""
+    config = MOReLConfig(
+        pessimism=1.0,
+        horizon=5,
+        updates=6,
+        envs=4,
+        steps_per_env=8,
+        epochs=1,
+        batch_size=32,
+        hidden_sizes=(8, 8),
+        behavior_cloning_steps=20,
+        checkpoint_every=2,
+    )
+    data = _dataset(length=200)
+    whole_model = AnalyticModel(2, 1, lambda s, a: a[:, 0])
+    whole = train_morel(data, "halfcheetah", whole_model, config, 0, "cpu", tmp_path / "whole.pt").members[0]
+    path = tmp_path / "parts" / "checkpoint.pt"
+    path.parent.mkdir()
+    interrupted = AnalyticModel(2, 1, lambda s, a: a[:, 0], interrupt_after=whole_model.calls - 4)
+    with pytest.raises(KeyboardInterrupt):
+        train_morel(data, "halfcheetah", interrupted, config, 0, "cpu", path)
+    assert torch.load(path, weights_only=False)["current"]["index"] == 0  # inside its only member
+    resumed = train_morel(
+        data, "halfcheetah", AnalyticModel(2, 1, lambda s, a: a[:, 0]), config, 0, "cpu", path, resume=True
+    ).members[0]
+    assert resumed["behavior_cloning_loss"] == whole["behavior_cloning_loss"]
+    assert (
+        resumed["value_warmup_model_steps"]
+        == whole["value_warmup_model_steps"]
+        == config.horizon * config.envs
+    )
+    assert resumed["value_warmup_loss"] == whole["value_warmup_loss"]
+    assert resumed["model_steps"] > resumed["value_warmup_model_steps"]
+
+
 def test_morel_threshold_is_the_dataset_maximum_and_halting_is_exact_with_the_penalty():
     model = AnalyticModel(2, 1, lambda s, a: 1.0 + a[:, 0], disagreement=lambda s, a: a[:, 0].abs())
     data = _dataset(length=103)

@@ -433,7 +433,8 @@ def test_every_row_says_how_its_model_was_trained(tmp_path: Path):
         "config": {"training_precision": "bfloat16"},
     }
     write_run(runs, "p3-hopper-random-quick-s1", [[1.0] * 4], seed=1, model=capped)
-    write_run(runs, "td3bc-hopper-random-quick-s0", [[1.0] * 4], algorithm="td3bc", config={})
+    # a sweep's chain loads the cell's model for P3 and names it in every record, TD3+BC's too, which never used it
+    write_run(runs, "td3bc-hopper-random-quick-s0", [[1.0] * 4], algorithm="td3bc", config={}, model=stopped)
     results, _ = collect_results([], runs)
     write_report(results, tmp_path / "out")
     rows = {(row["method"], row["selection"]): row for row in _csv_rows(tmp_path / "out" / "table1.csv")}
@@ -443,7 +444,12 @@ def test_every_row_says_how_its_model_was_trained(tmp_path: Path):
     assert float(p3["model_holdout_mse"]) == pytest.approx(0.0225)
     assert float(p3["model_u_error_spearman"]) == pytest.approx(0.9)
     td3bc = rows[("TD3+BC", "held-out")]
-    assert (td3bc["model_training"], td3bc["model_holdout_mse"]) == ("–", "")
+    assert (td3bc["model_training"], td3bc["model_holdout_mse"], td3bc["model_u_error_spearman"]) == (
+        "–",
+        "",
+        "",
+    )
+    assert td3bc["model_minutes"] == ""
     assert "16 ep, capped" in (tmp_path / "out" / "table1.md").read_text()
 
 

@@ -539,16 +539,21 @@ def test_measured_seconds_are_rescaled_by_the_recorded_machine_speed():
     assert rates.model("paper", 1000).seconds == pytest.approx(300.0)
 
 
-def test_run_records_state_the_machine_speed(tmp_path):
-    from p3bench.common.provenance import gemm_gflops
+def test_run_records_state_the_machine_speed_measured_for_each_record(tmp_path, monkeypatch):
+    from p3bench.common import provenance
     from p3bench.runs import start_record
 
     record = start_record(tmp_path, {"algorithm": "p3"})
     machine = read_json(tmp_path / "run.json")["machine"]
     assert machine == record["machine"] and machine["cpu"] and machine["processor"]
-    # measured once per process, so every record of a process states the same speed
-    assert machine["gemm_gflops_1_thread"] == pytest.approx(gemm_gflops(), rel=0.01)
     assert machine["gemm_gflops_1_thread"] > 0.1
+    # each record measures its own speed: a process that starts several runs (a sweep's chain) must not give
+    # them all the reading of its first one, which the table's "GEMM xR of P3's" would then misstate
+    provenance.gemm_gflops()  # the plan's once-per-process reading is cached, the records' are not
+    monkeypatch.setattr(provenance, "measure_gemm_gflops", lambda: 12.345)
+    (tmp_path / "second").mkdir()
+    second = start_record(tmp_path / "second", {"algorithm": "mopo"})
+    assert second["machine"]["gemm_gflops_1_thread"] == 12.35
 
 
 # --- Ray ---------------------------------------------------------------------------------------------------

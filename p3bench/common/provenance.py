@@ -57,13 +57,13 @@ def cpu_flags() -> set[str]:
     return set((_cpuinfo_field("flags") or "").split())
 
 
-@functools.cache
-def gemm_gflops(size: int = 512, repeats: int = 7) -> float:
-    """This machine's float32 GEMM speed on one torch thread (GFLOP/s, best of ``repeats``; about 20 ms).
+def measure_gemm_gflops(size: int = 512, repeats: int = 7) -> float:
+    """This machine's float32 GEMM speed on one torch thread now (GFLOP/s, best of ``repeats``; about 20 ms).
 
-    Recorded beside every run and model, so that wall times measured on one machine can be rescaled to another
-    (the CPU varies between machines here: a ratio of GEMM speeds carries over, seconds do not). Measured once
-    per process.
+    Recorded beside every run and model (:func:`machine_record`, measured afresh for each, since the reading
+    moves with what else runs: a process that starts several runs hours apart must not give them all its
+    first one), so that wall times measured on one machine can be rescaled to another (the CPU varies between
+    machines here: a ratio of GEMM speeds carries over, seconds do not).
     """
     import torch
 
@@ -82,11 +82,16 @@ def gemm_gflops(size: int = 512, repeats: int = 7) -> float:
     return 2 * size**3 / best / 1e9
 
 
+#: :func:`measure_gemm_gflops` once per process: the speed a sweep's plan rescales stored times to
+gemm_gflops = functools.cache(measure_gemm_gflops)
+
+
 def machine_record() -> dict[str, object]:
-    """What a result records about the machine it was measured on (:func:`gemm_gflops` rescales its times)."""
+    """What a result records about the machine it was measured on, its GEMM speed measured now
+    (:func:`measure_gemm_gflops`; it rescales the result's times)."""
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "cpu": cpu_name(),
-        "gemm_gflops_1_thread": round(gemm_gflops(), 2),
+        "gemm_gflops_1_thread": round(measure_gemm_gflops(), 2),
     }

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from p3bench.baselines import needs_model
 from p3bench.baselines.config import CONFIG_CLASSES, GRID_FIELDS, default_candidate, published_updates
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.estimators import canonical_spec
@@ -128,15 +129,18 @@ SCORE_CAPTION = (
     "Every method is a set of candidates chosen by the same rules. Offline pick (FQE, the headline): the argmax "
     "of the FQE estimate, reported on all E episodes, 0 real steps to select. Held-out: chosen on the first K "
     "episodes of every candidate, reported on the other E - K. Published default: the baseline's default config "
-    "alone, reported on all E episodes (P3 has none). Oracle best-of-pool: online selection (the paper's "
-    "protocol), reported on the episodes that chose it (biased upwards; not a deployable pick). "
+    "alone, reported on all E episodes (P3 has none; MOReL publishes no single pessimism, so its default is "
+    "this suite's middle value). Oracle best-of-pool: online selection (the paper's "
+    "protocol), reported on the episodes that chose it (biased upwards; not a deployable pick). A single "
+    "candidate (BC) needs no choice: every rule gives its one policy, reported on all E episodes at 0 real "
+    "steps to select. "
     "Real steps to select: real-environment steps the selection rule spends; learning real steps: those the "
     "learner spent (0 offline). Candidates: P3's pool, a baseline's config grid, or the single config of a run "
     "of the old protocol (one config, its wall clock the whole run's). Budget / candidate: each candidate's "
     "wall-clock limit (compute-matched xN: N times P3's learner wall clock on the same data and seed; a grid "
     "of 3 at x1 costs 3 P3 runs). Updates / candidate: the mean updates a candidate made, against the published "
     "count (P3: its T against Table 4's). Learner / model: the run's wall time in minutes learning (all its "
-    "candidates), and training (or, cached, loading) its dynamics model. Model training: the ensemble's epochs "
+    "candidates), and training (or, cached, loading) its dynamics model (– for a model-free learner). Model training: the ensemble's epochs "
     "and what stopped it (early stop: the paper's rule; capped: an epoch or minute cap, so not trained to "
     "convergence); its elites' holdout MSE (standardized units) and Spearman(u, error) on its holdout (– for a "
     "model-free learner). Offline selector: the estimator behind a 0-real-step pick, its config and its wall "
@@ -481,6 +485,12 @@ def model_training_label(model: dict[str, Any] | None) -> str | None:
     return label if precision == "float32" else f"{label}, {precision}"
 
 
+def _learners_model(record: dict[str, Any]) -> dict[str, Any] | None:
+    """The dynamics model a run's results stand on: its record's ``model``, except for a model-free learner
+    (TD3+BC, BC), whose record may name the cell's model (a sweep's chain loads it for P3) that it never used."""
+    return record.get("model") if needs_model(str(record.get("algorithm"))) else None
+
+
 def _elite_holdout_mse(model: dict[str, Any] | None) -> float | None:
     if not model or not model.get("holdout_mse"):
         return None
@@ -532,13 +542,21 @@ def provenance(row: TableRow) -> dict[str, Any]:
         "model_steps": _mean_or_none([_budget_value(record, "model_steps") for record in records]),
         "learning_real_steps": _mean_or_none([_budget_value(record, "real_steps") for record in records]),
         "learner_minutes": _mean_or_none([_minutes(record, "learner_wall_seconds") for record in records]),
-        "model_minutes": _mean_or_none([_minutes(record, "model_wall_seconds") for record in records]),
+        "model_minutes": _mean_or_none(
+            [
+                _minutes(record, "model_wall_seconds")
+                for record in records
+                if needs_model(str(record.get("algorithm")))
+            ]
+        ),
         "selector": _joined([selector_label(run, row.selection) for run in row.runs]),
-        "model_training": _joined([model_training_label(record.get("model")) for record in records]),
+        "model_training": _joined([model_training_label(_learners_model(record)) for record in records]),
         "model_rollouts": _joined([rollout_clip_label(run) or MISSING for run in row.runs]),
-        "model_holdout_mse": _mean_or_none([_elite_holdout_mse(record.get("model")) for record in records]),
+        "model_holdout_mse": _mean_or_none(
+            [_elite_holdout_mse(_learners_model(record)) for record in records]
+        ),
         "model_u_error_spearman": _mean_or_none(
-            [(record.get("model") or {}).get("uncertainty_error_spearman") for record in records]
+            [(_learners_model(record) or {}).get("uncertainty_error_spearman") for record in records]
         ),
     }
 
