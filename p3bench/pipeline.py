@@ -331,14 +331,50 @@ def pool_files(directory: Path) -> list[str]:
     return [POOL_FILE, POOL_WEIGHTS.get(kind, "pool.pt")]
 
 
-def learner_done(directory: Path) -> bool:
-    """The run's record says ``complete`` and its pool files (``pool.json``, weights) are there."""
+def settings_differences(
+    stored: Mapping[str, Any], config: Any, env: str | None = None
+) -> dict[str, tuple[Any, Any]]:
+    """Where a run's recorded learner config differs from ``config`` in what it computes
+    (:func:`~p3bench.runs.config_differences`): not in :data:`RESUMABLE_FIELDS`, nor in a field that changes
+    nothing on ``env`` (:func:`~p3bench.dynamics.termination.inert_fields`) or under ``config`` (its
+    ``inert_fields``)."""
+    ignore = (*RESUMABLE_FIELDS, *inert_fields(env), *getattr(config, "inert_fields", ()))
+    return config_differences(dict(stored), config, ignore=ignore)
+
+
+#: The fix for a run made before the observation clip that sits under a clipped run's id.
+UNCLIPPED_RUN_FIX = (
+    "it ran without the observation clip: rename that directory to the run id --no-clip-observations gives "
+    "(with -no-clip, before any -model- part)"
+)
+
+
+def difference_notes(differences: Mapping[str, tuple[Any, Any]]) -> list[str]:
+    """``field THEN then, NOW now`` for each of :func:`settings_differences`."""
+    return [f"{key} {then!r} then, {now!r} now" for key, (then, now) in differences.items()]
+
+
+def ran_unclipped(differences: Mapping[str, tuple[Any, Any]]) -> bool:
+    """The stored run predates (or turned off) the observation clip that this config applies."""
+    return differences.get("clip_observations") == (False, True)
+
+
+def learner_done(directory: Path, config: Any = None, env: str | None = None) -> bool:
+    """The run's record says ``complete``, its pool files (``pool.json``, weights) are there and, with
+    ``config``, it ran under that config (:func:`settings_differences`): a run made before a field existed
+    whose old behaviour differs (the observation clip) is not the run its id names today."""
     try:
-        complete = read_json(directory / RUN_RECORD).get("status") == "complete"
+        record = read_json(directory / RUN_RECORD)
     except (OSError, json.JSONDecodeError):
         return False
     files = pool_files(directory)
-    return complete and bool(files) and all((directory / name).exists() for name in files)
+    if (
+        record.get("status") != "complete"
+        or not files
+        or not all((directory / name).exists() for name in files)
+    ):
+        return False
+    return config is None or not settings_differences(record.get("config") or {}, config, env)
 
 
 def p3_learner_reference(p3_directory: Path) -> dict[str, Any]:
@@ -397,22 +433,24 @@ def check_resume(
     dataset_hash: str | None = None,
     env: str | None = None,
 ) -> None:
-    """Refuse to resume a checkpoint made under another learner config, model or dataset than this run's.
+    """Refuse to resume a checkpoint, or to overwrite a complete run, made under another learner config, model or
+    dataset than this run's.
 
-    The record written when the checkpoint's run started says what it ran with; a field it predates counts as
-    its behaviour then (:func:`~p3bench.runs.config_differences`), and :data:`RESUMABLE_FIELDS` may change, and
-    so may a field that changes nothing on ``env`` (:func:`~p3bench.dynamics.termination.inert_fields`).
-    Nothing to check when the run has no checkpoint or no record.
+    The record written when the run started says what it ran with; a field it predates counts as its behaviour
+    then, and :data:`RESUMABLE_FIELDS` may change, and so may a field that changes nothing
+    (:func:`settings_differences`). Nothing to check when the run has no record, or neither a checkpoint nor a
+    complete record (a run that never saved anything starts afresh).
 
     :param model_directory: the ensemble this run would use (``None``: a model-free learner, not compared).
     :raises P3BenchError: naming each difference, before any work.
     """
-    if not (directory / "checkpoint.pt").exists() or not (directory / RUN_RECORD).exists():
+    if not (directory / RUN_RECORD).exists():
         return
     record = read_record(directory)
-    ignore = (*RESUMABLE_FIELDS, *inert_fields(env))
-    differences = config_differences(record.get("config") or {}, config, ignore=ignore)
-    problems = [f"{key} {then!r} then, {now!r} now" for key, (then, now) in differences.items()]
+    if not (directory / "checkpoint.pt").exists() and record.get("status") != "complete":
+        return
+    differences = settings_differences(record.get("config") or {}, config, env)
+    problems = difference_notes(differences)
     recorded_model = (record.get("model") or {}).get("directory")
     if model_directory is not None and recorded_model and Path(recorded_model).name != model_directory.name:
         problems.append(f"model {Path(recorded_model).name} then, {model_directory.name} now")
@@ -421,13 +459,11 @@ def check_resume(
         problems.append(f"dataset {recorded_data[:12]} then, {dataset_hash[:12]} now")
     if problems:
         # a run that predates the clip ran unclipped, which is the -no-clip run id now
-        unclipped = differences.get("clip_observations") == (False, True)
+        made = "checkpoint was" if (directory / "checkpoint.pt").exists() else "complete results were"
         raise P3BenchError(
-            f"Run {directory.name}'s checkpoint was made under other settings: {'; '.join(problems)}.",
-            "it ran without the observation clip: rename that directory to the run id --no-clip-observations "
-            "gives (with -no-clip, before any -model- part) and resume with that flag, or move it aside to start "
-            "afresh."
-            if unclipped
+            f"Run {directory.name}'s {made} made under other settings: {'; '.join(problems)}.",
+            f"{UNCLIPPED_RUN_FIX} and resume with that flag, or move it aside to start afresh."
+            if ran_unclipped(differences)
             else "resume it with the settings it started with, or move that directory aside to start afresh.",
         )
 
@@ -437,10 +473,10 @@ def learner_stage(spec: LearnerInput) -> RunOutcome:
     directory, identifier = spec.directory, spec.identifier
     config = learner_config(spec.algorithm, spec.data.name, spec.data.env, spec.preset, spec.overrides)
     dataset_record = _dataset_record(spec.data)
-    if spec.resume:
-        trained = spec.model.trained
-        model_directory = trained.directory if trained is not None and needs_model(spec.algorithm) else None
-        check_resume(directory, config, model_directory, dataset_record["content_hash"], spec.data.env)
+    trained = spec.model.trained
+    model_directory = trained.directory if trained is not None and needs_model(spec.algorithm) else None
+    # a resume must continue this config, and complete results of another config are never overwritten
+    check_resume(directory, config, model_directory, dataset_record["content_hash"], spec.data.env)
     directory.mkdir(parents=True, exist_ok=True)
     record = start_record(
         directory,
@@ -743,7 +779,15 @@ def selection_stage(spec: SelectionInput) -> SelectionOutput:
 STAGES = (
     Stage("data", data_stage, data_done),
     Stage("model", model_stage, model_done),
-    Stage("learner", learner_stage, lambda spec: learner_done(spec.directory)),
+    Stage(
+        "learner",
+        learner_stage,
+        lambda spec: learner_done(
+            spec.directory,
+            learner_config(spec.algorithm, spec.data.name, spec.data.env, spec.preset, spec.overrides),
+            spec.data.env,
+        ),
+    ),
     Stage("evaluation", evaluation_stage, evaluation_done),
     Stage("selection", selection_stage, selection_done),
 )

@@ -50,11 +50,13 @@ from p3bench.common.workers import (
     worker_count,
 )
 from p3bench.data.dataset import OfflineDataset
+from p3bench.data.names import parse_dataset_name
 from p3bench.dynamics.training import CHECKPOINT_FILE, METADATA_FILE, committed_training, training_progress
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.curves import CURVES_FILE, DEFAULT_CURVE_EPISODES
 from p3bench.evaluation.run import EVALUATION_FILE
 from p3bench.pipeline import (
+    UNCLIPPED_RUN_FIX,
     DataInput,
     EvaluationInput,
     LearnerInput,
@@ -63,6 +65,7 @@ from p3bench.pipeline import (
     check_resume,
     data_done,
     data_stage,
+    difference_notes,
     evaluation_done,
     evaluation_stage,
     learner_config,
@@ -75,7 +78,9 @@ from p3bench.pipeline import (
     needs_model,
     p3_learner_reference,
     pool_files,
+    ran_unclipped,
     selection_stage,
+    settings_differences,
 )
 from p3bench.runs import RUN_RECORD, run_directory, run_id
 from p3bench.snapshots import SNAPSHOT_DIRECTORY
@@ -143,6 +148,16 @@ class ChainSpec:
             overrides.setdefault("budget_scope", "candidate")
             overrides.setdefault("budget_p3_multiple", self.p3_multiple)
         return overrides
+
+    @property
+    def env(self) -> str:
+        return parse_dataset_name(self.dataset).env
+
+    def learner_config(self, algorithm: str) -> Any:
+        """The config a learner of this chain runs under (a held or cached run of another counts as not done)."""
+        return learner_config(
+            algorithm, self.dataset, self.env, self.preset, self.learner_overrides(algorithm)
+        )
 
     def run_ids(self) -> dict[str, str]:
         """Each learner's run id, as ``p3bench run`` names it."""
@@ -266,10 +281,8 @@ def _run_stages(
     dataset_hash = data.dataset.content_hash() if unfinished else None
     for algorithm in unfinished:  # a checkpoint of other settings is refused before the model stage trains
         directory = run_directory(identifiers[algorithm])
-        if not learner_done(directory):
-            config = learner_config(
-                algorithm, spec.dataset, data.env, spec.preset, spec.learner_overrides(algorithm)
-            )
+        config = spec.learner_config(algorithm)
+        if not learner_done(directory, config, spec.env):
             ensemble = model_input.directory if needs_model(algorithm) else None
             check_resume(directory, config, ensemble, dataset_hash, data.env)
     start = _timed("model", report)
@@ -303,7 +316,11 @@ def _run_stages(
         )
         directory = learner_input.directory
         start = _timed(f"{algorithm} learner", report)
-        cached = learner_done(directory)
+        cached = learner_done(
+            directory,
+            learner_config(algorithm, spec.dataset, data.env, spec.preset, overrides),
+            data.env,
+        )
         if not cached:
             resume = (directory / "checkpoint.pt").exists()
             learner_stage(replace(learner_input, resume=resume))
@@ -350,10 +367,11 @@ def write_files(files: Mapping[str, bytes], results: Path) -> None:
             temporary.write_bytes(files[name])
 
 
-def results_done(results: Path, identifier: str) -> bool:
-    """The driver's resume rule for one learner: its run, pool and evaluation are under ``results``."""
+def results_done(results: Path, identifier: str, config: Any = None, env: str | None = None) -> bool:
+    """The driver's resume rule for one learner: its run (made under ``config``, when given:
+    :func:`~p3bench.pipeline.learner_done`), pool and evaluation are under ``results``."""
     directory = results / identifier
-    return learner_done(directory) and (directory / EVALUATION_FILE).exists()
+    return learner_done(directory, config, env) and (directory / EVALUATION_FILE).exists()
 
 
 # --- the plan --------------------------------------------------------------------------------------------
@@ -610,7 +628,7 @@ def _p3_known(results: Path, spec: ChainSpec) -> Mapping[str, Any] | None:
     """P3's run and learner wall clock (:func:`~p3bench.pipeline.p3_learner_reference`) when its results are
     already held."""
     identifier = spec.run_ids().get("p3") or run_id("p3", spec.dataset, spec.preset, spec.seed, spec.size)
-    if results_done(results, identifier):
+    if results_done(results, identifier, spec.learner_config("p3"), spec.env):
         return p3_learner_reference(results / identifier)
     return None
 
@@ -665,6 +683,30 @@ def _committed_model(model_input: ModelInput, estimate: Estimate) -> tuple[bool,
     )
 
 
+def check_held_settings(results: Path, spec: ChainSpec) -> None:
+    """Refuse, before any work, a cell whose results directory holds a complete run under a learner's id that
+    was made under other settings (:func:`~p3bench.pipeline.settings_differences`: a run from before the
+    observation clip sits under the id of a clipped run). The sweep would train the run the id names now and
+    write it over those results; the user chooses instead.
+
+    :raises P3BenchError: naming the run, each difference and the fix.
+    """
+    for algorithm, identifier in spec.run_ids().items():
+        directory = results / identifier
+        if not learner_done(directory):
+            continue
+        stored = read_json(directory / RUN_RECORD).get("config") or {}
+        differences = settings_differences(stored, spec.learner_config(algorithm), spec.env)
+        if differences:
+            raise P3BenchError(
+                f"{directory} holds complete results made under other settings "
+                f"({'; '.join(difference_notes(differences))}); the sweep would overwrite them with a new run.",
+                f"{UNCLIPPED_RUN_FIX}, or move it aside, then sweep again."
+                if ran_unclipped(differences)
+                else "move that directory aside (or sweep into another --results), then sweep again.",
+            )
+
+
 def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan]:
     """Every cell, what is already done (results held, data and model cached here) and the estimated cost."""
     from p3bench.data.build import plan_build
@@ -694,8 +736,11 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 curve_episodes=config.curve_episodes,
             )
             identifiers = spec.run_ids()
+            check_held_settings(config.results, spec)
             held = tuple(
-                identifier for identifier in identifiers.values() if results_done(config.results, identifier)
+                identifier
+                for algorithm, identifier in identifiers.items()
+                if results_done(config.results, identifier, spec.learner_config(algorithm), spec.env)
             )
             spec = replace(spec, skip=held, p3_reference=_p3_known(config.results, spec))
             size = data_input.build_size or ("@" not in dataset and plan_build(dataset).size) or None
@@ -725,7 +770,9 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 # held under --results, or finished in this node's cache (the chain skips it too)
                 done = identifiers[algorithm] in held
                 directory = run_directory(identifiers[algorithm])
-                cached[f"{algorithm} learner"] = done or learner_done(directory)
+                cached[f"{algorithm} learner"] = done or learner_done(
+                    directory, spec.learner_config(algorithm), spec.env
+                )
                 cached[f"{algorithm} evaluation"] = done or (
                     cached[f"{algorithm} learner"] and evaluation_done(spec.evaluation_input(directory))
                 )
@@ -1091,7 +1138,9 @@ def select_cell(spec: ChainSpec, results: Path) -> None:
     from p3bench.pipeline import selection_done
 
     runs = tuple(
-        results / identifier for identifier in spec.run_ids().values() if results_done(results, identifier)
+        results / identifier
+        for algorithm, identifier in spec.run_ids().items()
+        if results_done(results, identifier, spec.learner_config(algorithm), spec.env)
     )
     if not runs:
         return
@@ -1107,7 +1156,7 @@ def default_results() -> Path:
 
 def datasets_argument(text: str) -> tuple[str, ...]:
     """``all`` (the 15 names) or a comma-separated list of dataset names, each checked."""
-    from p3bench.data.names import ALL_NAMES, parse_dataset_name
+    from p3bench.data.names import ALL_NAMES
 
     if text.strip() == "all":
         return tuple(ALL_NAMES)

@@ -255,6 +255,50 @@ def test_a_checkpoint_resumes_only_under_the_config_model_and_data_it_started_wi
         check_resume(run, unclipped, model, "cd" * 32)
 
 
+def test_a_complete_run_of_other_settings_is_not_done_and_is_never_overwritten(tmp_path):
+    """A complete run from before the observation clip sits under the id a clipped run has today: it is not
+    that run (so no stage or sweep skips to it, and no budget is taken from it), and the learner stage refuses
+    to write a new run over it. A field that changes nothing under the config (P3's scalarization pool without
+    the scalarization ablation) does not count."""
+    import dataclasses
+
+    from p3bench.baselines.config import baseline_config
+    from p3bench.common.files import as_json_values, write_json
+    from p3bench.errors import P3BenchError
+    from p3bench.p3.config import p3_config
+    from p3bench.pipeline import check_resume, learner_done
+
+    def complete_run(name: str, stored: dict):
+        run = tmp_path / name
+        run.mkdir()
+        write_json(run / "run.json", {"config": stored, "status": "complete"})
+        write_json(run / "pool.json", {"kind": "flat_mlp", "entries": []})
+        (run / "pool.pt").write_bytes(b"weights")
+        return run
+
+    config = baseline_config("mopo", "hopper-random", "paper")
+    stored = as_json_values(dataclasses.asdict(config))
+    del stored["clip_observations"]  # the record predates the field: it ran unclipped
+    run = complete_run("mopo-hopper-random-paper-s0-grid", stored)
+    assert learner_done(run)  # complete, with its pool
+    assert not learner_done(run, config, "hopper")
+    assert learner_done(run, dataclasses.replace(config, clip_observations=False), "hopper")
+    assert learner_done(
+        run, dataclasses.replace(config, budget_minutes=99.0, clip_observations=False), "hopper"
+    )
+    assert learner_done(run, config, "halfcheetah")  # the clip changes nothing there
+    with pytest.raises(
+        P3BenchError, match="complete results were made under other settings: clip_observations"
+    ):
+        check_resume(run, config, None, None, "hopper")
+    p3 = p3_config("hopper", "paper")
+    old_p3 = as_json_values(p3.as_dict())
+    del old_p3["scalarization_pool"]  # reads as "trajectory", which only the scalarization ablation uses
+    assert learner_done(complete_run("p3-hopper-random-paper-s0", old_p3), p3, "hopper")
+    scalarized = p3_config("hopper", "paper", scalarization=True)
+    assert not learner_done(tmp_path / "p3-hopper-random-paper-s0", scalarized, "hopper")
+
+
 def test_a_run_on_a_capped_model_has_its_own_run_id():
     from p3bench.pipeline import learner_id
 

@@ -230,6 +230,38 @@ def test_a_chain_refuses_a_checkpoint_of_other_settings_before_its_model_stage()
     assert not (Path(os.environ["P3BENCH_HOME"]) / "models").exists()
 
 
+def test_a_sweep_refuses_before_any_work_to_overwrite_held_results_of_other_settings(tmp_path):
+    """Results held under a learner's id but made before the observation clip are not that learner's results:
+    the driver neither skips to them nor silently writes a new run over them, and says how to keep them."""
+    import dataclasses
+
+    from p3bench.common.files import as_json_values, write_json
+    from p3bench.errors import P3BenchError
+    from p3bench.p3.config import p3_config
+    from p3bench.sweep import ChainSpec, check_held_settings, results_done
+
+    spec = ChainSpec("hopper-random", 0, ("p3",), preset="quick")
+    run = tmp_path / spec.run_ids()["p3"]
+    run.mkdir()
+    stored = as_json_values(dataclasses.asdict(p3_config("hopper", "quick")))
+    write_json(run / "pool.json", {"kind": "flat_mlp", "entries": []})
+    (run / "pool.pt").write_bytes(b"weights")
+    (run / "evaluation.json").write_text("{}")
+    write_json(run / "run.json", {"config": stored, "status": "complete"})
+    check_held_settings(tmp_path, spec)  # made under today's settings: held
+    assert results_done(tmp_path, run.name, spec.learner_config("p3"), spec.env)
+    del stored["clip_observations"]
+    write_json(run / "run.json", {"config": stored, "status": "complete"})
+    assert not results_done(tmp_path, run.name, spec.learner_config("p3"), spec.env)
+    with pytest.raises(
+        P3BenchError, match="holds complete results made under other settings .clip_observations"
+    ):
+        check_held_settings(tmp_path, spec)
+    check_held_settings(
+        tmp_path, ChainSpec("halfcheetah-random", 0, ("p3",), preset="quick")
+    )  # not held there
+
+
 # --- the local executor ------------------------------------------------------------------------------------
 
 

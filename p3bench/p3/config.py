@@ -158,6 +158,13 @@ class P3Config:
         return self.reference_count * per_policy - shared_start
 
     @property
+    def inert_fields(self) -> tuple[str, ...]:
+        """Fields that change nothing under this config, so a comparison with a stored run's config skips them:
+        ``scalarization_pool`` without ``scalarization`` (runs made before the field existed read as
+        ``trajectory``, which P3 itself never used)."""
+        return () if self.scalarization else ("scalarization_pool",)
+
+    @property
     def final_pool_only(self) -> bool:
         """The pool is the n policies entering their last update (the scalarization ablation, A.9)."""
         return self.scalarization and self.scalarization_pool == "final"
