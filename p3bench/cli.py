@@ -705,14 +705,25 @@ def command_run(arguments: argparse.Namespace) -> None:
     outcome_of_guided = record.get("guided_outcome") or {}
     if outcome_of_guided:
         print(f"after {outcome_of_guided['update'] + 1} guided updates (normalized objectives, KL to v_i):")
-        for reference, objectives, kl in zip(
+        reach = record.get("reach_by_vector") or {}
+        reached = reach.get("within_threshold_share") or [None] * len(outcome_of_guided["kl"])
+        ascending = [shares["ascending: MGDA"] for shares in reach.get("stage_shares", [])] or reached
+        for reference, objectives, kl, met, mgda in zip(
             outcome_of_guided["references"],
             outcome_of_guided["normalized_objectives"],
             outcome_of_guided["kl"],
+            reached,
+            ascending,
             strict=True,
         ):
+            during = (
+                ""
+                if met is None
+                else f"; within |psi| in {met:.0%} of the guided updates, MGDA in {mgda:.0%}"
+            )
             print(
-                f"  v = ({reference[0]:.2f}, {reference[1]:.2f}): J = ({objectives[0]:.3f}, {objectives[1]:.3f}), KL {kl:.4f}"
+                f"  v = ({reference[0]:.2f}, {reference[1]:.2f}): J = ({objectives[0]:.3f}, {objectives[1]:.3f}), "
+                f"KL {kl:.4f}{during}"
             )
         print(f"  ordered as the reference vectors: {'yes' if outcome_of_guided['ordered'] else 'no'}")
     if evaluation:

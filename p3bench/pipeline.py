@@ -52,7 +52,7 @@ from p3bench.evaluation.run import EVALUATION_FILE, estimates_current, evaluate_
 from p3bench.p3.algorithm import ParetoPolicyPool, PoolResult
 from p3bench.p3.config import p3_config
 from p3bench.p3.config import variant_suffix as p3_variant_suffix
-from p3bench.p3.diagnostics import guided_outcome, stage_shares
+from p3bench.p3.diagnostics import guided_outcome, reach_by_vector, stage_shares
 from p3bench.p3.pool import save_pool, save_snapshots
 from p3bench.pools import MODULE_WEIGHTS, POOL_FILE, save_module_pool
 from p3bench.runs import (
@@ -524,6 +524,7 @@ def learner_stage(spec: LearnerInput) -> RunOutcome:
         pool_size=len(result.entries),
         stage_shares=stage_shares(result.history),
         guided_outcome=guided_outcome(result.history, config.psi) if not config.scalarization else {},
+        reach_by_vector=reach_by_vector(result.history, config.psi) if not config.scalarization else {},
         behavior_cloning_loss=result.behavior_cloning_loss,
     )
     return RunOutcome(directory, result, record)

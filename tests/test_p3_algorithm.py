@@ -279,3 +279,50 @@ def test_guided_outcome_reports_order_and_kl():
     assert shares["ascending: MGDA"] == pytest.approx(5 / 6) and shares["correction: J^r"] == pytest.approx(
         1 / 6
     )
+
+
+def test_reach_by_vector_counts_each_policys_guided_updates_by_hand():
+    from p3bench.p3.diagnostics import reach_by_vector
+
+    def update(index: int, stages: list[str], objectives: list[list[float]], kl: list[float]) -> dict:
+        return {
+            "update": index,
+            "phase": "guided",
+            "stages": stages,
+            "references": [[0.9, 0.1], [0.5, 0.5], [0.1, 0.9]],
+            "normalized_objectives": objectives,
+            "constraint": [-value for value in kl],
+        }
+
+    history = [
+        update(
+            0,
+            ["correction: J^r", "ascending: MGDA", "correction: J^u"],
+            [[0.2, 0.1], [0.5, 0.5], [0.9, 1.0]],
+            [0.3, 0.0, 0.2],
+        ),
+        update(
+            1,
+            ["ascending: MGDA", "ascending: MGDA", "correction: J^u"],
+            [[0.3, 0.2], [0.6, 0.6], [0.7, 0.8]],
+            [0.0005, 0.0, 0.2],
+        ),
+        update(
+            2,
+            ["correction: J^r", "correction: J^u", "correction: J^u"],
+            [[0.1, 0.1], [0.4, 0.5], [0.5, 0.9]],
+            [0.3, 0.01, 0.2],
+        ),
+        {"update": 3, "phase": "extension", "stages": ["ascending: MGDA"] * 6},  # not the guided phase
+    ]
+    reach = reach_by_vector(history, psi=-1e-3)
+    assert reach["updates"] == 3
+    assert reach["within_threshold_share"] == pytest.approx([1 / 3, 2 / 3, 0.0])
+    assert reach["stage_shares"][0] == pytest.approx(
+        {"correction: J^r": 2 / 3, "correction: J^u": 0.0, "ascending: MGDA": 1 / 3}
+    )
+    assert reach["stage_shares"][2]["correction: J^u"] == 1.0
+    # spreads per update: J^r 0.7, 0.4, 0.4 and J^u 0.9, 0.6, 0.8; each update's J^r and J^u rise together
+    assert reach["median_spread"] == pytest.approx([0.4, 0.8])
+    assert 0.9 < reach["median_correlation"] <= 1.0
+    assert reach_by_vector([{"phase": "extension", "stages": []}], psi=-1e-3) == {}

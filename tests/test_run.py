@@ -39,6 +39,11 @@ def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
     assert record["budget"]["model_steps"] > 0 and record["pool_size"] == 4
     assert record["budget"]["model_tflop"] > 0
     assert abs(sum(record["stage_shares"].values()) - 1.0) < 1e-9
+    reach = record[
+        "reach_by_vector"
+    ]  # how often each of the 2 policies met its reference vector's constraint
+    assert reach["updates"] == TINY["guided_updates"] and len(reach["within_threshold_share"]) == 2
+    assert all(abs(sum(shares.values()) - 1.0) < 1e-9 for shares in reach["stage_shares"])
     parameters, shape, _, _, entries = load_pool(outcome.directory)
     assert parameters.shape == (4, shape.parameter_count) and len(entries) == 4
     # a second run with the same id needs --resume (here: the run is complete, so resuming only re-saves it)

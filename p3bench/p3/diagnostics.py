@@ -1,5 +1,6 @@
 """What a P3 run achieved against its targets: are the n Pareto policies ordered as their reference
-vectors, and does each final KL lie within |psi| (section 4.2.1)? Read from the run's history."""
+vectors, does each final KL lie within |psi| (section 4.2.1), and how often did each policy reach its target
+region at all during the guided phase? Read from the run's history."""
 
 from __future__ import annotations
 
@@ -42,4 +43,43 @@ def guided_outcome(history: list[dict[str, Any]], psi: float) -> dict[str, Any]:
         "kl": kl.tolist(),
         "within_threshold": (kl <= abs(psi)).tolist(),
         "ordered": ordered,
+    }
+
+
+def reach_by_vector(history: list[dict[str, Any]], psi: float) -> dict[str, Any]:
+    """Per reference vector v_i, over the guided phase (Algorithm 2 run for T_g updates): the share of updates
+    in each stage, the share whose J(theta_t) lies within |psi| of v_i (Eq. 6's constraint met: the updates that
+    ascend by MGDA, Alg. 2 lines 10-11), and beside them
+    the spread of the n policies' normalized objectives and the correlation of J^r with J^u across the n
+    policies at each update.
+
+    The stage shares say what each v_i's policy actually optimized: a v_i never reached is a policy that spends
+    the whole phase in a single-objective correction (Alg. 2 lines 4-9), which Eq. 6 does not intend. The
+    spread and correlation say why: the policies' means (the points Alg. 2 tests) can fill far less of the box
+    that normalizes them (the min and max over all n x 2k trajectories) than the extreme vectors need, and where
+    J^u tracks J^r (both count a hopper's alive steps) no policy can reach a vector off the diagonal.
+    """
+    guided = [record for record in history if record["phase"] in ("guided", "stored")]
+    if not guided:
+        return {}
+    count = len(guided[0]["stages"])
+    stages = np.array([record["stages"] for record in guided])
+    kl = -np.array([record["constraint"] for record in guided])
+    objectives = np.array([record["normalized_objectives"] for record in guided])  # [updates, n, 2]
+    spread = objectives.max(1) - objectives.min(1)
+    correlations = [
+        float(np.corrcoef(update[:, 0], update[:, 1])[0, 1])
+        for update in objectives
+        if np.ptp(update[:, 0]) > 0 and np.ptp(update[:, 1]) > 0
+    ]
+    return {
+        "updates": len(guided),
+        "references": guided[0]["references"],
+        "stage_shares": [
+            {stage: float(np.mean(stages[:, policy] == stage)) for stage in STAGE_NAMES}
+            for policy in range(count)
+        ],
+        "within_threshold_share": (kl <= abs(psi)).mean(0).tolist(),
+        "median_spread": np.median(spread, 0).tolist(),
+        "median_correlation": float(np.median(correlations)) if correlations else None,
     }
