@@ -566,12 +566,16 @@ def _match_p3(arguments: argparse.Namespace, overrides: dict) -> dict | None:
 
 
 def _p3_overrides(arguments: argparse.Namespace) -> dict:
-    """The P3 config fields set by ``--ablation`` (Table 2's switches) and ``--step-rule`` (both refused for the
-    baselines, which have neither), and ``--no-clip-observations`` (P3 and the model-based baselines)."""
+    """The P3 config fields set by ``--ablation`` (Table 2's switches), ``--step-rule`` and ``--objective-box``
+    (all refused for the baselines, which have none of them), and ``--no-clip-observations`` (P3 and the model-based baselines)."""
     from p3bench.p3.config import ABLATIONS
 
     overrides: dict = {}
-    for flag, value in (("--ablation", arguments.ablation), ("--step-rule", arguments.step_rule)):
+    for flag, value in (
+        ("--ablation", arguments.ablation),
+        ("--step-rule", arguments.step_rule),
+        ("--objective-box", arguments.objective_box),
+    ):
         if value is not None and arguments.algo not in ("p3", "scalarized"):
             raise P3BenchError(
                 f"{flag} does not apply to --algo {arguments.algo}.", "use it with --algo p3 or scalarized."
@@ -580,6 +584,8 @@ def _p3_overrides(arguments: argparse.Namespace) -> dict:
         overrides.update(ABLATIONS[arguments.ablation])
     if arguments.step_rule is not None:
         overrides["step_rule"] = arguments.step_rule
+    if arguments.objective_box is not None:
+        overrides["objective_box"] = arguments.objective_box
     if not arguments.clip_observations:
         if arguments.algo not in ("p3", "scalarized", "mopo", "morel"):
             raise P3BenchError(
@@ -1176,7 +1182,7 @@ def _add_model_caps(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from p3bench.p3.config import ABLATIONS, STEP_RULES
+    from p3bench.p3.config import ABLATIONS, OBJECTIVE_BOXES, STEP_RULES
 
     parser = _Parser(prog="p3bench", description="Model-based offline RL benchmark around P3.")
     parser.add_argument("--version", action="version", version=f"p3bench {__version__}")
@@ -1353,6 +1359,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=list(STEP_RULES),
         default=None,
         help="p3, scalarized: the ES step, Eq. 21 as it reads (paper, default) or ARS's update (ars)",
+    )
+    run.add_argument(
+        "--objective-box",
+        choices=list(OBJECTIVE_BOXES),
+        default=None,
+        help="p3, scalarized: the normalized objective space's box, over all rollouts of an ES step "
+        "(population, default) or over the policies' means (policy-means, run id -box-means; issue 15)",
     )
     run.add_argument(
         "--clip-observations",

@@ -10,6 +10,7 @@ from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.config import EnsembleConfig
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
 from p3bench.dynamics.termination import termination_function
+from p3bench.errors import P3BenchError
 from p3bench.p3.algorithm import ParetoPolicyPool
 from p3bench.p3.config import P3Config, p3_config
 from p3bench.p3.objectives import ModelRandomness, rollout_objectives
@@ -326,3 +327,30 @@ def test_reach_by_vector_counts_each_policys_guided_updates_by_hand():
     assert reach["median_spread"] == pytest.approx([0.4, 0.8])
     assert 0.9 < reach["median_correlation"] <= 1.0
     assert reach_by_vector([{"phase": "extension", "stages": []}], psi=-1e-3) == {}
+
+
+def test_policy_mean_box_puts_the_policies_means_at_the_box_edges():
+    config = dataclasses.replace(TINY, objective_box="policy-means")
+    result = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), config, seed=0).run()
+    population = ParetoPolicyPool(_dataset(), "halfcheetah", _model(), TINY, seed=0).run()
+    assert len(result.entries) == config.pool_size
+    for record in result.history:
+        # each objective's lowest mean maps to the floor and its highest to 1 (unless all means are equal)
+        normalized = np.asarray(record["normalized_objectives"])
+        raw = np.asarray(record["objectives"])
+        nadir, ideal = np.asarray(record["box"])
+        np.testing.assert_allclose(nadir, raw.min(0), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(ideal, raw.max(0), rtol=1e-5, atol=1e-5)
+        spread = ideal - nadir > 1e-6
+        np.testing.assert_allclose(normalized.max(0)[spread], 1.0, rtol=1e-4)
+        np.testing.assert_allclose(normalized.min(0)[spread], 1e-3, rtol=1e-4)
+        assert 0.0 <= record["floored_share"] <= 1.0
+    # the population box holds every rollout, so the policies' means lie inside it
+    for record in population.history:
+        nadir, ideal = np.asarray(record["box"])
+        raw = np.asarray(record["objectives"])
+        assert np.all(raw >= nadir - 1e-4) and np.all(raw <= ideal + 1e-4)
+    with pytest.raises(P3BenchError, match="at least 2 policies"):
+        dataclasses.replace(TINY, objective_box="policy-means", reference_count=1)
+    with pytest.raises(P3BenchError, match="objective box"):
+        dataclasses.replace(TINY, objective_box="means")

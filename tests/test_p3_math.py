@@ -217,3 +217,21 @@ def test_weighted_sum_cannot_reach_the_concave_part():
     final = _objectives(x.detach())
     # equal weights end near an extreme of the front, far from the balanced point (e^-1, e^-1)
     assert abs(final[0] - final[1]).item() > 0.5
+
+
+def test_policy_mean_box_spans_the_means_and_keeps_rollouts_order_outside_it():
+    # two policies, three rollouts each: their means are (0, 10) and (10, 30)
+    values = torch.tensor(
+        [[[-5.0, 0.0], [0.0, 10.0], [5.0, 20.0]], [[8.0, 25.0], [10.0, 30.0], [12.0, 35.0]]]
+    )
+    normalizer = ObjectiveNormalizer.from_policy_means(values)
+    np.testing.assert_allclose(normalizer.nadir.numpy(), [0.0, 10.0])
+    np.testing.assert_allclose(normalizer.ideal.numpy(), [10.0, 30.0])
+    means = normalizer(values.mean(dim=1))
+    np.testing.assert_allclose(means.numpy(), [[OBJECTIVE_FLOOR, OBJECTIVE_FLOOR], [1.0, 1.0]])
+    affine = normalizer.affine(values)
+    # below the box the unfloored values keep their order (the floored ones would tie at OBJECTIVE_FLOOR)
+    assert affine[0, 0, 0] < affine[0, 1, 0] and affine[0, 0, 0].item() == pytest.approx(-0.5)
+    floored = normalizer(values)
+    assert floored[0, 0, 0].item() == floored[0, 1, 0].item() == pytest.approx(OBJECTIVE_FLOOR)
+    assert affine[1, 2, 1].item() == pytest.approx(1.25)  # above the box nothing is capped

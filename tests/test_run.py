@@ -194,6 +194,10 @@ def test_every_ablation_and_step_rule_names_its_own_run_id():
     assert variant_suffix({"behavior_cloning": False, "step_rule": "ars"}) == "-no-bc-step-ars"
     assert variant_suffix({"guided_candidate_every": 10}) == "-candidates10"
     assert variant_suffix({"clip_observations": False}) == "-no-clip"
+    assert (
+        variant_suffix({"objective_box": "policy-means", "clip_observations": False}) == "-box-means-no-clip"
+    )
+    assert variant_suffix({"objective_box": "population"}) == ""
     assert variant_suffix({"clip_observations": True}) == ""
 
 
@@ -324,7 +328,9 @@ def test_a_run_on_a_capped_model_has_its_own_run_id():
 
 
 @pytest.mark.parametrize("algorithm", ["mopo", "morel", "td3bc", "bc"])
-@pytest.mark.parametrize("flag", [["--ablation", "no-bc"], ["--step-rule", "ars"]])
+@pytest.mark.parametrize(
+    "flag", [["--ablation", "no-bc"], ["--step-rule", "ars"], ["--objective-box", "policy-means"]]
+)
 def test_p3_flags_are_refused_for_baselines_in_one_line(capsys, algorithm, flag):
     assert main(["run", "--algo", algorithm, "--dataset", "hopper-random", *flag]) == 1
     error = capsys.readouterr().err.strip()
@@ -356,3 +362,5 @@ def test_cli_passes_the_ablation_and_the_step_rule_as_config_overrides(monkeypat
     assert seen["kwargs"]["overrides"] == {"state_normalization": False, "step_rule": "ars"}
     assert main(["run", "--algo", "scalarized", "--dataset", "hopper-random", "--ablation", "no-bc"]) == 130
     assert seen["kwargs"]["overrides"] == {"behavior_cloning": False}
+    assert main(["run", "--dataset", "hopper-random", "--objective-box", "policy-means"]) == 130
+    assert seen["kwargs"]["overrides"] == {"objective_box": "policy-means"}

@@ -22,7 +22,8 @@ For the learning curves (issue 16, item 3), the population after the ES step at 
 
 Rules the paper leaves open, made here:
 
-- the normalized objective space: :mod:`p3bench.p3.normalization` (population ideal / nadir, fixed per step);
+- the normalized objective space: :mod:`p3bench.p3.normalization` (population ideal / nadir, fixed per step;
+  ``objective_box="policy-means"``: the ideal / nadir of the n policies' mean objectives);
 - ``J(theta_t)`` for Algorithm 2's tests (lines 2-3) is the mean of the normalized objectives over the 2k
   antithetic rollouts of that update: 60 trajectories for k = 30, whose mean differs from ``J(theta_t)`` by
   O(nu^2) and whose noise is what the threshold psi = -1e-3 is compared with. No extra rollouts are spent.
@@ -49,7 +50,7 @@ from p3bench.p3.behavior_cloning import behavior_clone
 from p3bench.p3.config import P3Config
 from p3bench.p3.constraint import constraint_value
 from p3bench.p3.evolution_strategy import antithetic_gradients
-from p3bench.p3.normalization import ObjectiveNormalizer
+from p3bench.p3.normalization import OBJECTIVE_FLOOR, ObjectiveNormalizer
 from p3bench.p3.objectives import ModelRandomness, rollout_objectives
 from p3bench.p3.policy import BatchedPolicy, PolicyShape
 from p3bench.p3.reference_vectors import extension_vectors, reference_vectors
@@ -265,10 +266,16 @@ class ParetoPolicyPool:
             self.clip,
         )
         raw = totals.objectives().reshape(branches, 2 * k, 2)
-        normalizer = ObjectiveNormalizer.from_population(raw)  # fixed for this whole step
-        normalized = normalizer(raw)
         references = state.references.to(self.device)
-        estimate = normalized.mean(dim=1)  # J(theta_t): the mean over the 2k antithetic rollouts
+        if config.objective_box == "policy-means":
+            normalizer = ObjectiveNormalizer.from_policy_means(raw)  # fixed for this whole step
+            # rollouts fall outside the means' box: unfloored, they keep their order in J^r's and J^u's ranks
+            normalized = normalizer.affine(raw)
+            estimate = normalizer(raw.mean(dim=1))  # J(theta_t): the 2k rollouts' mean, in [floor, 1]
+        else:
+            normalizer = ObjectiveNormalizer.from_population(raw)  # fixed for this whole step
+            normalized = normalizer(raw)
+            estimate = normalized.mean(dim=1)  # J(theta_t): the mean over the 2k antithetic rollouts
         if config.scalarization:
             scalar = (normalized * references[:, None]).sum(-1, keepdim=True)  # weighted sum, no constraint
             gradients = antithetic_gradients(
@@ -296,6 +303,9 @@ class ParetoPolicyPool:
             "stage": stage,
             "invalid": totals.invalid,
             "mean_length": float(totals.lengths.float().mean()),
+            "box": [normalizer.nadir.tolist(), normalizer.ideal.tolist()],
+            # rollouts at the floor in both objectives share one Psi value: ties in Psi's ranks
+            "floored_share": float((normalized <= OBJECTIVE_FLOOR).all(dim=-1).float().mean()),
         }
 
     # -- the pool --------------------------------------------------------------------------------------------------
@@ -398,6 +408,8 @@ class ParetoPolicyPool:
                     "references": state.references.tolist(),
                     "invalid": outcome["invalid"],
                     "mean_length": outcome["mean_length"],
+                    "box": outcome["box"],
+                    "floored_share": outcome["floored_share"],
                 }
                 state.history.append(record)
                 state.update += 1

@@ -26,6 +26,12 @@ STEP_RULES = ("paper", "ars")
 #: ``trajectory``: the last 2 T_l policies of each, P3's pool size (every scalarized run before session 29).
 SCALARIZATION_POOLS = ("final", "trajectory")
 
+#: The box of the "0-1 normalized objective space" (:mod:`p3bench.p3.normalization`): ``population``
+#: (default): the min and max over all n x 2k rollouts of the ES step; ``policy-means`` (issue 15's candidate
+#: fix for the unreached extreme vectors): the min and max of the n policies' mean objectives, the points that
+#: Algorithm 2 tests.
+OBJECTIVE_BOXES = ("population", "policy-means")
+
 #: The ablations of Table 2 that ``p3bench run --ablation`` names, each as the P3 config fields it changes.
 ABLATIONS: dict[str, dict[str, Any]] = {
     "no-extension": {"pareto_extension": False},
@@ -72,6 +78,9 @@ class P3Config:
     :param snapshot_fractions: fractions of :attr:`total_updates` at which the population is kept for the
         learning curves (issue 16, item 3; :mod:`p3bench.snapshots`); ``()``: none. Bookkeeping: it does not
         change the pool.
+    :param objective_box: one of :data:`OBJECTIVE_BOXES`: ``population`` (default; every run before session 32)
+        or ``policy-means`` (the box spans the policies' mean objectives; J^r and J^u enter the ES gradients
+        unfloored, so that rollouts below the box keep their order; run id ``-box-means``).
     :param clip_observations: model rollouts apply the environment's own velocity clip to each predicted next
         observation (default; :func:`p3bench.dynamics.termination.clip_function`; the paper says nothing of
         it); off: the model's predictions as they are (every P3 run before session 28).
@@ -105,9 +114,17 @@ class P3Config:
     scalarization_pool: str = "final"
     snapshot_fractions: tuple[float, ...] = DEFAULT_FRACTIONS
     clip_observations: bool = True
+    objective_box: str = "population"
 
     def __post_init__(self) -> None:
         check_fractions(self.snapshot_fractions)
+        if self.objective_box not in OBJECTIVE_BOXES:
+            raise unknown_name_error("objective box", self.objective_box, list(OBJECTIVE_BOXES))
+        if self.objective_box == "policy-means" and self.reference_count < 2:
+            raise P3BenchError(
+                f"objective_box 'policy-means' needs at least 2 policies, got reference_count {self.reference_count}.",
+                "use reference_count >= 2 or objective_box 'population'.",
+            )
         if self.extension_start not in EXTENSION_STARTS:
             raise unknown_name_error("extension start", self.extension_start, list(EXTENSION_STARTS))
         if self.step_rule not in STEP_RULES:
@@ -194,9 +211,9 @@ class P3Config:
 
 
 def variant_suffix(overrides: dict[str, Any]) -> str:
-    """The part of a P3 run id that names a non-default ablation, step rule, candidate or clip setting, so that
-    such a run never resumes the default run's checkpoint: ``-no-rank-shaping``, ``-step-ars``, ``-candidates10``,
-    ``-no-clip``."""
+    """The part of a P3 run id that names a non-default ablation, step rule, candidate, box or clip setting, so
+    that such a run never resumes the default run's checkpoint: ``-no-rank-shaping``, ``-step-ars``,
+    ``-candidates10``, ``-box-means``, ``-no-clip``."""
     parts = [
         name
         for name, fields in ABLATIONS.items()
@@ -207,6 +224,8 @@ def variant_suffix(overrides: dict[str, Any]) -> str:
         parts.append(f"step-{overrides['step_rule']}")
     if overrides.get("guided_candidate_every", 0):
         parts.append(f"candidates{overrides['guided_candidate_every']}")
+    if overrides.get("objective_box", defaults.objective_box) != defaults.objective_box:
+        parts.append("box-means")
     if overrides.get("clip_observations") is False:
         parts.append("no-clip")
     return "".join(f"-{part}" for part in parts)

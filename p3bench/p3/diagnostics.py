@@ -56,7 +56,8 @@ def reach_by_vector(history: list[dict[str, Any]], psi: float) -> dict[str, Any]
     The stage shares say what each v_i's policy actually optimized: a v_i never reached is a policy that spends
     the whole phase in a single-objective correction (Alg. 2 lines 4-9), which Eq. 6 does not intend. The
     spread and correlation say why: the policies' means (the points Alg. 2 tests) can fill far less of the box
-    that normalizes them (the min and max over all n x 2k trajectories) than the extreme vectors need, and where
+    that normalizes them (the min and max over all n x 2k trajectories, unless ``objective_box="policy-means"``)
+    than the extreme vectors need, and where
     J^u tracks J^r (both count a hopper's alive steps) no policy can reach a vector off the diagonal.
     """
     guided = [record for record in history if record["phase"] in ("guided", "stored")]
@@ -72,6 +73,7 @@ def reach_by_vector(history: list[dict[str, Any]], psi: float) -> dict[str, Any]
         for update in objectives
         if np.ptp(update[:, 0]) > 0 and np.ptp(update[:, 1]) > 0
     ]
+    floored = [record["floored_share"] for record in guided if "floored_share" in record]
     return {
         "updates": len(guided),
         "references": guided[0]["references"],
@@ -82,4 +84,6 @@ def reach_by_vector(history: list[dict[str, Any]], psi: float) -> dict[str, Any]
         "within_threshold_share": (kl <= abs(psi)).mean(0).tolist(),
         "median_spread": np.median(spread, 0).tolist(),
         "median_correlation": float(np.median(correlations)) if correlations else None,
+        # runs since session 32 record it: the share of rollouts at the floor in both objectives (Psi ties)
+        "median_floored_share": float(np.median(floored)) if floored else None,
     }

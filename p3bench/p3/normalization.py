@@ -14,6 +14,14 @@ reference vectors adapt to the population's range). The cost is that the targets
 aimed at v_1 = (0.9, 0.1) seeks the high-return, high-uncertainty end of the current pool.
 
 Values are floored at :data:`OBJECTIVE_FLOOR` after normalizing, because Psi (Eq. 6) needs J > 0.
+
+A second box (``P3Config.objective_box = "policy-means"``, issue 15, not the default): the bounds are the
+element-wise max and min of the n policies' *mean* objectives, the very points Algorithm 2 tests (lines 2-3).
+The population box spans single rollouts, which can reach far past any policy's mean, so the means may fill only
+a sliver of it (a median 0.19 of the J^r axis on halfcheetah-medium-replay) and the extreme reference vectors
+lie outside what any policy can be tested at. With the policy-mean box the means span [0, 1] in both
+objectives by construction; single rollouts then fall outside it, so their values are used unfloored where the
+floor is not needed (:meth:`ObjectiveNormalizer.affine`).
 """
 
 from __future__ import annotations
@@ -42,10 +50,19 @@ class ObjectiveNormalizer:
         return cls(ideal=flat.max(dim=0).values, nadir=flat.min(dim=0).values)
 
     @classmethod
+    def from_policy_means(cls, values: torch.Tensor) -> ObjectiveNormalizer:
+        """Bounds from the policies' mean objectives: ``values`` of shape ``(policies, rollouts, objectives)``."""
+        return cls.from_population(values.mean(dim=1))
+
+    @classmethod
     def identity(cls, objectives: int = 2) -> ObjectiveNormalizer:
         """The map that leaves values already in [0, 1] unchanged (for problems with known bounds)."""
         return cls(ideal=torch.ones(objectives), nadir=torch.zeros(objectives))
 
-    def __call__(self, values: torch.Tensor) -> torch.Tensor:
+    def affine(self, values: torch.Tensor) -> torch.Tensor:
+        """``(J - nadir) / (ideal - nadir)`` without the floor: values outside the box keep their order."""
         span = (self.ideal - self.nadir).clamp_min(MINIMUM_SPAN).to(values)
-        return ((values - self.nadir.to(values)) / span).clamp_min(OBJECTIVE_FLOOR)
+        return (values - self.nadir.to(values)) / span
+
+    def __call__(self, values: torch.Tensor) -> torch.Tensor:
+        return self.affine(values).clamp_min(OBJECTIVE_FLOOR)

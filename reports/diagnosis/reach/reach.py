@@ -21,13 +21,16 @@ def main() -> None:
         "Per run: the share of the T_g guided updates in which policy pi_i's J(theta_t) lay within |psi| of its "
         "reference vector v_i (v_1 = (0.9, 0.1) ... v_5 = (0.1, 0.9); Eq. 6's constraint met, so Alg. 2 ascended "
         "by MGDA; otherwise it corrected one objective alone), the median over updates of the spread (max - min) "
-        "of the 5 policies' normalized J^r and J^u (the box is the min and max over all 5 x 2k trajectories), "
-        "and the median correlation of J^r with J^u across the 5 policies.\n"
+        "of the 5 policies' normalized J^r and J^u (box `population`: the min and max over all 5 x 2k trajectories; "
+        "`policy-means`: the min and max of the 5 policies' means, so the spread is 1 by construction), "
+        "the median correlation of J^r with J^u across the 5 policies, and (runs since session 32) the median share "
+        "of rollouts at the floor in both objectives, whose Psi values tie.\n"
     )
     print(
-        "| run | within \\|psi\\|: v_1 v_2 v_3 v_4 v_5 | corrections (J^r / J^u) of v_1, v_5 | spread J^r, J^u | corr(J^r, J^u) |"
+        "| run | box | within \\|psi\\|: v_1 v_2 v_3 v_4 v_5 | corrections (J^r / J^u) of v_1, v_5 "
+        "| spread J^r, J^u | corr(J^r, J^u) | floored |"
     )
-    print("| --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for root in ROOTS:
         for path in sorted(Path(root).glob("p3-*/pool.json")):
             reach = reach_by_vector(json.loads(path.read_text()).get("history") or [], psi=-1e-3)
@@ -40,7 +43,13 @@ def main() -> None:
             )
             spread = ", ".join(f"{value:.2f}" for value in reach["median_spread"])
             correlation = reach["median_correlation"]
-            print(f"| `{path.parent}` | {met} | {corrections} | {spread} | {correlation:.2f} |")
+            floored = reach["median_floored_share"]
+            floored_text = "" if floored is None else f"{floored:.3f}"
+            config = json.loads((path.parent / "run.json").read_text()).get("config", {})
+            box = config.get("objective_box", "population")
+            print(
+                f"| `{path.parent}` | {box} | {met} | {corrections} | {spread} | {correlation:.2f} | {floored_text} |"
+            )
 
 
 if __name__ == "__main__":
