@@ -624,3 +624,37 @@ def test_a_model_estimate_stored_before_the_observation_clip_is_not_reused_as_a_
     assert _stored_estimate(stored, unclipped, "hopper") is kept
     assert _stored_estimate(stored, clipped, "hopper") is kept  # its own spec: then refused on its config
     assert _stored_estimate(stored, parse_estimator("model-heldout:gamma=1"), "hopper") is None
+
+
+def test_a_stored_estimate_whose_spec_changed_meaning_is_carried_under_what_it_computed(p3bench_home):
+    """``model-heldout`` stored before the observation clip existed ran unclipped: adding another estimator
+    keeps it as ``model-heldout:clip_observations=false`` (on hopper; on halfcheetah the clip is inert), and
+    an ensemble is matched by its directory's name, not by the machine's root."""
+    import dataclasses as dc
+
+    from p3bench.evaluation.estimators import parse_estimator
+    from p3bench.evaluation.model_based import ensemble_directory
+    from p3bench.evaluation.run import _carried_estimates, _same_estimate
+
+    estimator = parse_estimator("model-heldout")
+    config = dc.asdict(estimator.config)
+    del config["clip_observations"]  # written before the field existed
+    stored = {"model-heldout": {"config": config, "values": [1.0, 2.0]}}
+    asked = [parse_estimator("lstdq-quick")]
+    kept = _carried_estimates(stored, asked, None, 0, "hopper", 0.99, progress=False)
+    assert [other.spec for other in kept] == ["model-heldout:clip_observations=false"]
+    assert kept[0].config.clip_observations is False
+    kept = _carried_estimates(stored, asked, None, 0, "halfcheetah", 0.99, progress=False)
+    assert [other.spec for other in kept] == ["model-heldout"]
+    # asked for by its canonical name, it is not carried twice
+    asked = [parse_estimator("model-heldout:clip_observations=false")]
+    assert _carried_estimates(stored, asked, None, 0, "hopper", 0.99, progress=False) == []
+    # lost values: dropped under either name
+    stored["model-heldout"]["values"] = [None, 2.0]
+    assert _carried_estimates(stored, [], None, 0, "hopper", 0.99, progress=False) == []
+
+    dataset = synthetic_dataset(terminal=False, size=60)
+    name = ensemble_directory(dataset, estimator.config, 0).name
+    entry = {"config": dc.asdict(estimator.config), "values": [1.0], "model_directory": f"/elsewhere/{name}"}
+    assert _same_estimate(entry, estimator, dataset, 0, "hopper")
+    assert not _same_estimate(entry, estimator, dataset, 1, "hopper")  # another seed's ensemble

@@ -225,7 +225,9 @@ def _same_estimate(
     if differences or None in kept.get("values", [None]):
         return False
     if estimator.family == "model" and dataset is not None:
-        return kept.get("model_directory") == str(ensemble_directory(dataset, estimator.config, model_seed))
+        # the directory's name (<dataset>-<key>: content, config, seed) is the ensemble; its root is the machine's
+        stored = Path(str(kept.get("model_directory") or "")).name
+        return stored == ensemble_directory(dataset, estimator.config, model_seed).name
     return True
 
 
@@ -260,22 +262,32 @@ def _carried_estimates(
     progress: bool,
 ) -> list[Estimator]:
     """The stored estimates (of an evaluation whose real episodes are reused) that ``--estimators`` does not
-    name, as estimators to keep: adding one estimator keeps the others. One that no longer holds (another
-    config or ensemble than its spec gives now, or a spec no longer understood) is dropped, and said so."""
+    name, as estimators to keep: adding one estimator keeps the others.
+
+    A stored spec whose meaning has changed since (``model-heldout`` before the observation clip) is kept under
+    the canonical spec of what it computed (:func:`~p3bench.evaluation.estimators.canonical_spec`:
+    ``model-heldout:clip_observations=false``), so that evidence is never lost by adding an estimator. One that
+    no longer holds under either name (another ensemble, a non-finite value, a spec no longer understood) is
+    dropped, and said so."""
     asked_names = {canonical_spec(estimator.spec, None, env) for estimator in asked}
     kept, dropped = [], []
     for spec, entry in stored.items():
-        if canonical_spec(spec, entry.get("config"), env) in asked_names:
+        computed = canonical_spec(spec, entry.get("config"), env)
+        if computed in asked_names:
             continue
-        try:
-            (estimator,) = check_estimators([spec], gamma=gamma, undiscounted=True)
-        except P3BenchError:
+        estimator = None
+        for name in dict.fromkeys((spec, computed)):
+            try:
+                (candidate,) = check_estimators([name], gamma=gamma, undiscounted=True)
+            except P3BenchError:
+                continue
+            if _same_estimate(entry, candidate, dataset, model_seed, env):
+                estimator = candidate
+                break
+        if estimator is None:
             dropped.append(spec)
-            continue
-        if _same_estimate(entry, estimator, dataset, model_seed, env):
+        elif all(other.spec != estimator.spec for other in kept):
             kept.append(estimator)
-        else:
-            dropped.append(spec)
     if progress and (kept or dropped):
         print(
             f"p3bench: kept {len(kept)} stored estimate(s) not named by --estimators"

@@ -23,7 +23,13 @@ PAIRS = (
         "reports/sweep/p3-halfcheetah-medium-replay-paper-s0",
         "reports/issue15/runs/p3-halfcheetah-medium-replay-paper-s0-box-means",
     ),
+    (
+        "reports/sweep/p3-hopper-random-paper-s0",
+        "reports/issue15/runs/p3-hopper-random-paper-s0-box-means",
+    ),
 )
+#: Where the stored pools are (as in ``reports/diagnosis/reach/reach.py``).
+ROOTS = ("reports/sweep", "reports/runs", "reports/issue15/runs")
 OFFLINE = (
     "offline:model-heldout:gamma=1,horizon=1000,member_per=episode,aggregate=min",
     "offline:model:gamma=1,horizon=1000,member_per=episode",
@@ -105,12 +111,35 @@ def main() -> None:
     )
     print(header)
     print("|" + " --- |" * 11)
-    for pair in PAIRS:
-        print(f"<!-- pair checked: dataset {_check_pair(*pair)} -->")
-    for pair in PAIRS:
+    # a pair is shown once both runs are scored, and only if they differ in the box alone
+    pairs = [pair for pair in PAIRS if all((Path(run) / "evaluation.json").exists() for run in pair)]
+    checked = [_check_pair(*pair) for pair in pairs]
+    for pair in pairs:
         for directory in pair:
-            if (Path(directory) / "evaluation.json").exists():
-                print("| " + " | ".join(_row(directory)) + " |")
+            print("| " + " | ".join(_row(directory)) + " |")
+    print("\nPairs checked (dataset hash, ensemble key, seed): " + "; ".join(checked) + ".")
+
+    print(
+        "\n## How noisy Algorithm 2's tests are\n\n"
+        "At update 0 the 5 policies are one policy (the behaviour-cloned start; a random start without BC), so the "
+        "range of their 2k-rollout means of J^r and J^u is noise alone. Beside it, the range after the guided "
+        "phase (T_g updates). A box spanned by the means is, at the start, this noise and nothing else.\n"
+    )
+    print("| run | box | BC | update-0 range J^r, J^u | range after T_g J^r, J^u | J^r noise share |")
+    print("|" + " --- |" * 6)
+    for root in ROOTS:
+        for path in sorted(Path(root).glob("p3-*/pool.json")):
+            run = json.loads((path.parent / "run.json").read_text())
+            guided = [r for r in json.loads(path.read_text()).get("history") or [] if r["phase"] == "guided"]
+            if not guided:
+                continue
+            first, last = np.asarray(guided[0]["objectives"]), np.asarray(guided[-1]["objectives"])
+            start, end = np.ptp(first, axis=0), np.ptp(last, axis=0)
+            print(
+                f"| `{path.parent}` | {run['config'].get('objective_box', 'population')} "
+                f"| {'yes' if run['config'].get('behavior_cloning', True) else 'no'} "
+                f"| {start[0]:.0f}, {start[1]:.0f} | {end[0]:.0f}, {end[1]:.0f} | {start[0] / max(end[0], 1e-9):.2f} |"
+            )
 
 
 if __name__ == "__main__":
