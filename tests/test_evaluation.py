@@ -658,3 +658,39 @@ def test_a_stored_estimate_whose_spec_changed_meaning_is_carried_under_what_it_c
     entry = {"config": dc.asdict(estimator.config), "values": [1.0], "model_directory": f"/elsewhere/{name}"}
     assert _same_estimate(entry, estimator, dataset, 0, "hopper")
     assert not _same_estimate(entry, estimator, dataset, 1, "hopper")  # another seed's ensemble
+
+
+def test_an_evaluation_killed_after_its_real_episodes_keeps_them_for_the_rerun(p3bench_home, monkeypatch):
+    import p3bench.evaluation.run as run_module
+
+    directory, result = fake_run(p3bench_home)
+    save_pool(directory, result)
+    config = fqe_config("quick", steps=20, hidden_sizes=(16,), batch_size=32)
+    options = dict(episodes=3, selection_episodes=1, fqe_config=config, workers=1, progress=False)
+
+    def killed(*arguments, **keywords):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:
+        patch.setattr(run_module, "fitted_q_evaluation", killed)
+        with pytest.raises(KeyboardInterrupt):
+            evaluate_run(directory, **options)
+    partial = directory / run_module.REAL_EPISODES_FILE
+    assert partial.exists() and not (directory / "evaluation.json").exists()
+
+    def refused(*arguments, **keywords):
+        raise AssertionError("spent the real steps again")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(run_module, "evaluate_in_real_env", refused)
+        rerun = evaluate_run(directory, **options)
+    assert rerun["reused"]["real_environment"] and not rerun["reused"]["fqe"]
+    assert not partial.exists()  # the finished evaluation.json holds them now
+    fresh = evaluate_run(directory, fresh=True, **options)
+    assert [p["returns"] for p in fresh["policies"]] == [p["returns"] for p in rerun["policies"]]
+    # other settings (more episodes) do not reuse the partial file's episodes
+    with monkeypatch.context() as patch:
+        patch.setattr(run_module, "fitted_q_evaluation", killed)
+        with pytest.raises(KeyboardInterrupt):
+            evaluate_run(directory, **{**options, "episodes": 4})
+    assert read_json(partial)["episodes"] == 4

@@ -63,6 +63,10 @@ from p3bench.snapshots import SNAPSHOT_DIRECTORY
 from p3bench.tasks import get_task
 
 EVALUATION_FILE = "evaluation.json"
+#: The real episodes of an evaluation that has not finished (killed during FQE or an estimator): a rerun with
+#: the same pool and settings reuses them instead of spending the real steps again. Removed once
+#: :data:`EVALUATION_FILE` is written.
+REAL_EPISODES_FILE = "evaluation.real.json"
 
 
 def run_dataset(directory: Path, record: dict[str, Any]) -> OfflineDataset:
@@ -317,9 +321,41 @@ def _previous_evaluation(
     The real episodes are reused when the pool (its files' hash; for a file written before the hash was
     stored: the same policies, and an evaluation newer than the weights), E, K, the seed, the dataset and the
     discount are the same; FQE's values also need the same FQE config; an offline estimator's values the same
-    spec and config; the curves the same episodes per snapshot (and ``curves.json`` still there).
+    spec and config; the curves the same episodes per snapshot (and ``curves.json`` still there). Without a
+    matching ``evaluation.json``, the real episodes of an unfinished evaluation (:data:`REAL_EPISODES_FILE`)
+    are reused alone.
     """
-    path = directory / EVALUATION_FILE
+    for name in (EVALUATION_FILE, REAL_EPISODES_FILE):
+        previous = _previous_from(
+            directory / name,
+            directory,
+            entries,
+            env,
+            dataset_hash,
+            episodes,
+            selection_episodes,
+            seed,
+            config,
+            fingerprint,
+        )
+        if previous is not None:
+            return previous
+    return None
+
+
+def _previous_from(
+    path: Path,
+    directory: Path,
+    entries: list[dict[str, Any]],
+    env: str,
+    dataset_hash: str,
+    episodes: int,
+    selection_episodes: int,
+    seed: int,
+    config: FQEConfig,
+    fingerprint: str,
+) -> _Previous | None:
+    """:func:`_previous_evaluation` from one file."""
     if not path.exists():
         return None
     try:
@@ -494,13 +530,20 @@ def evaluate_run(
         )
         if progress:
             print(
-                f"p3bench: reusing the real episodes (and what else matches) of {directory / EVALUATION_FILE}; "
+                f"p3bench: reusing the stored real episodes (and what else matches) in {directory}; "
                 "--fresh recomputes them",
                 file=sys.stderr,
             )
     else:
         real = evaluate_in_real_env(
             env, actor, episodes, seed=seed, workers=workers, progress=progress, discount=config.gamma
+        )
+        # the real steps are the dear part: kept at once, so a run killed during FQE or an estimator keeps them
+        write_json(
+            directory / REAL_EPISODES_FILE,
+            _real_episodes_payload(
+                real, task.name, dataset, entries, fingerprint, episodes, selection_episodes, seed
+            ),
         )
     if previous is not None and previous.fqe is not None:
         stored = previous.fqe
@@ -644,4 +687,42 @@ def evaluate_run(
         },
     }
     write_json(directory / EVALUATION_FILE, payload)
+    (directory / REAL_EPISODES_FILE).unlink(missing_ok=True)
     return payload
+
+
+def _real_episodes_payload(
+    real: RealEvaluation,
+    env: str,
+    dataset: OfflineDataset,
+    entries: list[dict[str, Any]],
+    fingerprint: str,
+    episodes: int,
+    selection_episodes: int,
+    seed: int,
+) -> dict[str, Any]:
+    """:data:`REAL_EPISODES_FILE`: the settings and real episodes of an evaluation, in ``evaluation.json``'s
+    layout (so :func:`_previous_evaluation` reads either)."""
+    assert real.discounted_returns is not None
+    return {
+        "env": env,
+        "dataset": {"content_hash": dataset.content_hash()},
+        "pool_size": len(entries),
+        "pool_sha256": fingerprint,
+        "evaluation_version": EVALUATION_VERSION,
+        "episodes": episodes,
+        "selection_episodes": selection_episodes,
+        "seed": seed,
+        "episode_seeds": real.seeds.tolist(),
+        "discount": real.discount,
+        "policies": [
+            {
+                "returns": real.returns[index].tolist(),
+                "discounted_returns": real.discounted_returns[index].tolist(),
+                "lengths": real.lengths[index].tolist(),
+                "terminated": real.terminated[index].tolist(),
+            }
+            for index in range(len(entries))
+        ],
+        "real_environment": {"wall_seconds": real.wall_seconds, "workers": real.workers},
+    }
