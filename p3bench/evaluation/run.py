@@ -18,6 +18,7 @@ import dataclasses
 import hashlib
 import sys
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -315,47 +316,17 @@ def _previous_evaluation(
     seed: int,
     config: FQEConfig,
     fingerprint: str,
+    name: str = EVALUATION_FILE,
 ) -> _Previous | None:
     """The parts of the stored evaluation that a new one with these settings would recompute identically.
 
     The real episodes are reused when the pool (its files' hash; for a file written before the hash was
     stored: the same policies, and an evaluation newer than the weights), E, K, the seed, the dataset and the
     discount are the same; FQE's values also need the same FQE config; an offline estimator's values the same
-    spec and config; the curves the same episodes per snapshot (and ``curves.json`` still there). Without a
-    matching ``evaluation.json``, the real episodes of an unfinished evaluation (:data:`REAL_EPISODES_FILE`)
-    are reused alone.
+    spec and config; the curves the same episodes per snapshot (and ``curves.json`` still there). ``name``
+    :data:`REAL_EPISODES_FILE` reads the real episodes of an unfinished evaluation, which hold nothing else.
     """
-    for name in (EVALUATION_FILE, REAL_EPISODES_FILE):
-        previous = _previous_from(
-            directory / name,
-            directory,
-            entries,
-            env,
-            dataset_hash,
-            episodes,
-            selection_episodes,
-            seed,
-            config,
-            fingerprint,
-        )
-        if previous is not None:
-            return previous
-    return None
-
-
-def _previous_from(
-    path: Path,
-    directory: Path,
-    entries: list[dict[str, Any]],
-    env: str,
-    dataset_hash: str,
-    episodes: int,
-    selection_episodes: int,
-    seed: int,
-    config: FQEConfig,
-    fingerprint: str,
-) -> _Previous | None:
-    """:func:`_previous_evaluation` from one file."""
+    path = directory / name
     if not path.exists():
         return None
     try:
@@ -506,7 +477,8 @@ def evaluate_run(
     fingerprint = pool_fingerprint(directory)
     previous = None
     if not fresh:
-        previous = _previous_evaluation(
+        stored_evaluation = partial(
+            _previous_evaluation,
             directory,
             entries,
             task.name,
@@ -517,6 +489,8 @@ def evaluate_run(
             config,
             fingerprint,
         )
+        # a finished evaluation, else the real episodes of one that was killed
+        previous = stored_evaluation(EVALUATION_FILE) or stored_evaluation(REAL_EPISODES_FILE)
     reused: dict[str, Any] = {
         "real_environment": previous is not None,
         "fqe": False,
