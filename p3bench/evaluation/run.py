@@ -475,6 +475,7 @@ def evaluate_run(
         )
     started = time.perf_counter()
     fingerprint = pool_fingerprint(directory)
+    dataset_hash = dataset.content_hash()  # hashes every array: once per evaluation
     previous = None
     if not fresh:
         stored_evaluation = partial(
@@ -482,7 +483,7 @@ def evaluate_run(
             directory,
             entries,
             task.name,
-            dataset.content_hash(),
+            dataset_hash,
             episodes,
             selection_episodes,
             seed,
@@ -512,13 +513,10 @@ def evaluate_run(
         real = evaluate_in_real_env(
             env, actor, episodes, seed=seed, workers=workers, progress=progress, discount=config.gamma
         )
+    real_part = _real_episodes_payload(real, task.name, dataset_hash, fingerprint, selection_episodes, seed)
+    if previous is None:
         # the real steps are the dear part: kept at once, so a run killed during FQE or an estimator keeps them
-        write_json(
-            directory / REAL_EPISODES_FILE,
-            _real_episodes_payload(
-                real, task.name, dataset, entries, fingerprint, episodes, selection_episodes, seed
-            ),
-        )
+        write_json(directory / REAL_EPISODES_FILE, real_part)
     if previous is not None and previous.fqe is not None:
         stored = previous.fqe
         fqe_values, fqe_final_loss = _nan_for_none(stored["values"]), _nan_for_none(stored["final_loss"])
@@ -577,10 +575,7 @@ def evaluate_run(
         {
             "index": index,
             **{key: entry[key] for key in ("policy", "phase", "update", "reference") if key in entry},
-            "returns": real.returns[index].tolist(),
-            "discounted_returns": real.discounted_returns[index].tolist(),
-            "lengths": real.lengths[index].tolist(),
-            "terminated": real.terminated[index].tolist(),
+            **real_part["policies"][index],
             "scores": real.scores[index].tolist(),
             "return_mean": float(summary["return_mean"][index]),
             "score_mean": float(summary["score_mean"][index]),
@@ -611,17 +606,10 @@ def evaluate_run(
                 "wall_seconds": written["wall_seconds"],
             }
     payload = {
+        **real_part,
         "run": directory.name,
-        "env": task.name,
         "gym_id": task.gym_id,
-        "dataset": {"name": dataset_name, "content_hash": dataset.content_hash(), "size": len(dataset)},
-        "pool_size": len(entries),
-        "pool_sha256": fingerprint,
-        "evaluation_version": EVALUATION_VERSION,
-        "episodes": episodes,
-        "selection_episodes": selection_episodes,
-        "seed": seed,
-        "episode_seeds": real.seeds.tolist(),
+        "dataset": {"name": dataset_name, "content_hash": dataset_hash, "size": len(dataset)},
         "device": str(device),
         "torch_threads": torch.get_num_threads(),
         "policies": policies,
@@ -646,7 +634,6 @@ def evaluate_run(
         },
         "metrics": metrics,
         "offline": offline,
-        "discount": config.gamma,
         "hypervolume": _hypervolumes(entries),
         "curves": curves,
         # parts taken from the evaluation.json this one replaces (same pool and settings); their wall seconds
@@ -666,25 +653,18 @@ def evaluate_run(
 
 
 def _real_episodes_payload(
-    real: RealEvaluation,
-    env: str,
-    dataset: OfflineDataset,
-    entries: list[dict[str, Any]],
-    fingerprint: str,
-    episodes: int,
-    selection_episodes: int,
-    seed: int,
+    real: RealEvaluation, env: str, dataset_hash: str, fingerprint: str, selection_episodes: int, seed: int
 ) -> dict[str, Any]:
-    """:data:`REAL_EPISODES_FILE`: the settings and real episodes of an evaluation, in ``evaluation.json``'s
-    layout (so :func:`_previous_evaluation` reads either)."""
+    """The settings and real episodes of an evaluation, in ``evaluation.json``'s layout: alone, they are
+    :data:`REAL_EPISODES_FILE` (so :func:`_previous_evaluation` reads either); ``evaluation.json`` adds the rest."""
     assert real.discounted_returns is not None
     return {
         "env": env,
-        "dataset": {"content_hash": dataset.content_hash()},
-        "pool_size": len(entries),
+        "dataset": {"content_hash": dataset_hash},
+        "pool_size": int(real.returns.shape[0]),
         "pool_sha256": fingerprint,
         "evaluation_version": EVALUATION_VERSION,
-        "episodes": episodes,
+        "episodes": int(real.returns.shape[1]),
         "selection_episodes": selection_episodes,
         "seed": seed,
         "episode_seeds": real.seeds.tolist(),
@@ -696,7 +676,7 @@ def _real_episodes_payload(
                 "lengths": real.lengths[index].tolist(),
                 "terminated": real.terminated[index].tolist(),
             }
-            for index in range(len(entries))
+            for index in range(real.returns.shape[0])
         ],
         "real_environment": {"wall_seconds": real.wall_seconds, "workers": real.workers},
     }
