@@ -466,6 +466,17 @@ def _mean(values: list[float]) -> float:
     return sum(values) / len(values)
 
 
+def _evaluation_seconds(wall: Mapping[str, float]) -> float | None:
+    """What a stored evaluation cost in all: its parts' seconds (real episodes, FQE, each offline estimator,
+    curves) summed, or its ``total`` if larger. ``total`` alone is the last ``eval`` invocation's time, which
+    for an evaluation that a later ``eval`` extended (one estimator added, the rest reused) is far less."""
+    parts = [float(seconds) for name, seconds in wall.items() if name != "total" and seconds is not None]
+    total = wall.get("total")
+    if not parts and total is None:
+        return None
+    return max(sum(parts), float(total or 0.0))
+
+
 class Rates:
     """Measured seconds per stage, from stored run records (``reports/runs`` and the results directory).
 
@@ -566,7 +577,7 @@ class Rates:
             self._matching(algorithm, preset),
             dataset,
             size,
-            lambda pair: (pair[1] or {}).get("wall_seconds", {}).get("total"),
+            lambda pair: _evaluation_seconds((pair[1] or {}).get("wall_seconds") or {}),
         )
 
     def model(self, preset: str, size: int | None, to_convergence: bool = True) -> Estimate:
@@ -677,10 +688,17 @@ def _learner_estimate(
     spec: ChainSpec, algorithm: str, measured: Estimate, estimates: Mapping[str, Estimate]
 ) -> Estimate:
     """A learner's estimated seconds: for a baseline whose candidates each get ``p3_multiple`` times P3's wall
-    clock, that times its candidate count times P3's estimate (an upper bound: a candidate may finish its updates
-    first); otherwise what the stored runs measured."""
-    p3 = estimates.get("p3 learner")
-    if algorithm not in BASELINES or spec.baseline_budget != "p3" or p3 is None or p3.seconds is None:
+    clock, that times its candidate count times P3's learner wall clock (an upper bound: a candidate may finish
+    its updates first); otherwise what the stored runs measured. P3's wall clock is the held P3 run's own when
+    its results are held (``spec.p3_reference``, exactly what the budgets are made of), else P3's estimate."""
+    if algorithm not in BASELINES or spec.baseline_budget != "p3":
+        return measured
+    if spec.p3_reference is not None:
+        seconds = float(spec.p3_reference["learner_wall_seconds"])
+        p3 = Estimate(seconds, f"{seconds:.0f} s, the held run {spec.p3_reference['run']}")
+    else:
+        p3 = estimates.get("p3 learner")
+    if p3 is None or p3.seconds is None:
         return measured
     count = len(spec.learner_overrides(algorithm).get("sweep") or (None,))
     return Estimate(

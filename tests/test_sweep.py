@@ -362,6 +362,31 @@ def test_learners_held_finished_but_unevaluated_are_evaluated_on_an_empty_cache_
     assert_same_results(results, local_results)
 
 
+def test_the_plan_prices_baseline_candidates_at_the_held_p3_runs_own_wall_clock(
+    local_results, tmp_path, monkeypatch
+):
+    """With P3's results held, every baseline candidate's budget is that run's learner wall clock (times
+    ``p3_multiple``), so the plan prices a grid at exactly that, not at P3's rate measured over other runs."""
+    from p3bench.sweep import plan_sweep
+
+    results = tmp_path / "results"
+    shutil.copytree(local_results, results)
+    monkeypatch.setenv("P3BENCH_HOME", str(tmp_path / "empty"))
+    config = tiny_config(results)
+    for plan in plan_sweep(config):
+        identifiers = plan.spec.run_ids()
+        for algorithm in ("td3bc", "bc"):
+            shutil.rmtree(results / identifiers[algorithm])
+    for plan in plan_sweep(config):
+        identifiers = plan.spec.run_ids()
+        p3_seconds = read_json(results / identifiers["p3"] / "run.json")["budget"]["learner_wall_seconds"]
+        for algorithm, count in (("td3bc", len(TD3BC_SWEEP)), ("bc", 1)):
+            estimate = plan.estimates[f"{algorithm} learner"]
+            assert estimate.seconds == pytest.approx(count * P3_MULTIPLE * p3_seconds)
+            assert f"the held run {identifiers['p3']}" in estimate.source
+            assert not plan.cached[f"{algorithm} learner"]
+
+
 def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_to_the_same_results(
     local_results, tmp_path, monkeypatch
 ):
@@ -559,6 +584,34 @@ def test_model_cost_comes_from_early_stopped_models_and_capped_ones_are_a_floor(
         2 * (100 + 300 + 900) / 3
     )
     assert rates.model("quick", 2000).source == "no measurement"
+
+
+def test_an_evaluations_cost_is_the_sum_of_its_parts_not_the_last_invocations_total():
+    """An evaluation that a later ``eval`` extended stores that invocation's time as ``total`` (one estimator
+    added, the rest reused), so the plan prices an evaluation by its parts, each kept at the seconds of the
+    evaluation that computed it; an old record without parts keeps its total."""
+    from p3bench.sweep import Rates
+
+    def record(wall: dict) -> tuple[dict, dict]:
+        run = {"algorithm": "mopo", "preset": "paper", "dataset": {"name": "hopper-random", "size": 1000}}
+        return run, {"wall_seconds": wall}
+
+    rates = Rates([], gemm_gflops=50.0, cpu="This CPU")
+    extended = {
+        "real_environment": 150.0,
+        "fqe": 130.0,
+        "offline:lstdq-quick": 70.0,
+        "curves": 10.0,
+        "total": 60.0,
+    }
+    rates.records = [record(extended)]
+    assert rates.evaluation("mopo", "paper", "hopper-random", 1000).seconds == pytest.approx(360.0)
+    rates.records = [record({"total": 40.0})]
+    assert rates.evaluation("mopo", "paper", "hopper-random", 1000).seconds == pytest.approx(40.0)
+    rates.records = [
+        record({"real_environment": 3.0, "fqe": 39.0, "total": 43.0})
+    ]  # one invocation: its total
+    assert rates.evaluation("mopo", "paper", "hopper-random", 1000).seconds == pytest.approx(43.0)
 
 
 def test_measured_seconds_are_rescaled_by_the_recorded_machine_speed():
