@@ -561,6 +561,16 @@ def test_a_training_missing_from_the_cache_continues_from_the_model_sources(
     assert resumed.metadata["resumed_from_epoch"] == [3] and resumed.metadata["epochs"] == 6
     assert f"continuing the training in {sources / directory.name}" in capsys.readouterr().err
     assert (sources / directory.name / training.CHECKPOINT_FILE).exists()  # the source is copied, not moved
+    # a finished committed model is copied as it is, and said so (not "continuing the training")
+    finished = tmp_path / "finished-models"
+    shutil.copytree(directory, finished / directory.name)
+    shutil.rmtree(directory)
+    monkeypatch.setenv("P3BENCH_MODEL_SOURCES", str(finished))
+    copied = load_or_train(dataset, config, seed=1, progress=False)
+    assert copied.metadata["epochs"] == 6 and copied.metadata["resumed_from_epoch"] == [3]
+    assert (
+        capsys.readouterr().err.strip() == f"p3bench: using the trained model in {finished / directory.name}"
+    )
 
 
 def test_a_checkpoint_with_one_optimizer_group_per_layer_still_resumes():

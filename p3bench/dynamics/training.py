@@ -512,7 +512,10 @@ def load_or_train(
     directory = model_directory(dataset, config, seed)
     committed = committed_training(directory)
     if committed is not None:
-        print(f"p3bench: continuing the training in {committed}", file=sys.stderr)
+        # a finished committed model is only copied; an unfinished one is trained on from its checkpoint
+        finished = (committed / METADATA_FILE).exists()
+        action = "using the trained model in" if finished else "continuing the training in"
+        print(f"p3bench: {action} {committed}", file=sys.stderr)
         continue_training_from(committed, dataset, config, seed)
     if (directory / METADATA_FILE).exists():
         return load_model(directory, device, dataset)
