@@ -608,9 +608,8 @@ def test_an_evaluations_cost_is_the_sum_of_its_parts_not_the_last_invocations_to
     assert rates.evaluation("mopo", "paper", "hopper-random", 1000).seconds == pytest.approx(360.0)
     rates.records = [record({"total": 40.0})]
     assert rates.evaluation("mopo", "paper", "hopper-random", 1000).seconds == pytest.approx(40.0)
-    rates.records = [
-        record({"real_environment": 3.0, "fqe": 39.0, "total": 43.0})
-    ]  # one invocation: its total
+    # one invocation that computed every part: its total
+    rates.records = [record({"real_environment": 3.0, "fqe": 39.0, "total": 43.0})]
     assert rates.evaluation("mopo", "paper", "hopper-random", 1000).seconds == pytest.approx(43.0)
 
 
