@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from scipy.stats import spearmanr
 
+from p3bench.baselines.config import published_default
 from p3bench.baselines.morel import dataset_max_disagreement
 from p3bench.dynamics.training import load_or_train
 from p3bench.envs.model_env import ModelVectorEnv
@@ -35,6 +36,7 @@ from p3bench.pools import load_pool_actor
 from p3bench.runs import read_record
 
 PESSIMISM = (0.5, 1.0, 1.5, 2.0, 3.0, 5.0)
+LAMBDAS = (0.1, 0.3, 0.5, 1.0, 2.5, 5.0)
 
 
 @torch.no_grad()
@@ -51,6 +53,7 @@ def record_rollouts(model, env, actor, starts, rollouts, horizon, seed):
     policy_index = torch.arange(count).repeat_interleave(rollouts)
     rewards = np.zeros((lanes, horizon), dtype=np.float32)
     disagreement = np.zeros((lanes, horizon), dtype=np.float32)
+    uncertainty = np.zeros((lanes, horizon), dtype=np.float32)
     ended = np.zeros((lanes, horizon), dtype=bool)
     running = np.ones(lanes, dtype=bool)
     for step in range(horizon):
@@ -58,11 +61,12 @@ def record_rollouts(model, env, actor, starts, rollouts, horizon, seed):
         observations, reward, terminated, truncated, info = vector.step(actions)
         rewards[:, step] = np.where(running, reward[:, 0], 0.0)
         disagreement[:, step] = np.where(running, info["disagreement"], 0.0)
+        uncertainty[:, step] = np.where(running, info["uncertainty"], 0.0)
         ended[:, step] = running & terminated
         running &= ~(terminated | truncated)
         if not running.any():
             break
-    return rewards, disagreement, ended
+    return rewards, disagreement, uncertainty, ended
 
 
 def halted_estimates(rewards, disagreement, ended, threshold, rollouts):
@@ -102,7 +106,7 @@ def main() -> None:
     largest = dataset_max_disagreement(
         model, torch.as_tensor(dataset.observations), torch.as_tensor(dataset.actions)
     )
-    rewards, disagreement, ended = record_rollouts(
+    rewards, disagreement, uncertainty, ended = record_rollouts(
         model, env, actor, dataset.initial_observations, args.rollouts, args.horizon, seed=0
     )
     wall = time.perf_counter() - started
@@ -132,6 +136,29 @@ def main() -> None:
             f"{rows[-1]['top20_model_length']:6.1f} real {rows[-1]['top20_real_length']:6.1f}  "
             f"length rho {rows[-1]['length_spearman']:+.2f}"
         )
+    # the second family (PREREGISTRATION.md): MOPO's penalized return sum_t (r_t - lambda u_t) over the same
+    # lanes, lambda from OfflineRL-Kit's per-dataset table (primary) and a grid (secondary)
+    dataset_lambda = published_default("mopo", record["dataset"]["name"])
+    penalized = []
+    for penalty in (dataset_lambda, *LAMBDAS):
+        values = (rewards - penalty * uncertainty).sum(1).reshape(-1, args.rollouts).mean(1)
+        pick = int(np.argmax(values))
+        penalized.append(
+            {
+                "lambda": penalty,
+                "dataset_default": penalty == dataset_lambda,
+                "spearman": float(spearmanr(values, real).statistic),
+                "pick": pick,
+                "pick_score": float(real[pick]),
+                "gap": float(real.max() - real[pick]),
+                "values": values.tolist(),
+            }
+        )
+        print(
+            f"lambda={penalty:<4} {'(dataset default)' if penalty == dataset_lambda else '':17} "
+            f"rho={penalized[-1]['spearman']:+.2f}  pick {real[pick]:5.1f} (best {real.max():5.1f}, gap "
+            f"{penalized[-1]['gap']:5.1f})"
+        )
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(
         json.dumps(
@@ -143,6 +170,7 @@ def main() -> None:
                 "horizon": args.horizon,
                 "wall_seconds": wall,
                 "rows": rows,
+                "penalized": penalized,
             },
             indent=1,
         )
