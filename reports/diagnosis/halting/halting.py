@@ -21,6 +21,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,7 +41,9 @@ LAMBDAS = (0.1, 0.3, 0.5, 1.0, 2.5, 5.0)
 
 
 @torch.no_grad()
-def record_rollouts(model, env, actor, starts, rollouts, horizon, seed):
+def record_rollouts(
+    model: Any, env: str, actor: Any, starts: np.ndarray, rollouts: int, horizon: int, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rewards, disagreements and terminations ``(policies * rollouts, horizon)`` of one pass (the lanes of
     :func:`p3bench.envs.rollouts.policy_returns` with ``member_per=episode``, ``stratify_members``)."""
     count = actor.policy_count
@@ -69,7 +72,9 @@ def record_rollouts(model, env, actor, starts, rollouts, horizon, seed):
     return rewards, disagreement, uncertainty, ended
 
 
-def halted_estimates(rewards, disagreement, ended, threshold, rollouts):
+def halted_estimates(
+    rewards: np.ndarray, disagreement: np.ndarray, ended: np.ndarray, threshold: float, rollouts: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Per policy: mean over rollouts of the return up to the first step with ``d > threshold`` (that step earns
     0, as a halt with penalty 0), and the mean length of those episodes."""
     lanes, horizon = rewards.shape
