@@ -42,17 +42,28 @@ LAMBDAS = (0.1, 0.3, 0.5, 1.0, 2.5, 5.0)
 
 @torch.no_grad()
 def record_rollouts(
-    model: Any, env: str, actor: Any, starts: np.ndarray, rollouts: int, horizon: int, seed: int
+    model: Any,
+    env: str,
+    actor: Any,
+    starts: np.ndarray,
+    rollouts: int,
+    horizon: int,
+    seed: int,
+    stratify: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rewards, disagreements and terminations ``(policies * rollouts, horizon)`` of one pass (the lanes of
-    :func:`p3bench.envs.rollouts.policy_returns` with ``member_per=episode``, ``stratify_members``)."""
+    :func:`p3bench.envs.rollouts.policy_returns` with ``member_per=episode``, and ``stratify_members`` if
+    ``stratify``)."""
     count = actor.policy_count
     lanes = count * rollouts
     vector = ModelVectorEnv(
         model, env, starts, num_envs=lanes, horizon=horizon, device=actor.device, member_per="episode"
     )
     observations, _ = vector.reset(seed=[seed + lane for lane in range(lanes)])
-    vector.set_episode_members(torch.arange(lanes) % rollouts % int(model.elites))
+    if (
+        stratify
+    ):  # rollout j of a policy is elite j mod elites; else each lane draws its elite, as the row does
+        vector.set_episode_members(torch.arange(lanes) % rollouts % int(model.elites))
     policy_index = torch.arange(count).repeat_interleave(rollouts)
     rewards = np.zeros((lanes, horizon), dtype=np.float32)
     disagreement = np.zeros((lanes, horizon), dtype=np.float32)
@@ -94,6 +105,10 @@ def main() -> None:
     parser.add_argument("--offset", type=int, default=1, help="model_seed_offset (1: the seed-1 row)")
     parser.add_argument("--rollouts", type=int, default=20)
     parser.add_argument("--horizon", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0, help="the rollouts' seed (the evaluation's: 0)")
+    parser.add_argument(
+        "--stratify", action="store_true", help="each policy's rollouts split evenly over the elites"
+    )
     parser.add_argument("-o", "--output", type=Path, required=True)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -112,7 +127,14 @@ def main() -> None:
         model, torch.as_tensor(dataset.observations), torch.as_tensor(dataset.actions)
     )
     rewards, disagreement, uncertainty, ended = record_rollouts(
-        model, env, actor, dataset.initial_observations, args.rollouts, args.horizon, seed=0
+        model,
+        env,
+        actor,
+        dataset.initial_observations,
+        args.rollouts,
+        args.horizon,
+        seed=args.seed,
+        stratify=args.stratify,
     )
     wall = time.perf_counter() - started
     rows = []
@@ -173,6 +195,8 @@ def main() -> None:
                 "max_disagreement": largest,
                 "rollouts": args.rollouts,
                 "horizon": args.horizon,
+                "stratify": args.stratify,
+                "seed": args.seed,
                 "wall_seconds": wall,
                 "rows": rows,
                 "penalized": penalized,
