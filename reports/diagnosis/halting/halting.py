@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -50,10 +51,12 @@ def record_rollouts(
     horizon: int,
     seed: int,
     stratify: bool = False,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rewards, disagreements and terminations ``(policies * rollouts, horizon)`` of one pass (the lanes of
-    :func:`p3bench.envs.rollouts.policy_returns` with ``member_per=episode``, and ``stratify_members`` if
-    ``stratify``)."""
+    observe: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> tuple[np.ndarray, ...]:
+    """Rewards, disagreements, uncertainties and terminations ``(policies * rollouts, horizon)`` of one pass (the
+    lanes of :func:`p3bench.envs.rollouts.policy_returns` with ``member_per=episode``, and ``stratify_members`` if
+    ``stratify``); with ``observe``, also ``observe(s_t)`` of every lane's observation before each step, stacked
+    ``(lanes, horizon, ...)`` as a fifth array (0 after a lane's episode ended)."""
     count = actor.policy_count
     lanes = count * rollouts
     vector = ModelVectorEnv(
@@ -70,7 +73,13 @@ def record_rollouts(
     uncertainty = np.zeros((lanes, horizon), dtype=np.float32)
     ended = np.zeros((lanes, horizon), dtype=bool)
     running = np.ones(lanes, dtype=bool)
+    observed = None
     for step in range(horizon):
+        if observe is not None:
+            seen = observe(observations)
+            if observed is None:
+                observed = np.zeros((lanes, horizon, *seen.shape[1:]), dtype=np.float32)
+            observed[running, step] = seen[running]
         actions = actor.act(policy_index, torch.as_tensor(observations))
         observations, reward, terminated, truncated, info = vector.step(actions)
         rewards[:, step] = np.where(running, reward[:, 0], 0.0)
@@ -80,6 +89,8 @@ def record_rollouts(
         running &= ~(terminated | truncated)
         if not running.any():
             break
+    if observe is not None:
+        return rewards, disagreement, uncertainty, ended, observed
     return rewards, disagreement, uncertainty, ended
 
 
