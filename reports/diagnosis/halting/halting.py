@@ -52,6 +52,7 @@ def record_rollouts(
     seed: int,
     stratify: bool = False,
     observe: Callable[[np.ndarray], np.ndarray] | None = None,
+    clip_observations: bool = True,
 ) -> tuple[np.ndarray, ...]:
     """Rewards, disagreements, uncertainties and terminations ``(policies * rollouts, horizon)`` of one pass (the
     lanes of :func:`p3bench.envs.rollouts.policy_returns` with ``member_per=episode``, and ``stratify_members`` if
@@ -60,7 +61,14 @@ def record_rollouts(
     count = actor.policy_count
     lanes = count * rollouts
     vector = ModelVectorEnv(
-        model, env, starts, num_envs=lanes, horizon=horizon, device=actor.device, member_per="episode"
+        model,
+        env,
+        starts,
+        num_envs=lanes,
+        horizon=horizon,
+        device=actor.device,
+        member_per="episode",
+        clip_observations=clip_observations,
     )
     observations, _ = vector.reset(seed=[seed + lane for lane in range(lanes)])
     if (
@@ -120,6 +128,9 @@ def main() -> None:
     parser.add_argument(
         "--stratify", action="store_true", help="each policy's rollouts split evenly over the elites"
     )
+    parser.add_argument(
+        "--no-clip", action="store_true", help="model rollouts without the environment's velocity clip"
+    )
     parser.add_argument("-o", "--output", type=Path, required=True)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -146,6 +157,7 @@ def main() -> None:
         args.horizon,
         seed=args.seed,
         stratify=args.stratify,
+        clip_observations=not args.no_clip,
     )
     wall = time.perf_counter() - started
     rows = []
@@ -208,6 +220,7 @@ def main() -> None:
                 "horizon": args.horizon,
                 "stratify": args.stratify,
                 "seed": args.seed,
+                "clip_observations": not args.no_clip,
                 "wall_seconds": wall,
                 "rows": rows,
                 "penalized": penalized,
