@@ -22,7 +22,7 @@ import json
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -118,6 +118,33 @@ def halted_estimates(
     return values.reshape(-1, rollouts).mean(1), lengths.reshape(-1, rollouts).mean(1)
 
 
+class ScoredPool(NamedTuple):
+    """A stored, scored pool with the seed-``offset`` ensemble it is rolled out in (the seed-1 row's)."""
+
+    record: dict
+    dataset: Any
+    env: str
+    model_seed: int
+    model: Any
+    actor: Any
+    evaluation: dict
+    real: np.ndarray
+
+
+def load_scored_pool(run: Path, offset: int, horizon: int, rollouts: int) -> ScoredPool:
+    """Load a run's dataset, pool, real scores (``evaluation.json``) and the ensemble of seed
+    ``learner seed + offset`` (cached; trained if absent)."""
+    record = read_record(run)
+    dataset = run_dataset(run, record)
+    config = ModelBasedConfig(gamma=1.0, horizon=horizon, member_per="episode", rollouts=rollouts)
+    seed = learner_model_seed(record, 0) + offset
+    model = load_or_train(dataset, ensemble_config(config), seed=seed, device="cpu", progress=False).model
+    actor, _ = load_pool_actor(run, "cpu")
+    evaluation = json.loads((run / "evaluation.json").read_text())
+    real = np.array([policy["score_mean"] for policy in evaluation["policies"]])
+    return ScoredPool(record, dataset, dataset.metadata["env"], seed, model, actor, evaluation, real)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -134,15 +161,16 @@ def main() -> None:
     parser.add_argument("-o", "--output", type=Path, required=True)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    record = read_record(args.run)
-    dataset = run_dataset(args.run, record)
-    env = dataset.metadata["env"]
-    config = ModelBasedConfig(gamma=1.0, horizon=args.horizon, member_per="episode", rollouts=args.rollouts)
-    seed = learner_model_seed(record, 0) + args.offset
-    model = load_or_train(dataset, ensemble_config(config), seed=seed, device="cpu", progress=False).model
-    actor, _ = load_pool_actor(args.run, "cpu")
-    evaluation = json.loads((args.run / "evaluation.json").read_text())
-    real = np.array([policy["score_mean"] for policy in evaluation["policies"]])
+    pool = load_scored_pool(args.run, args.offset, args.horizon, args.rollouts)
+    record, dataset, env, seed, model, actor = (
+        pool.record,
+        pool.dataset,
+        pool.env,
+        pool.model_seed,
+        pool.model,
+        pool.actor,
+    )
+    evaluation, real = pool.evaluation, pool.real
     real_length = np.array([np.mean(policy["lengths"]) for policy in evaluation["policies"]])
     started = time.perf_counter()
     largest = dataset_max_disagreement(

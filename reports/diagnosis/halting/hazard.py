@@ -16,8 +16,8 @@ termination as the model env applies it. A dataset without terminations (halfche
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -26,15 +26,12 @@ import torch
 from scipy.stats import spearmanr
 from torch import nn
 
-sys.path.insert(0, str(Path(__file__).parent))
-from halting import record_rollouts  # noqa: E402
+from p3bench.data.dataset import OfflineDataset
 
-from p3bench.data.dataset import OfflineDataset  # noqa: E402
-from p3bench.dynamics.training import load_or_train  # noqa: E402
-from p3bench.evaluation.model_based import ModelBasedConfig, ensemble_config  # noqa: E402
-from p3bench.evaluation.run import learner_model_seed, run_dataset  # noqa: E402
-from p3bench.pools import load_pool_actor  # noqa: E402
-from p3bench.runs import read_record  # noqa: E402
+# the sibling script, loaded from its file: reports/diagnosis is not a package
+_spec = importlib.util.spec_from_file_location("halting", Path(__file__).with_name("halting.py"))
+halting = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(halting)
 
 WINDOWS = (10, 30, 100)
 
@@ -124,15 +121,15 @@ def main() -> None:
     parser.add_argument("-o", "--output", type=Path, required=True)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    record = read_record(args.run)
-    dataset = run_dataset(args.run, record)
-    env = dataset.metadata["env"]
-    config = ModelBasedConfig(gamma=1.0, horizon=args.horizon, member_per="episode", rollouts=args.rollouts)
-    seed = learner_model_seed(record, 0) + args.offset
-    model = load_or_train(dataset, ensemble_config(config), seed=seed, device="cpu", progress=False).model
-    actor, _ = load_pool_actor(args.run, "cpu")
-    evaluation = json.loads((args.run / "evaluation.json").read_text())
-    real = np.array([policy["score_mean"] for policy in evaluation["policies"]])
+    pool = halting.load_scored_pool(args.run, args.offset, args.horizon, args.rollouts)
+    dataset, env, seed, model, actor, real = (
+        pool.dataset,
+        pool.env,
+        pool.model_seed,
+        pool.model,
+        pool.actor,
+        pool.real,
+    )
     started = time.perf_counter()
     terminates = bool(dataset.terminals.any())
     if terminates:
@@ -143,7 +140,7 @@ def main() -> None:
             with torch.no_grad():
                 return torch.sigmoid(classifier(torch.as_tensor(observations, dtype=torch.float32))).numpy()
 
-        rewards, _, _, _, fall = record_rollouts(
+        rewards, _, _, _, fall = halting.record_rollouts(
             model,
             env,
             actor,
@@ -155,7 +152,7 @@ def main() -> None:
         )
     else:  # no termination in the data: no hazard, the row as it stands
         calibration = {}
-        rewards, _, _, _ = record_rollouts(
+        rewards, _, _, _ = halting.record_rollouts(
             model, env, actor, dataset.initial_observations, args.rollouts, args.horizon, seed=0
         )
         fall = np.zeros((*rewards.shape, len(WINDOWS)), dtype=np.float32)
