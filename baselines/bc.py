@@ -57,14 +57,16 @@ def train_bc(
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.learning_rate)
     generator = torch.Generator().manual_seed(seed + 1)
     update, loss_value, spent = 0, float("nan"), 0.0
+    spent_cpu: float | None = 0.0
     state = load_checkpoint(checkpoint_path) if resume and checkpoint_path is not None else None
     if state is not None:
         policy.load_state_dict(state["policy"])
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         update, loss_value, spent = state["update"], state["loss"], state["wall_seconds"]
+        spent_cpu = state.get("cpu_seconds")  # None: a checkpoint from before CPU seconds were kept
     snapshots: list[dict[str, Any]] = list(state.get("snapshots", [])) if state is not None else []
-    clock = BudgetClock(config.budget_minutes, spent)
+    clock = BudgetClock(config.budget_minutes, spent, spent_cpu_seconds=spent_cpu)
 
     def checkpoint() -> None:
         if checkpoint_path is not None:
@@ -77,6 +79,7 @@ def train_bc(
                     "update": update,
                     "loss": loss_value,
                     "wall_seconds": clock.elapsed,
+                    "cpu_seconds": clock.cpu_elapsed,
                     "snapshots": snapshots,
                 },
             )
@@ -111,6 +114,7 @@ def train_bc(
     return policy, {
         "updates": update,
         "wall_seconds": clock.elapsed,
+        "cpu_seconds": clock.cpu_elapsed,
         "stopped_by": stopped_by,
         "snapshots": snapshots,
         "loss": loss_value,

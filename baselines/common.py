@@ -10,7 +10,6 @@ baseline pools can be drawn on P3's axes. All policies and all their rollouts ru
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +20,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from p3bench.common.clock import RunClock
 from p3bench.common.files import atomic_path
 from p3bench.common.sb3 import silence_logger
 from p3bench.data.dataset import OfflineDataset
@@ -34,22 +34,26 @@ from p3bench.snapshots import budget_progress, due_fractions
 STOPPED_BY_UPDATES, STOPPED_BY_WALL_CLOCK = "updates", "wall_clock"
 
 
-class BudgetClock:
-    """Wall-clock accounting that survives a resume: ``elapsed`` includes the seconds of earlier sessions.
+class BudgetClock(RunClock):
+    """Wall-clock accounting that survives a resume: ``elapsed`` includes the seconds of earlier sessions, and
+    ``cpu_elapsed`` this process's CPU seconds beside them (:mod:`p3bench.common.clock`).
 
     :param budget_minutes: the limit, or ``None`` for none.
     :param spent_seconds: seconds already spent before this session (from a checkpoint).
     :param scope: ``run`` (the limit of the whole run) or ``candidate`` (each candidate's own limit).
+    :param spent_cpu_seconds: CPU seconds spent before this session, ``None`` when the checkpoint did not keep them.
     """
 
-    def __init__(self, budget_minutes: float | None, spent_seconds: float = 0.0, scope: str = "run") -> None:
+    def __init__(
+        self,
+        budget_minutes: float | None,
+        spent_seconds: float = 0.0,
+        scope: str = "run",
+        spent_cpu_seconds: float | None = 0.0,
+    ) -> None:
+        super().__init__(spent_seconds, spent_cpu_seconds)
         self.budget_seconds = None if budget_minutes is None else 60.0 * float(budget_minutes)
         self.scope = scope
-        self._origin = time.perf_counter() - float(spent_seconds)
-
-    @property
-    def elapsed(self) -> float:
-        return time.perf_counter() - self._origin
 
     def exhausted(self) -> bool:
         return self.budget_seconds is not None and self.elapsed >= self.budget_seconds
@@ -434,13 +438,14 @@ def train_sb3_sweep(
     from p3bench.data.policies import export_sb3_policy
 
     state = load_checkpoint(checkpoint_path) if resume else None
-    state = state or {"finished": [], "current": None, "wall_seconds": 0.0}
-    clock = BudgetClock(budget.budget_minutes, state["wall_seconds"], budget.scope)
+    state = state or {"finished": [], "current": None, "wall_seconds": 0.0, "cpu_seconds": 0.0}
+    # a checkpoint written before CPU seconds were kept has none: the run's CPU seconds are then unknown
+    clock = BudgetClock(budget.budget_minutes, state["wall_seconds"], budget.scope, state.get("cpu_seconds"))
     directory = checkpoint_path.parent
     member_updates = budget.member_updates
 
     def write_state() -> None:
-        state["wall_seconds"] = clock.elapsed
+        state["wall_seconds"], state["cpu_seconds"] = clock.elapsed, clock.cpu_elapsed
         save_checkpoint(checkpoint_path, state)
 
     for index, value in enumerate(values):
@@ -454,11 +459,12 @@ def train_sb3_sweep(
                 directory / current["replay"] if current.get("replay") else None,
             )
             started = clock.elapsed - current["wall_seconds"]
+            cpu_started = _minus(clock.cpu_elapsed, current.get("cpu_seconds"))
             snapshots: list[dict[str, Any]] = list(current.get("snapshots", []))
             details = dict(current.get("details", {}))
         else:
             agent = member.build(value)
-            started = clock.elapsed
+            started, cpu_started = clock.elapsed, clock.cpu_elapsed
             snapshots = []
             details = member.start_details(value) if member.start_details is not None else {}
         deadline = clock.member_deadline(started, len(values) - index)
@@ -468,6 +474,7 @@ def train_sb3_sweep(
             agent: Any,
             index: int = index,
             started: float = started,
+            cpu_started: float | None = cpu_started,
             snapshots: list = snapshots,
             details: dict = details,
         ) -> None:
@@ -483,6 +490,7 @@ def train_sb3_sweep(
             state["current"] = {
                 "index": index,
                 "wall_seconds": clock.elapsed - started,
+                "cpu_seconds": _minus(clock.cpu_elapsed, cpu_started),
                 "snapshots": snapshots,
                 "details": details,
                 **files,
@@ -536,6 +544,7 @@ def train_sb3_sweep(
                 "updates": int(member.updates_done(agent)),
                 "model_steps": int(agent.num_timesteps),
                 "wall_seconds": clock.elapsed - started,
+                "cpu_seconds": _minus(clock.cpu_elapsed, cpu_started),
                 "budget_minutes": None if member_seconds is None else member_seconds / 60.0,
                 "stopped_by": stopped_by,
             }
@@ -553,3 +562,8 @@ def train_sb3_sweep(
     ]
     snapshots = [list(item.get("snapshots", [])) for item in state["finished"]]
     return TrainedMembers(policies, members, clock.elapsed, snapshots)
+
+
+def _minus(now: float | None, start: float | None) -> float | None:
+    """``now - start``, or ``None`` when either is unknown (CPU seconds of a run resumed from an older checkpoint)."""
+    return None if now is None or start is None else now - start

@@ -80,7 +80,7 @@ def train_td3bc(
     generator = torch.Generator().manual_seed(seed + 1)
     update, losses = 0, {"critic_loss": float("nan"), "actor_loss": float("nan")}
     state = load_checkpoint(checkpoint_path) if resume and checkpoint_path is not None else None
-    spent = 0.0
+    spent, spent_cpu = 0.0, 0.0
     if state is not None:
         for module, key in (
             (actor, "actor"),
@@ -93,8 +93,9 @@ def train_td3bc(
             module.load_state_dict(state[key])
         generator.set_state(state["generator"])
         update, losses, spent = state["update"], state["losses"], state["wall_seconds"]
+        spent_cpu = state.get("cpu_seconds")  # None: a checkpoint from before CPU seconds were kept
     snapshots: list[dict[str, Any]] = list(state.get("snapshots", [])) if state is not None else []
-    clock = BudgetClock(config.budget_minutes, spent)
+    clock = BudgetClock(config.budget_minutes, spent, spent_cpu_seconds=spent_cpu)
 
     def checkpoint() -> None:
         if checkpoint_path is None:
@@ -112,6 +113,7 @@ def train_td3bc(
                 "update": update,
                 "losses": losses,
                 "wall_seconds": clock.elapsed,
+                "cpu_seconds": clock.cpu_elapsed,
                 "snapshots": snapshots,
             },
         )
@@ -168,6 +170,7 @@ def train_td3bc(
     return actor, {
         "updates": update,
         "wall_seconds": clock.elapsed,
+        "cpu_seconds": clock.cpu_elapsed,
         "stopped_by": stopped_by,
         "snapshots": snapshots,
         **losses,

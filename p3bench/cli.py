@@ -13,10 +13,12 @@ import sys
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from p3bench import __version__, paths
+from p3bench.common.clock import core_share
 from p3bench.common.workers import raise_terminated
 from p3bench.errors import P3BenchError, Terminated
 
@@ -100,6 +102,12 @@ SHARE = _number_type(float, 0, True, "a number >= 0")
 
 #: Subcommands announced but not built yet (name: what it will do); each answers with a clear error.
 NOT_BUILT: dict[str, str] = {}
+
+
+def _cpu_note(budget: dict[str, Any]) -> str:
+    """`` (CPU 1,150 s, 0.99 of a core)``: the learner's CPU seconds beside its wall seconds, if recorded."""
+    share = core_share(budget.get("learner_cpu_seconds"), budget.get("learner_wall_seconds"))
+    return "" if share is None else f" (CPU {budget['learner_cpu_seconds']:,.0f} s, {share:.2f} of a core)"
 
 
 def _print_table(rows: list[list[str]], header: list[str]) -> None:
@@ -625,7 +633,7 @@ def _print_baseline_run(outcome: object, evaluation: dict | None) -> None:
             else ""
         )
         + f"; stopped by {budget['stopped_by']}); model steps {budget['model_steps']:,}; real steps 0; "
-        f"learner {budget['learner_wall_seconds']:.0f} s, model {budget['model_wall_seconds']:.0f} s"
+        f"learner {budget['learner_wall_seconds']:.0f} s{_cpu_note(budget)}, model {budget['model_wall_seconds']:.0f} s"
     )
     if "objectives" not in entries[0]:
         print(
@@ -706,7 +714,8 @@ def command_run(arguments: argparse.Namespace) -> None:
     print(f"pool of {record['pool_size']} policies in {outcome.directory}")
     print(
         f"stages: {shares}; model steps {record['budget']['model_steps']:,}; "
-        f"P3 {record['budget']['learner_wall_seconds']:.0f} s, model {record['budget']['model_wall_seconds']:.0f} s"
+        f"P3 {record['budget']['learner_wall_seconds']:.0f} s{_cpu_note(record['budget'])}, "
+        f"model {record['budget']['model_wall_seconds']:.0f} s"
     )
     outcome_of_guided = record.get("guided_outcome") or {}
     if outcome_of_guided:

@@ -30,6 +30,7 @@ import torch
 
 from p3bench.baselines import BASELINES, BaselineResult, baseline_config, needs_model, train_baseline
 from p3bench.baselines.config import candidate_grid, default_candidate, published_updates
+from p3bench.common.clock import known_total
 from p3bench.common.files import as_json_values, read_json, write_json
 from p3bench.data.build import build_dataset, is_built, plan_build
 from p3bench.data.dataset import OfflineDataset
@@ -518,6 +519,7 @@ def learner_stage(spec: LearnerInput) -> RunOutcome:
             "model_tflop": model.step_flops(result.model_steps) / 1e12,
             "real_steps": 0,
             "learner_wall_seconds": result.wall_seconds,
+            "learner_cpu_seconds": result.cpu_seconds,
             "model_wall_seconds": spec.model.seconds,
             "snapshot_policies": sum(int(snapshot["parameters"].shape[0]) for snapshot in result.snapshots),
         },
@@ -584,6 +586,7 @@ def _train_baseline(spec: LearnerInput, config: Any, directory: Path, record: di
             "model_steps": result.model_steps,
             "real_steps": 0,
             "learner_wall_seconds": result.wall_seconds,
+            "learner_cpu_seconds": known_total([member.get("cpu_seconds") for member in result.members]),
             "model_wall_seconds": spec.model.seconds,
             "stopped_by": stopped_by[0] if len(stopped_by) == 1 else stopped_by,
             "stopped_by_policy": [member["stopped_by"] for member in result.members],
@@ -592,6 +595,8 @@ def _train_baseline(spec: LearnerInput, config: Any, directory: Path, record: di
             "budget_p3_multiple": config.budget_p3_multiple,
             "budget_minutes_by_policy": [member.get("budget_minutes") for member in result.members],
             "wall_seconds_by_policy": [member["wall_seconds"] for member in result.members],
+            # the CPU seconds beside them: a candidate that shared its core shows a share of it below 1
+            "cpu_seconds_by_policy": [member.get("cpu_seconds") for member in result.members],
             "published_updates": published_updates(spec.algorithm),
             "matched_to": dict(spec.budget_reference) if spec.budget_reference else None,
             "snapshot_policies": len(result.snapshot_entries),

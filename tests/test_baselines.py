@@ -26,6 +26,7 @@ from p3bench.baselines.common import (
     deterministic_policy,
     model_objectives,
     policy_from_state,
+    save_checkpoint,
 )
 from p3bench.baselines.config import (
     MOPO_SETTINGS,
@@ -467,9 +468,15 @@ def test_resume_equals_an_uninterrupted_run(tmp_path, learner):
 
     with pytest.raises(KeyboardInterrupt):
         train(tensors, config, 3, checkpoint_path=tmp_path / "parts.pt", on_update=interrupt)
-    assert torch.load(tmp_path / "parts.pt", weights_only=False)["update"] == 20
+    saved = torch.load(tmp_path / "parts.pt", weights_only=False)
+    assert saved["update"] == 20 and saved["cpu_seconds"] >= 0
+    save_checkpoint(tmp_path / "old.pt", {key: value for key, value in saved.items() if key != "cpu_seconds"})
     resumed, accounting = train(tensors, config, 3, checkpoint_path=tmp_path / "parts.pt", resume=True)
     assert accounting["updates"] == 40
+    assert accounting["cpu_seconds"] >= saved["cpu_seconds"]  # the earlier session's CPU seconds carried over
+    # a checkpoint from before CPU seconds were kept: they stay unknown, never counted from zero
+    _, old = train(tensors, config, 3, checkpoint_path=tmp_path / "old.pt", resume=True)
+    assert old["updates"] == 40 and old["cpu_seconds"] is None
     for key, value in whole.state_dict().items():
         torch.testing.assert_close(resumed.state_dict()[key], value, rtol=0, atol=0)
 
@@ -701,6 +708,12 @@ def test_run_dispatches_baselines_with_record_pool_objectives_and_resume(tmp_pat
     assert record["dataset"]["content_hash"] and record["package_versions"]["stable-baselines3"]
     assert record["budget"]["real_steps"] == 0 and record["budget"]["model_steps"] > 0
     assert record["budget"]["updates_by_policy"] == [1, 1] and record["budget"]["stopped_by"] == "updates"
+    # CPU seconds beside wall seconds, per candidate and for the run (a process's CPU time, all its threads)
+    cpus, walls = record["budget"]["cpu_seconds_by_policy"], record["budget"]["wall_seconds_by_policy"]
+    assert len(cpus) == 2 and all(
+        0 < cpu <= wall * torch.get_num_threads() + 0.05 for cpu, wall in zip(cpus, walls, strict=True)
+    )
+    assert record["budget"]["learner_cpu_seconds"] == pytest.approx(sum(cpus))
     actor, entries = load_pool_actor(morel.directory)
     assert actor.policy_count == 2 and [entry["pessimism"] for entry in entries] == [1.0, 5.0]
     assert all(len(entry["objectives"]) == 2 for entry in entries)
@@ -730,6 +743,25 @@ def test_run_dispatches_baselines_with_record_pool_objectives_and_resume(tmp_pat
     assert (
         scalarized.record["config"]["scalarization"] is True and scalarized.record["pool_size"] == 2
     )  # A.9: n
+
+
+def test_the_clock_counts_cpu_seconds_beside_wall_seconds_and_carries_both_over_a_resume():
+    """A sleeping learner spends wall seconds and no CPU seconds (what a paused or starved one looks like);
+    a resume adds the earlier session's seconds to both; unknown CPU seconds stay unknown."""
+    import time
+
+    from p3bench.common.clock import RunClock, core_share, known_total
+
+    clock = RunClock()
+    time.sleep(0.2)
+    assert clock.elapsed >= 0.2 and clock.cpu_elapsed is not None and clock.cpu_elapsed < 0.1
+    assert core_share(clock.cpu_elapsed, clock.elapsed) < 0.5
+    resumed = RunClock(spent_seconds=100.0, spent_cpu_seconds=40.0)
+    assert 100.0 <= resumed.elapsed < 101.0 and 40.0 <= resumed.cpu_elapsed < 41.0
+    assert RunClock(100.0, None).cpu_elapsed is None and core_share(None, 10.0) is None
+    assert (
+        core_share(5.0, 10.0) == 0.5 and known_total([1.0, 2.0]) == 3.0 and known_total([1.0, None]) is None
+    )
 
 
 def test_a_resumed_member_keeps_the_deadline_it_started_with_in_either_budget_scope():

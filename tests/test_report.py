@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from p3bench.cli import main
-from p3bench.common.files import write_json
+from p3bench.common.files import read_json, write_json
 from p3bench.errors import P3BenchError
 from p3bench.p3.config import p3_config
 from p3bench.report.build import write_report
@@ -349,6 +349,53 @@ def test_the_selection_table_scores_every_pick_against_the_online_best_and_the_c
     assert "P3: our version s0 (p3-hopper-random-quick-s0-model-e70)" in header
 
 
+def _p3_mopo_td3bc(runs: Path, p3: dict, mopo: dict, td3bc: dict) -> None:
+    """A P3 run and a MOPO (per-candidate budget) and a TD3+BC run beside it, each with its own ``write_run``
+    keywords, on the same data and seed."""
+    write_run(runs, "p3-hopper-random-quick-s0", [[1.0] * 4, [2.0] * 4], **p3)
+    write_run(
+        runs,
+        "mopo-hopper-random-quick-s0",
+        [[1.0] * 4, [3.0] * 4],
+        algorithm="mopo",
+        config={"budget_scope": "candidate"},
+        **mopo,
+    )
+    write_run(
+        runs, "td3bc-hopper-random-quick-s0", [[1.0] * 4, [3.0] * 4], algorithm="td3bc", config={}, **td3bc
+    )
+
+
+def test_a_learner_that_shared_its_core_says_so_beside_its_budget(tmp_path: Path):
+    """CPU seconds per wall second (issue 16: "the baseline was starved" is answered from the table): a
+    candidate that had 0.67 of its core says so beside "matched", P3's own run beside "reference"; records without
+    CPU seconds, shares of at least 0.9, and runs with two torch threads get no note."""
+    from p3bench.report.tables import table_1_rows
+
+    runs = tmp_path / "runs"
+    _p3_mopo_td3bc(
+        runs,
+        {"budget": {"learner_wall_seconds": 600.0, "learner_cpu_seconds": 500.0}},
+        {"budget": {"wall_seconds_by_policy": [600.0, 600.0], "cpu_seconds_by_policy": [590.0, 400.0]}},
+        {"budget": {"learner_wall_seconds": 700.0, "learner_cpu_seconds": 660.0}},
+    )
+    write_run(runs, "bc-hopper-random-quick-s0", [[1.0] * 4], algorithm="bc", config={})
+    results, _ = collect_results([], runs)
+    rows = {(row.method, row.selection): row for row in table_1_rows(results)}
+    assert rows[("P3", OFFLINE)].wall_budget == "reference; core share 0.83"
+    assert rows[("MOPO", OFFLINE)].wall_budget == "matched; core share 0.67"  # its least-served candidate
+    assert rows[("TD3+BC", OFFLINE)].wall_budget == "matched"  # 0.94 of its core
+    assert rows[("BC", OFFLINE)].wall_budget.startswith("unmatched")  # no CPU seconds recorded: no note
+    assert "core share" not in rows[("BC", OFFLINE)].wall_budget
+    record = read_json(runs / "mopo-hopper-random-quick-s0" / "run.json")
+    write_json(runs / "mopo-hopper-random-quick-s0" / "run.json", {**record, "torch_threads": 2})
+    results, _ = collect_results([], runs)
+    rows = {(row.method, row.selection): row for row in table_1_rows(results)}
+    assert (
+        rows[("MOPO", OFFLINE)].wall_budget == "matched"
+    )  # two threads: the share says nothing of contention
+
+
 def test_every_row_says_whether_its_rollouts_clipped_and_when_a_second_bought_less(tmp_path: Path):
     """The observation clip is a column (and a matrix mark), not a Table 2 variant; a baseline whose records
     read a GEMM speed under half of P3's says so beside "matched"; one candidate costs no real steps."""
@@ -356,28 +403,11 @@ def test_every_row_says_whether_its_rollouts_clipped_and_when_a_second_bought_le
 
     runs = tmp_path / "runs"
     unclipped = {**p3_config("hopper", "quick").as_dict(), "clip_observations": False}
-    write_run(
+    _p3_mopo_td3bc(
         runs,
-        "p3-hopper-random-quick-s0",
-        [[1.0] * 4, [2.0] * 4],
-        config=unclipped,
-        machine={"gemm_gflops_1_thread": 90.0},
-    )
-    write_run(
-        runs,
-        "mopo-hopper-random-quick-s0",
-        [[1.0] * 4, [3.0] * 4],
-        algorithm="mopo",
-        config={"budget_scope": "candidate"},
-        machine={"gemm_gflops_1_thread": 40.0},
-    )
-    write_run(
-        runs,
-        "td3bc-hopper-random-quick-s0",
-        [[1.0] * 4, [3.0] * 4],
-        algorithm="td3bc",
-        config={},
-        machine={"gemm_gflops_1_thread": 80.0},
+        {"config": unclipped, "machine": {"gemm_gflops_1_thread": 90.0}},
+        {"machine": {"gemm_gflops_1_thread": 40.0}},
+        {"machine": {"gemm_gflops_1_thread": 80.0}},
     )
     results, _ = collect_results([], runs)
     rows = {(row.method, row.selection): row for row in table_1_rows(results)}

@@ -38,6 +38,10 @@ def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
     assert record["model"]["stopped_by"] == "max_epochs"
     assert record["budget"]["model_steps"] > 0 and record["pool_size"] == 4
     assert record["budget"]["model_tflop"] > 0
+    budget = record["budget"]  # a process's CPU seconds: at most its threads x its wall seconds
+    assert (
+        0 < budget["learner_cpu_seconds"] <= budget["learner_wall_seconds"] * record["torch_threads"] + 0.05
+    )
     assert abs(sum(record["stage_shares"].values()) - 1.0) < 1e-9
     reach = record[
         "reach_by_vector"

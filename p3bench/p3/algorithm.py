@@ -32,7 +32,6 @@ Rules the paper leaves open, made here:
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +41,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from p3bench.common.clock import RunClock
 from p3bench.common.files import atomic_path
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.ensemble import ProbabilisticEnsemble
@@ -73,6 +73,7 @@ class P3State:
     history: list[dict[str, Any]] = field(default_factory=list)
     model_steps: int = 0
     wall_seconds: float = 0.0
+    cpu_seconds: float | None = None  # None: a checkpoint written before CPU seconds were kept
     behavior_cloning_loss: float = float("nan")
     guided_parameters: torch.Tensor | None = None
     start_parameters: torch.Tensor | None = None
@@ -100,6 +101,7 @@ class PoolResult:
     behavior_cloning_loss: float
     start_parameters: torch.Tensor | None = None
     snapshots: list[dict[str, Any]] = field(default_factory=list)
+    cpu_seconds: float | None = None
 
     def policy(self) -> BatchedPolicy:
         return BatchedPolicy(self.shape, self.observation_mean, self.observation_std)
@@ -193,6 +195,7 @@ class ParetoPolicyPool:
             generator_state=generator.get_state(),
             behavior_cloning_loss=loss,
             start_parameters=None if start is None else start.detach().cpu().clone(),
+            cpu_seconds=0.0,
         )
 
     def _schedule(self, update: int) -> str:
@@ -385,7 +388,7 @@ class ParetoPolicyPool:
         generator = torch.Generator()
         generator.set_state(state.generator_state)
         total = config.iterations
-        started = time.perf_counter() - state.wall_seconds
+        clock = RunClock(state.wall_seconds, state.cpu_seconds)
         with tqdm(total=total, initial=state.update, desc="P3 ES steps", unit="step") as bar:
             while state.update < total:
                 phase = self._schedule(state.update)
@@ -415,7 +418,7 @@ class ParetoPolicyPool:
                 state.update += 1
                 state.policy_updates += int(outcome["previous"].shape[0])  # one update per branch
                 state.generator_state = generator.get_state()
-                state.wall_seconds = time.perf_counter() - started
+                state.wall_seconds, state.cpu_seconds = clock.elapsed, clock.cpu_elapsed
                 self._keep_snapshots(state, state.policy_updates / max(config.total_updates, 1))
                 if phase == "guided" and state.update == config.guided_updates:
                     state.guided_parameters = state.parameters.clone()
@@ -451,6 +454,7 @@ class ParetoPolicyPool:
             history=state.history,
             model_steps=state.model_steps,
             wall_seconds=state.wall_seconds,
+            cpu_seconds=state.cpu_seconds,
             behavior_cloning_loss=state.behavior_cloning_loss,
             start_parameters=state.start_parameters,
             snapshots=state.snapshots,

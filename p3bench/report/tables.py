@@ -32,6 +32,7 @@ import pandas as pd
 
 from p3bench.baselines import needs_model
 from p3bench.baselines.config import CONFIG_CLASSES, GRID_FIELDS, default_candidate, published_updates
+from p3bench.common.clock import CONTENDED_SHARE, core_share
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.estimators import canonical_spec
 from p3bench.report.results import (
@@ -355,7 +356,7 @@ def wall_budget_label(result: RunResult, reference: RunResult | None) -> str:
     e.g. ``matched; GEMM x0.45 of P3's``, so that a reader can see a second of one run buy less than the other's.
     """
     if result.variant == P3_OWN_VERSION:
-        return WALL_REFERENCE
+        return WALL_REFERENCE + contention_note(result)
     walls = candidate_walls(result)
     reference_seconds = None if reference is None else _budget_value(reference.record, "learner_wall_seconds")
     if reference_seconds is None or not walls:
@@ -372,7 +373,28 @@ def wall_budget_label(result: RunResult, reference: RunResult | None) -> str:
     speeds = [(run.record.get("machine") or {}).get("gemm_gflops_1_thread") for run in (result, reference)]
     if all(speeds) and not 1 / 1.5 <= speeds[0] / speeds[1] <= 1.5:
         label += f"; GEMM x{speeds[0] / speeds[1]:.2f} of P3's"
-    return label
+    return label + contention_note(result)
+
+
+def contention_note(result: RunResult) -> str:
+    """``; core share 0.67`` where a one-thread CPU learner's least-served candidate had less than
+    :data:`~p3bench.common.clock.CONTENDED_SHARE` of a core over its wall clock (CPU seconds per wall second: it
+    shared its core with other work, or was paused), else nothing; also nothing for records without CPU seconds
+    (before session 37) or runs on an accelerator or with more than one torch thread, where the share says
+    nothing about contention."""
+    record = result.record
+    if str(record.get("device", "cpu")) != "cpu" or record.get("torch_threads") not in (None, 1):
+        return ""
+    budget = record.get("budget") or {}
+    cpus, walls = budget.get("cpu_seconds_by_policy"), budget.get("wall_seconds_by_policy")
+    if cpus and walls and len(cpus) == len(walls):  # per candidate
+        pairs = list(zip(cpus, walls, strict=True))
+    else:  # one learner (P3, BC): the run's
+        pairs = [(budget.get("learner_cpu_seconds"), budget.get("learner_wall_seconds"))]
+    shares = [share for share in (core_share(cpu, wall) for cpu, wall in pairs) if share is not None]
+    if not shares or min(shares) >= CONTENDED_SHARE:
+        return ""
+    return f"; core share {min(shares):.2f}"
 
 
 def candidate_walls(result: RunResult) -> list[float]:
