@@ -100,7 +100,7 @@ def comparable(results: Path) -> dict[str, dict]:
         runs[directory.name] = {
             "weights": torch.load(weights, weights_only=True),
             "entries": [
-                {k: v for k, v in entry.items() if k not in ("wall_seconds", "budget_minutes")}
+                {k: v for k, v in entry.items() if k not in ("wall_seconds", "cpu_seconds", "budget_minutes")}
                 for entry in entries
             ],
             "returns": [policy["returns"] for policy in evaluation["policies"]],
