@@ -231,6 +231,59 @@ def run_chain(
     started = time.perf_counter()
     log_path = paths.home() / "sweep-logs" / f"{spec.cell}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
+    holder = _claim_cell(log_path.with_suffix(".lock"))
+    if holder is not None:  # before any work: a second sweep of the cell would share its log and selection
+        message = (
+            f"cell {spec.cell} is being run by another sweep on this machine (pid {holder}); run this sweep's "
+            "learners when it ends, or in another $P3BENCH_HOME (README, 'Sweeps': one cell on two cores)"
+        )
+        return ChainResult(spec.cell, False, message, {}, (), time.perf_counter() - started)
+    try:
+        return _run_claimed_chain(spec, log_path, started, report, deliver)
+    finally:
+        log_path.with_suffix(".lock").unlink(missing_ok=True)
+
+
+def _claim_cell(lock: Path) -> int | None:
+    """Take the cell's lock file (its holder's pid) for this process; return the pid of a live process that holds
+    it instead, or ``None`` once taken. A lock whose process is gone (a chain killed with ``kill -9``) is taken over."""
+    holder = 0
+    for _ in range(2):
+        try:
+            descriptor = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                holder = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                holder = 0
+            if holder and holder != os.getpid() and _alive(holder):
+                return holder
+            lock.unlink(missing_ok=True)  # stale: its process died
+            continue
+        with os.fdopen(descriptor, "w") as handle:
+            handle.write(str(os.getpid()))
+        return None
+    return holder  # taken again between our takeover and our claim: another sweep has it
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _run_claimed_chain(
+    spec: ChainSpec,
+    log_path: Path,
+    started: float,
+    report: Callable[[str], None] | None,
+    deliver: Callable[[dict[str, bytes]], None] | None,
+) -> ChainResult:
+    """:func:`run_chain` once the cell is this process's."""
     stages: list[tuple[str, float, bool]] = []
     error: str | None = None
     delivered: set[str] = set()

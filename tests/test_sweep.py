@@ -424,10 +424,34 @@ def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_t
     )
     assert noticed - killed_at < 5.0  # an error within seconds, not a hang
     assert [result.finished for result in first.results if result.cell == "hopper-random-s1"] == [True]
+    lock = tmp_path / "home" / "sweep-logs" / "hopper-random-s0.lock"
+    assert lock.exists()  # the killed chain's lock is left behind, its process gone
     # exit status: the CLI says 1 when a cell failed (here, the rerun finishes it: 0)
     second = run_sweep(config, StampedStream())
     assert [(result.cell, result.finished) for result in second.results] == [("hopper-random-s0", True)]
+    assert not lock.exists()  # taken over (a dead holder) and released when the chain ended
     assert_same_results(tmp_path / "results", local_results)
+
+
+def test_a_sweep_of_a_cell_that_another_sweep_is_running_is_refused_before_any_work(tmp_path, monkeypatch):
+    """Two sweeps of one cell at once would write one log and one selection file: the second fails that cell
+    with a one-line error naming the holder and the way round, and leaves the holder's lock alone."""
+    home = tmp_path / "home"
+    monkeypatch.setenv("P3BENCH_HOME", str(home))
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    try:
+        lock = home / "sweep-logs" / "hopper-random-s0.lock"
+        lock.parent.mkdir(parents=True)
+        lock.write_text(str(holder.pid))
+        outcome = run_sweep(tiny_config(tmp_path / "results", seeds=(0,), workers=1), StampedStream())
+        (result,) = outcome.results
+        assert not result.finished and result.error.count("\n") == 0
+        assert f"pid {holder.pid}" in result.error and "another $P3BENCH_HOME" in result.error
+        assert not (home / "sweep-logs" / "hopper-random-s0.log").exists()  # refused before any work
+        assert lock.read_text() == str(holder.pid)
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 # --- the command line --------------------------------------------------------------------------------------
