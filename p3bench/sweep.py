@@ -231,7 +231,8 @@ def run_chain(
     started = time.perf_counter()
     log_path = paths.home() / "sweep-logs" / f"{spec.cell}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    holder = _claim_cell(log_path.with_suffix(".lock"))
+    lock = log_path.with_suffix(".lock")
+    holder = _claim_cell(lock)
     if holder is not None:  # before any work: a second sweep of the cell would share its log and selection
         message = (
             f"cell {spec.cell} is being run by another sweep on this machine (pid {holder}); run this sweep's "
@@ -241,7 +242,7 @@ def run_chain(
     try:
         return _run_claimed_chain(spec, log_path, started, report, deliver)
     finally:
-        log_path.with_suffix(".lock").unlink(missing_ok=True)
+        lock.unlink(missing_ok=True)
 
 
 def _claim_cell(lock: Path) -> int | None:
