@@ -1150,7 +1150,9 @@ def _add_evaluation_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--selection-episodes", type=COUNT, default=3, help="episodes held-out selection chooses on"
     )
-    parser.add_argument("--fqe-preset", default=None, help="paper or quick (default: the run's preset)")
+    parser.add_argument(
+        "--fqe-preset", default=None, help="paper, quick or converged (default: the run's preset)"
+    )
     parser.add_argument("--workers", type=COUNT, default=None, help="MuJoCo worker processes (default: 2)")
     parser.add_argument(
         "--estimators",
@@ -1466,9 +1468,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sweep.add_argument(
         "--fqe-preset",
-        type=_known_name("FQE preset", ("paper", "quick")),
+        type=_known_name("FQE preset", ("paper", "quick", "converged")),  # FQE_PRESETS, without torch
         default="quick",
-        help="paper or quick (default: quick, as the comparison runs)",
+        help="paper, quick or converged (default: quick, as the comparison runs)",
     )
     sweep.add_argument(
         "--baseline-budget",

@@ -14,7 +14,7 @@ from p3bench.data.build import build_dataset
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.registry import load_dataset
 from p3bench.errors import P3BenchError
-from p3bench.evaluation.fqe import fitted_q_evaluation, fqe_config
+from p3bench.evaluation.fqe import FQE_PRESETS, fitted_q_evaluation, fqe_config
 from p3bench.evaluation.fqe_tradeoff import measure_fqe_tradeoff, parse_milestones, parse_sizes
 from p3bench.evaluation.metrics import hypervolume_2d, rank_correlations, regret_at_k
 from p3bench.evaluation.real_env import RealEvaluation, evaluate_in_real_env
@@ -145,6 +145,23 @@ def test_fqe_recovers_the_analytic_value_and_bootstraps_through_time_outs():
     result = fitted_q_evaluation(synthetic_dataset(terminal=True), actor, config, progress=False)
     np.testing.assert_allclose(result.values, 2.0, rtol=0.01)
     assert len(result.loss_history) == 20 and np.all(result.final_loss < 0.05)
+
+
+def test_fqe_moves_one_bellman_backup_per_target_time_constant():
+    """Why the ``converged`` preset moves its target faster: with a constant reward of 1 at gamma 0.99, the
+    target average (time constant ``1 / (1 - beta)`` steps) makes FQE a value iteration of about
+    ``n (1 - beta)`` backups after ``n`` steps, so ``V_hat ~ (1 - gamma^(n (1 - beta))) / (1 - gamma)``: 14 of
+    100 for Algorithm 3's beta 0.995 after 3,000 steps, 78 for beta 0.95."""
+    actor = random_actor(4, 2, count=1)
+    dataset = synthetic_dataset(terminal=False, reward=1.0)
+    assert FQE_PRESETS["converged"].beta == 0.95 and FQE_PRESETS["paper"].beta == 0.995
+    for beta in (0.95, 0.995):
+        config = fqe_config(
+            "converged", steps=3000, hidden_sizes=(32, 32), batch_size=64, gamma=0.99, beta=beta
+        )
+        result = fitted_q_evaluation(dataset, actor, config, progress=False)
+        backups = 3000 * (1 - beta)
+        np.testing.assert_allclose(result.values, (1 - 0.99**backups) / 0.01, rtol=0.1)
 
 
 def test_batched_critics_are_independent():

@@ -1,8 +1,8 @@
 """Off-policy estimators of a pool's values, by name, with one interface: ``V_hat`` for every policy at 0 real
 steps, with its wall time, FLOPs and settings (what an offline pick and ``p3bench ope-check`` need).
 
-Names: ``fqe-paper`` / ``fqe-quick`` (Algorithm 3, :mod:`~p3bench.evaluation.fqe`), ``lstdq`` /
-``lstdq-quick`` (:mod:`~p3bench.evaluation.lstdq`) and ``model`` / ``model-quick`` (model-based rollouts in an
+Names: ``fqe-paper`` / ``fqe-quick`` / ``fqe-converged`` (Algorithm 3, :mod:`~p3bench.evaluation.fqe`),
+``lstdq`` / ``lstdq-quick`` (:mod:`~p3bench.evaluation.lstdq`) and ``model`` / ``model-quick`` (model-based rollouts in an
 ensemble of another seed, :mod:`~p3bench.evaluation.model_based`) / ``model-heldout`` (rollouts in the non-elite
 members of the learner's own ensemble). A spec may override fields:
 ``lstdq:features=2048,ridge=0.01``, ``fqe-paper:steps=50000,learning_rate=0.001`` or ``model:rollouts=50``.
@@ -32,6 +32,7 @@ EstimatorConfig = FQEConfig | LSTDQConfig | ModelBasedConfig
 ESTIMATORS: dict[str, tuple[str, EstimatorConfig]] = {
     "fqe-paper": ("fqe", FQE_PRESETS["paper"]),
     "fqe-quick": ("fqe", FQE_PRESETS["quick"]),
+    "fqe-converged": ("fqe", FQE_PRESETS["converged"]),
     "lstdq": ("lstdq", LSTDQ_PRESETS["default"]),
     "lstdq-quick": ("lstdq", LSTDQ_PRESETS["quick"]),
     "model": ("model", MODEL_BASED_PRESETS["default"]),

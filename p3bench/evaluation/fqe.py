@@ -78,10 +78,16 @@ class FQEConfig:
         return asdict(self)
 
 
-#: ``paper``: Algorithm 3's gamma and beta with DOPE's critic and optimizer; ``quick``: a CPU smoke run.
+#: ``paper``: Algorithm 3's gamma and beta with DOPE's critic and optimizer; ``quick``: a CPU smoke run;
+#: ``converged``: the target moved 10x faster than Algorithm 3's (beta 0.95, a time constant of 20 steps, so
+#: 10,000 steps are about 500 Bellman backups where beta 0.995 gives 50, too few for gamma 0.99's effective
+#: horizon of 100) with Adam 1e-3, chosen on the hopper bench (``reports/ope/README.md``, "session38/"): its
+#: V_hat is on the Monte Carlo truth's scale (mean error 37.5 on hopper, 19.0 on walker2d, against 175.6 and
+#: 134.5 for ``quick``), which ``paper`` and ``quick`` are not.
 FQE_PRESETS: dict[str, FQEConfig] = {
     "paper": FQEConfig(),
     "quick": FQEConfig(hidden_sizes=(64, 64), steps=1_000),
+    "converged": FQEConfig(hidden_sizes=(64, 64), steps=10_000, beta=0.95, learning_rate=1e-3),
 }
 
 
