@@ -39,6 +39,7 @@ from p3bench.baselines import BASELINES
 from p3bench.baselines.config import GRID_FIELDS, candidate_grid
 from p3bench.common import provenance
 from p3bench.common.files import atomic_path, read_json
+from p3bench.common.progress_log import ProgressLog
 from p3bench.common.workers import (
     POLL_SECONDS,
     check_spawn_allowed,
@@ -294,12 +295,18 @@ def _run_claimed_chain(
             deliver(_learner_files(identifier))
             delivered.add(identifier)
 
-    with open(log_path, "w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-        try:
-            _run_stages(spec, stages, report or (lambda stage: None), hand_over)
-        except Exception as failure:  # the cell fails; the sweep goes on
-            traceback.print_exc(file=log)
-            error = _one_line(failure)
+    # appended, so a rerun of the cell (other learners, a resume after a kill) keeps the earlier runs' logs;
+    # progress bars keep their latest state, not every redraw (ProgressLog)
+    with open(log_path, "a") as file:
+        log = ProgressLog(file)
+        log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')}: learners {','.join(spec.algorithms)} ===\n")
+        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):  # type: ignore[type-var]
+            try:
+                _run_stages(spec, stages, report or (lambda stage: None), hand_over)
+            except Exception as failure:  # the cell fails; the sweep goes on
+                traceback.print_exc(file=log)  # type: ignore[arg-type]
+                error = _one_line(failure)
+        log.close()
     files = _result_files(spec, delivered)
     files[f"{LOGS_DIRECTORY}/{spec.cell}.log"] = log_path.read_bytes()
     return ChainResult(spec.cell, error is None, error, files, tuple(stages), time.perf_counter() - started)

@@ -30,6 +30,7 @@ import torch
 from p3bench.baselines.config import TD3BC_SWEEP, TD3BCConfig
 from p3bench.cli import main
 from p3bench.common.files import read_json
+from p3bench.common.progress_log import ProgressLog
 from p3bench.pipeline import (
     DataInput,
     EvaluationInput,
@@ -431,6 +432,9 @@ def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_t
     assert [(result.cell, result.finished) for result in second.results] == [("hopper-random-s0", True)]
     assert not lock.exists()  # taken over (a dead holder) and released when the chain ended
     assert_same_results(tmp_path / "results", local_results)
+    # the cell's log keeps both runs (appended), and of its progress bars only their latest states
+    log = (tmp_path / "results" / "logs" / "hopper-random-s0.log").read_text()
+    assert log.count("=== ") == 2 and "\r" not in log
 
 
 def test_a_sweep_of_a_cell_that_another_sweep_is_running_is_refused_before_any_work(tmp_path, monkeypatch):
@@ -521,6 +525,21 @@ def test_the_plan_shows_cells_cache_and_core_hours_from_stored_records(monkeypat
     assert "td3bc learner: at most 3 candidate(s) x 1 x P3's learner" in plan
     assert "bc learner: at most 1 candidate(s) x 1 x P3's learner" in plan and "data: no measurement" in plan
     assert not (tmp_path / "results" / "logs").exists()  # a plan runs nothing
+
+
+def test_a_progress_log_keeps_lines_and_the_latest_state_of_redrawn_ones(monkeypatch):
+    clock = iter([0.0, 10.0, 100.0, 100.0, 100.0, 100.0])
+    monkeypatch.setattr("p3bench.common.progress_log.time.monotonic", lambda: next(clock, 200.0))
+    file = io.StringIO()
+    log = ProgressLog(file, interval=60.0)
+    log.write("start\n")
+    log.write("\rbar 1")  # 10 s after the start: not yet a snapshot
+    log.write("\rbar 2\r")  # 100 s: a snapshot of the latest state
+    log.write("bar 3")
+    log.write("\n" + "half")
+    log.write(" line\n\runfinished")
+    log.close()
+    assert file.getvalue() == "start\nbar 2\nbar 3\nhalf line\nunfinished\n"
 
 
 def test_the_live_table_logs_every_change_of_state_and_floors_an_eta_with_unmeasured_stages():
