@@ -433,8 +433,10 @@ def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_t
     assert not lock.exists()  # taken over (a dead holder) and released when the chain ended
     assert_same_results(tmp_path / "results", local_results)
     # the cell's log keeps both runs (appended), and of its progress bars only their latest states
-    log = (tmp_path / "results" / "logs" / "hopper-random-s0.log").read_text()
-    assert log.count("=== ") == 2 and "\r" not in log
+    log = (
+        tmp_path / "results" / "logs" / "hopper-random-s0.log"
+    ).read_bytes()  # bytes: no newline translation
+    assert log.count(b"=== ") == 2 and b"\r" not in log
 
 
 def test_a_sweep_of_a_cell_that_another_sweep_is_running_is_refused_before_any_work(tmp_path, monkeypatch):

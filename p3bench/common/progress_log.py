@@ -53,5 +53,6 @@ class ProgressLog:
     def isatty(self) -> bool:
         return False
 
-    def fileno(self) -> int:
-        return self.file.fileno()
+    def __getattr__(self, name: str) -> object:
+        # the rest of a text stream (encoding, errors, ...) is the file's: progress bars ask for its encoding
+        return getattr(self.file, name)
