@@ -968,17 +968,21 @@ def print_plan(
 
 class LiveTable:
     """The cells' state and ETA, redrawn to ``stream`` every ``refresh`` seconds (in place on a terminal; in
-    a log file a new block is written only when a state changed, so the log stays readable). A cell with a
-    stage that has no measurement shows its ETA as a floor (``> N min``), from the measured stages alone."""
+    a log file a new block is written when a state changed, and otherwise every ``heartbeat`` seconds, so the
+    log stays readable and still shows elapsed time and ETA during a stage of hours). A cell with a stage that
+    has no measurement shows its ETA as a floor (``> N min``), from the measured stages alone."""
 
-    def __init__(self, plans: Sequence[CellPlan], stream: TextIO, refresh: float) -> None:
-        self.stream, self.refresh = stream, refresh
+    def __init__(
+        self, plans: Sequence[CellPlan], stream: TextIO, refresh: float, heartbeat: float = 600.0
+    ) -> None:
+        self.stream, self.refresh, self.heartbeat = stream, refresh, heartbeat
         self.estimates = {plan.spec.cell: (plan.measured_seconds, bool(plan.unmeasured)) for plan in plans}
         self.states = {plan.spec.cell: "done (results held)" if plan.done else "queued" for plan in plans}
         self.started: dict[str, float] = {}
         self.finished: dict[str, float] = {}
         self.errors: dict[str, str] = {}
         self.last_draw, self.drawn_lines, self.last_states = 0.0, 0, dict[str, str]()
+        self.last_logged = time.monotonic()
         self.terminal = stream.isatty()
 
     def update(self, cell: str, state: str) -> None:
@@ -1021,8 +1025,9 @@ class LiveTable:
                 self.stream.write(f"\x1b[{self.drawn_lines}F\x1b[J")
             self.stream.write(text + "\n")
             self.drawn_lines = text.count("\n") + 1
-        elif force or self.states != self.last_states:
+        elif force or self.states != self.last_states or now - self.last_logged >= self.heartbeat:
             self.stream.write(f"[{time.strftime('%H:%M:%S')}]\n{text}\n")
+            self.last_logged = now
         self.stream.flush()
         self.last_draw, self.last_states = now, dict(self.states)
 

@@ -546,7 +546,8 @@ def test_a_progress_log_keeps_lines_and_the_latest_state_of_redrawn_ones(monkeyp
 
 def test_the_live_table_logs_every_change_of_state_and_floors_an_eta_with_unmeasured_stages():
     """In a log (not a terminal) the table writes a new block whenever a cell's state changes, also between two
-    stages of one learner ("p3 learner" -> "p3 evaluation"), and nothing while the states stay; a cell with an
+    stages of one learner ("p3 learner" -> "p3 evaluation"), and while the states stay only once per heartbeat
+    (10 minutes by default); a cell with an
     unmeasured stage gets a floor ("> N min") from its measured stages, a fully measured one a plain ETA."""
     from types import SimpleNamespace
 
@@ -572,6 +573,11 @@ def test_the_live_table_logs_every_change_of_state_and_floors_an_eta_with_unmeas
     table.update("hopper-random-s0", "p3 evaluation")
     table.draw()
     assert stream.getvalue().count("p3 evaluation") == 1 and stream.getvalue().count("p3 learner") == 1
+    # a stage of hours still shows its elapsed time: one block per heartbeat while nothing changes
+    table.last_logged -= table.heartbeat
+    table.draw()
+    table.draw()
+    assert stream.getvalue().count("p3 evaluation") == 2
 
 
 def test_the_plan_counts_committed_trainings(monkeypatch, tmp_path):
