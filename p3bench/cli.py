@@ -574,8 +574,9 @@ def _match_p3(arguments: argparse.Namespace, overrides: dict) -> dict | None:
 
 
 def _p3_overrides(arguments: argparse.Namespace) -> dict:
-    """The P3 config fields set by ``--ablation`` (Table 2's switches), ``--step-rule`` and ``--objective-box``
-    (all refused for the baselines, which have none of them), and ``--no-clip-observations`` (P3 and the model-based baselines)."""
+    """The P3 config fields set by ``--ablation`` (Table 2's switches), ``--step-rule``, ``--objective-box`` and
+    ``--guided-updates`` (all refused for the baselines, which have none of them), and ``--no-clip-observations``
+    (P3 and the model-based baselines)."""
     from p3bench.p3.config import ABLATIONS
 
     overrides: dict = {}
@@ -583,6 +584,7 @@ def _p3_overrides(arguments: argparse.Namespace) -> dict:
         ("--ablation", arguments.ablation),
         ("--step-rule", arguments.step_rule),
         ("--objective-box", arguments.objective_box),
+        ("--guided-updates", arguments.guided_updates),
     ):
         if value is not None and arguments.algo not in ("p3", "scalarized"):
             raise P3BenchError(
@@ -594,6 +596,8 @@ def _p3_overrides(arguments: argparse.Namespace) -> dict:
         overrides["step_rule"] = arguments.step_rule
     if arguments.objective_box is not None:
         overrides["objective_box"] = arguments.objective_box
+    if arguments.guided_updates is not None:
+        overrides["guided_updates"] = arguments.guided_updates
     if not arguments.clip_observations:
         if arguments.algo not in ("p3", "scalarized", "mopo", "morel"):
             raise P3BenchError(
@@ -1377,6 +1381,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="p3, scalarized: the normalized objective space's box, over all rollouts of an ES step "
         "(population, default) or over the policies' means (policy-means, run id -box-means; issue 15)",
+    )
+    run.add_argument(
+        "--guided-updates",
+        type=COUNT,
+        default=None,
+        help="p3, scalarized: T_g, ES updates per policy towards its reference vector (default: the preset's; "
+        "Table 4: 150; run id -tgN), to measure whether a pool is still improving in the model at T_g",
     )
     run.add_argument(
         "--clip-observations",

@@ -657,6 +657,7 @@ def test_bad_input_is_a_clear_error_before_any_work(capsys, p3bench_home):
             "No complete P3 run p3-hopper-random-paper-s0-no-clip to match",
         ),
         (["--algo", "p3", "--updates", "10"], "--updates does not apply to --algo p3"),
+        (["--algo", "mopo", "--guided-updates", "300"], "--guided-updates does not apply to --algo mopo"),
         (["--algo", "bc", "--updates", "0"], "updates must be >= 1"),
         (["--algo", "bc", "--budget-minutes", "-2"], "--budget-minutes must be a finite number > 0"),
         (

@@ -197,6 +197,9 @@ def test_every_ablation_and_step_rule_names_its_own_run_id():
     assert variant_suffix({"rank_shaping": True, "pareto_extension": True}) == ""  # defaults name nothing
     assert variant_suffix({"behavior_cloning": False, "step_rule": "ars"}) == "-no-bc-step-ars"
     assert variant_suffix({"guided_candidate_every": 10}) == "-candidates10"
+    assert variant_suffix({"guided_updates": 300}) == "-tg300"
+    assert variant_suffix({"guided_updates": 150}) == ""  # Table 4's T_g names nothing
+    assert variant_suffix({"guided_updates": 300}, preset="quick") == ""  # a smoke run's T_g is its own
     assert variant_suffix({"clip_observations": False}) == "-no-clip"
     assert (
         variant_suffix({"objective_box": "policy-means", "clip_observations": False}) == "-box-means-no-clip"

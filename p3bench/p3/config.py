@@ -210,10 +210,11 @@ class P3Config:
         return cls(**values)
 
 
-def variant_suffix(overrides: dict[str, Any]) -> str:
+def variant_suffix(overrides: dict[str, Any], preset: str = "paper") -> str:
     """The part of a P3 run id that names a non-default ablation, step rule, candidate, box or clip setting, so
     that such a run never resumes the default run's checkpoint: ``-no-rank-shaping``, ``-step-ars``,
-    ``-candidates10``, ``-box-means``, ``-no-clip``."""
+    ``-tg300`` (the paper preset with a T_g other than Table 4's 150; a quick run is a smoke run whatever its
+    T_g), ``-candidates10``, ``-box-means``, ``-no-clip``."""
     parts = [
         name
         for name, fields in ABLATIONS.items()
@@ -222,6 +223,11 @@ def variant_suffix(overrides: dict[str, Any]) -> str:
     defaults = P3Config()
     if overrides.get("step_rule", defaults.step_rule) != defaults.step_rule:
         parts.append(f"step-{overrides['step_rule']}")
+    if (
+        preset == "paper"
+        and overrides.get("guided_updates", defaults.guided_updates) != defaults.guided_updates
+    ):
+        parts.append(f"tg{overrides['guided_updates']}")
     if overrides.get("guided_candidate_every", 0):
         parts.append(f"candidates{overrides['guided_candidate_every']}")
     if overrides.get("objective_box", defaults.objective_box) != defaults.objective_box:
