@@ -683,7 +683,8 @@ def diagnose_run(prepared: PreparedRun, config: DiagnosisConfig) -> dict[str, An
         "run_id": prepared.directory.name,
         "directory": str(prepared.directory),
         "algorithm": record.get("algorithm"),
-        "variant": (record.get("algorithm") or "p3") + variant_suffix(prepared.config.as_dict()),
+        "variant": (record.get("algorithm") or "p3")
+        + variant_suffix(prepared.config.as_dict(), record.get("preset") or "paper"),
         "run_seed": record.get("seed"),
         "config": prepared.config.as_dict(),
         "dataset": {
