@@ -263,7 +263,7 @@ def learner_id(
     identifier += (
         variant_suffix(overrides, algorithm, dataset_name)
         if algorithm in BASELINES
-        else p3_variant_suffix(dict(overrides), preset)
+        else p3_variant_suffix(overrides, preset)
     )
     return identifier + (model_suffix(model_overrides or {}) if needs_model(algorithm) else "")
 

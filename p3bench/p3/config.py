@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -210,7 +211,7 @@ class P3Config:
         return cls(**values)
 
 
-def variant_suffix(overrides: dict[str, Any], preset: str = "paper") -> str:
+def variant_suffix(overrides: Mapping[str, Any], preset: str = "paper") -> str:
     """The part of a P3 run id that names a non-default ablation, step rule, candidate, box or clip setting, so
     that such a run never resumes the default run's checkpoint: ``-no-rank-shaping``, ``-step-ars``,
     ``-tg300`` (the paper preset with a T_g other than Table 4's 150; a quick run is a smoke run whatever its
