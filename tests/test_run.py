@@ -1,5 +1,9 @@
 """``p3bench run``: the whole chain on tiny settings writes a complete, resumable run record."""
 
+import os
+import subprocess
+import sys
+
 import pytest
 import torch
 
@@ -35,6 +39,7 @@ def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
     assert record["status"] == "complete" and record["algorithm"] == "p3" and record["seed"] == 0
     assert record["dataset"]["content_hash"] and record["dataset"]["size"] == 600
     assert record["config"]["reference_count"] == 2 and record["package_versions"]["torch"]
+    assert record["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert record["model"]["stopped_by"] == "max_epochs"
     assert record["budget"]["model_steps"] > 0 and record["pool_size"] == 4
     assert record["budget"]["model_tflop"] > 0
@@ -122,6 +127,16 @@ def test_run_writes_record_pool_and_refuses_to_overwrite(p3bench_home, capsys):
     assert matched["budget"]["published_updates"] == BCConfig().updates
     # whichever limit came first stopped it, and the record says which
     assert (matched["budget"]["total_updates"] == 30) == (matched["budget"]["stopped_by"] == "updates")
+
+
+def test_the_machine_record_names_the_kernels_torch_dispatches_to_not_only_the_cpu():
+    # the same CPU under ATEN_CPU_CAPABILITY=default runs other kernels, so other float bits: the record says so
+    code = "from p3bench.common.provenance import machine_record; print(machine_record()['cpu_capability'])"
+    environment = {**os.environ, "ATEN_CPU_CAPABILITY": "default"}
+    forced = subprocess.run(
+        [sys.executable, "-c", code], env=environment, capture_output=True, text=True, check=True
+    )
+    assert forced.stdout.strip() == "DEFAULT"
 
 
 def test_unknown_algorithm_is_a_clear_error(capsys):

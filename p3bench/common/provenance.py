@@ -88,10 +88,19 @@ gemm_gflops = functools.cache(measure_gemm_gflops)
 
 def machine_record() -> dict[str, object]:
     """What a result records about the machine it was measured on, its GEMM speed measured now
-    (:func:`measure_gemm_gflops`; it rescales the result's times)."""
+    (:func:`measure_gemm_gflops`; it rescales the result's times), and the vector instruction set that torch's
+    CPU kernels dispatch to (``cpu_capability``: ``AVX512``, ``AVX2``, ...).
+
+    The capability is part of a result's bits: the same code, seed and CPU vendor give float-level different
+    rollouts under AVX-512 and AVX2 kernels, and P3's ES amplifies them (measured, session 40: a walker2d run
+    made on an AVX2 machine is repeated bit for bit on an AVX-512 one only under ``ATEN_CPU_CAPABILITY=avx2``).
+    """
+    import torch  # lazily, as in measure_gemm_gflops
+
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "cpu": cpu_name(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "gemm_gflops_1_thread": round(measure_gemm_gflops(), 2),
     }
