@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from p3bench.baselines import BASELINES, BaselineResult, baseline_config, needs_model, train_baseline
+from p3bench.baselines.common import load_checkpoint
 from p3bench.baselines.config import candidate_grid, default_candidate, published_updates
 from p3bench.common.clock import known_total
 from p3bench.common.files import as_json_values, read_json, write_json
@@ -376,6 +377,23 @@ def learner_done(directory: Path, config: Any = None, env: str | None = None) ->
     ):
         return False
     return config is None or not settings_differences(record.get("config") or {}, config, env)
+
+
+def learner_spent_seconds(directory: Path) -> float:
+    """Wall seconds that the learner checkpointed in ``directory`` has already spent (0 without a checkpoint):
+    the checkpoint's own ``wall_seconds`` (P3, MOPO- and MOReL-style grids, BC), or, for a grid that lists its
+    members' checkpoints (TD3+BC), theirs summed. The sweep's plan subtracts it, so a resumed learner's ETA
+    counts what is left, not the whole budget again.
+
+    :raises P3BenchError: when a checkpoint cannot be read (the resume would fail on it too).
+    """
+    state = load_checkpoint(directory / "checkpoint.pt")
+    if state is None:
+        return 0.0
+    if "members" in state:
+        members = [load_checkpoint(directory / name) or {} for name in state["members"]]
+        return float(sum(float(member.get("wall_seconds", 0.0)) for member in members))
+    return float(state.get("wall_seconds", 0.0))
 
 
 def p3_learner_reference(p3_directory: Path) -> dict[str, Any]:

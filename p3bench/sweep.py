@@ -72,6 +72,7 @@ from p3bench.pipeline import (
     learner_config,
     learner_done,
     learner_id,
+    learner_spent_seconds,
     learner_stage,
     matched_minutes,
     model_done,
@@ -745,6 +746,16 @@ def check_baseline_budget(algorithms: Sequence[str], baseline_budget: str) -> No
         )
 
 
+def _less_spent(estimate: Estimate, spent: float) -> Estimate:
+    """``estimate`` less the wall seconds a resumed learner's checkpoint has already spent (never below 0)."""
+    if spent <= 0 or estimate.seconds is None:
+        return estimate
+    return Estimate(
+        max(estimate.seconds - spent, 0.0),
+        f"{estimate.source}; less {spent:.0f} s spent before (its checkpoint)",
+    )
+
+
 def _learner_estimate(
     spec: ChainSpec, algorithm: str, measured: Estimate, estimates: Mapping[str, Estimate]
 ) -> Estimate:
@@ -895,6 +906,10 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 estimates[f"{algorithm} learner"] = _learner_estimate(
                     spec, algorithm, rates.learner(algorithm, config.preset, dataset, size), estimates
                 )
+                if not cached[f"{algorithm} learner"]:
+                    estimates[f"{algorithm} learner"] = _less_spent(
+                        estimates[f"{algorithm} learner"], learner_spent_seconds(directory)
+                    )
                 estimates[f"{algorithm} evaluation"] = rates.evaluation(
                     algorithm, config.preset, dataset, size
                 )

@@ -388,6 +388,43 @@ def test_the_plan_prices_baseline_candidates_at_the_held_p3_runs_own_wall_clock(
             assert not plan.cached[f"{algorithm} learner"]
 
 
+def test_a_resumed_learners_estimate_counts_only_what_its_checkpoint_has_not_spent(
+    local_results, tmp_path, monkeypatch
+):
+    """A learner with a checkpoint in the cache is priced at its estimate less the wall seconds the checkpoint
+    has spent (its own, or its members' summed for a grid that lists them), so a resumed sweep's ETA is not the
+    whole budget again; one with no checkpoint keeps the whole estimate."""
+    from p3bench.runs import run_directory
+    from p3bench.sweep import plan_sweep
+
+    results = tmp_path / "results"
+    shutil.copytree(local_results, results)
+    monkeypatch.setenv("P3BENCH_HOME", str(tmp_path / "cache"))
+    config = tiny_config(results)
+    for plan in plan_sweep(config):
+        for algorithm in ("td3bc", "bc"):
+            shutil.rmtree(results / plan.spec.run_ids()[algorithm])
+    whole = {plan.spec.cell: dict(plan.estimates) for plan in plan_sweep(config)}
+    first = plan_sweep(config)[0]
+    identifiers = first.spec.run_ids()
+    grid = run_directory(identifiers["td3bc"])
+    grid.mkdir(parents=True)
+    torch.save({"members": ["member0-checkpoint.pt", "member1-checkpoint.pt"]}, grid / "checkpoint.pt")
+    torch.save({"wall_seconds": 0.25}, grid / "member0-checkpoint.pt")
+    torch.save({"wall_seconds": 0.5}, grid / "member1-checkpoint.pt")
+    single = run_directory(identifiers["bc"])
+    single.mkdir(parents=True)
+    torch.save({"wall_seconds": 1e9}, single / "checkpoint.pt")
+    for plan in plan_sweep(config):
+        before, after = whole[plan.spec.cell], plan.estimates
+        if plan.spec.cell != first.spec.cell:
+            assert after["td3bc learner"] == before["td3bc learner"]
+            continue
+        assert after["td3bc learner"].seconds == pytest.approx(before["td3bc learner"].seconds - 0.75)
+        assert "less 1 s spent before (its checkpoint)" in after["td3bc learner"].source
+        assert after["bc learner"].seconds == 0.0  # more spent than estimated: nothing left, never negative
+
+
 def test_a_chain_killed_with_sigkill_fails_its_cell_within_seconds_and_resumes_to_the_same_results(
     local_results, tmp_path, monkeypatch
 ):
