@@ -1002,6 +1002,7 @@ def command_ope_check(arguments: argparse.Namespace) -> None:
                 shown(row["undiscounted"]["regret_at_1"]),
                 f"{row['absolute_error']:.1f}",
                 f"{row['relative_error']:.2f}",
+                str(len(row["outside_range"])) if "outside_range" in row else "-",
                 f"{row['wall_seconds']:.0f}",
                 f"{row['gflop_per_second']:.0f}",
             ]
@@ -1016,6 +1017,7 @@ def command_ope_check(arguments: argparse.Namespace) -> None:
             "regret (undisc.)",
             "|error|",
             "rel. error",
+            "implausible",
             "s",
             "GFLOP/s",
         ],

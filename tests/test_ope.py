@@ -12,10 +12,11 @@ import torch
 from p3bench.cli import main
 from p3bench.common.files import read_json
 from p3bench.data.dataset import OfflineDataset
+from p3bench.data.registry import load_dataset
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.estimators import parse_estimator
 from p3bench.evaluation.lstdq import LSTDQConfig, lstdq_values
-from p3bench.evaluation.metrics import agreement
+from p3bench.evaluation.metrics import agreement, outside_range, plausible_range
 from p3bench.evaluation.ope_check import bench_path
 from p3bench.evaluation.real_env import evaluate_in_real_env
 from tests.test_evaluation import random_actor
@@ -195,6 +196,22 @@ def test_ope_check_end_to_end_and_rows_accumulate(capsys, p3bench_home):
     assert scores == sorted(scores) and len(set(steps)) == 3  # spread over the score range
     for row in payload["estimators"]:
         assert len(row["values"]) == 3 and row["discounted"]["regret_at_1"] is not None
+    fqe = payload["estimators"][
+        1
+    ]  # FQE flags values outside what the data's rewards allow; LSTD-Q clips into it
+    rewards = load_dataset("hopper-random", size=2000).rewards
+    assert fqe["plausible_range"] == pytest.approx([rewards.min() / 0.01, rewards.max() / 0.01], rel=1e-6)
+    low, high = fqe["plausible_range"]
+    assert fqe["outside_range"] == [i for i, value in enumerate(fqe["values"]) if not low <= value <= high]
+    assert "outside_range" not in payload["estimators"][0] and "implausible" in capsys.readouterr().out
+
+
+def test_the_plausible_value_range_is_the_rewards_bounds_over_one_minus_gamma():
+    assert plausible_range(np.array([-1.0, 0.5, 2.0]), 0.9) == pytest.approx((-10.0, 20.0))
+    assert plausible_range(torch.tensor([3.0]), 0.0) == (3.0, 3.0)
+    assert outside_range(np.array([-11.0, 0.0, 20.0, 7993.0]), (-10.0, 20.0)) == [0, 3]
+    with pytest.raises(P3BenchError, match="gamma in"):
+        plausible_range(np.array([1.0]), 1.0)
 
 
 def test_ope_check_refuses_bad_input_before_work(capsys, p3bench_home):

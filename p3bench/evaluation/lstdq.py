@@ -32,6 +32,7 @@ from tqdm import tqdm
 from p3bench.common.checks import check_bootstrap_gamma
 from p3bench.data.dataset import OfflineDataset
 from p3bench.errors import P3BenchError
+from p3bench.evaluation.metrics import plausible_range
 from p3bench.pools import BatchedActor
 from p3bench.tasks import unknown_name_error
 
@@ -200,7 +201,7 @@ def _lstdq_once(
             joined.mean(0), joined.std(0), config.features, config.bandwidth, seed * 1009 + repeat
         )
     n = observations.shape[0]
-    bounds = (float(rewards.min()) / (1 - config.gamma), float(rewards.max()) / (1 - config.gamma))
+    bounds = plausible_range(rewards, config.gamma)
     phi = features(observations, actions)  # [n, d], shared by every policy
     d = phi.shape[1]
     # products in float32 (the GEMMs), sums and the solve in float64: A_i can be ill-conditioned

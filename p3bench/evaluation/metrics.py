@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from p3bench.errors import P3BenchError
+
 
 def rank_correlations(estimates: np.ndarray, truths: np.ndarray) -> dict[str, float]:
     """Spearman's rho and Kendall's tau (tau-b, which handles ties) of ``estimates`` against ``truths``.
@@ -96,3 +98,21 @@ def agreement(values: np.ndarray, discounted: np.ndarray, undiscounted: np.ndarr
     result["relative_error"] = float(np.mean(np.abs(error) / np.maximum(np.abs(discounted), 1e-9)))
     result["bias"] = float(error.mean())
     return result
+
+
+def plausible_range(rewards: Any, gamma: float) -> tuple[float, float]:
+    """``[min r, max r] / (1 - gamma)`` over the data's rewards (a NumPy array or a tensor): the discounted values
+    a policy can have if every reward it collects lies within the data's. FQE's (Algorithm 3) and LSTD-Q's targets
+    are built from those rewards alone, so a V_hat outside this range is the estimator's extrapolation (a critic
+    that diverged or has not converged: on the session-40 hopper bench one reached 7,993 against a range of -232
+    to 545), not a value the data support. FQE's is a flag for a reader (``outside_range``), not a correction: a
+    policy better than the data may truly lie above it; LSTD-Q clips into it (``clip_to_reward_bounds``)."""
+    if not 0.0 <= gamma < 1.0:
+        raise P3BenchError(f"A plausible value range needs gamma in [0, 1), not {gamma}.", "use gamma < 1.")
+    return float(rewards.min()) / (1.0 - gamma), float(rewards.max()) / (1.0 - gamma)
+
+
+def outside_range(values: np.ndarray, bounds: tuple[float, float]) -> list[int]:
+    """The indices of ``values`` outside ``bounds`` (:func:`plausible_range`)."""
+    low, high = bounds
+    return [int(index) for index in np.flatnonzero((values < low) | (values > high))]
