@@ -264,6 +264,13 @@ def test_evaluate_run_refuses_without_a_pool_then_writes_a_complete_evaluation(p
         selections["held_out"]["report_episodes"] == [1, 2] and selections["fqe"]["selection_real_steps"] == 0
     )
     assert len(payload["fqe"]["values"]) == 3 and payload["fqe"]["config"]["steps"] == 50
+    low, high = payload["fqe"]["plausible_range"]  # the data's [min r, max r] / (1 - gamma)
+    gamma = payload["fqe"]["config"]["gamma"]
+    rewards = load_dataset("hopper-random", size=read_json(directory / "run.json")["dataset"]["size"]).rewards
+    assert (low, high) == pytest.approx((rewards.min() / (1 - gamma), rewards.max() / (1 - gamma)), rel=1e-6)
+    assert payload["fqe"]["outside_range"] == [
+        i for i, value in enumerate(payload["fqe"]["values"]) if not low <= value <= high
+    ]
     for key in ("spearman_rho", "kendall_tau", "regret_at_1", "regret_at_1_range"):
         assert key in payload["metrics"]
     hypervolume = payload["hypervolume"]

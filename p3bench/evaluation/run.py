@@ -53,6 +53,8 @@ from p3bench.evaluation.metrics import (
     agreement,
     finite_or_none,
     hypervolume_2d,
+    outside_range,
+    plausible_range,
     rank_correlations,
     regret_at_k,
 )
@@ -301,6 +303,13 @@ def _carried_estimates(
             file=sys.stderr,
         )
     return kept
+
+
+def _range_flag(values: np.ndarray, rewards: np.ndarray, gamma: float) -> dict[str, Any]:
+    """An FQE estimate's plausible range and the policies whose V_hat leaves it
+    (:func:`~p3bench.evaluation.metrics.plausible_range`: a diverged critic shows as one)."""
+    bounds = plausible_range(rewards, gamma)
+    return {"plausible_range": list(bounds), "outside_range": outside_range(values, bounds)}
 
 
 def _nan_for_none(values: list[Any]) -> np.ndarray:
@@ -585,6 +594,8 @@ def evaluate_run(
         selections[f"offline:{estimator.spec}"] = offline_selection(real, values, estimator.spec).as_dict()
         # an undiscounted estimator's own truth is the undiscounted return
         own_truths = truths if estimator.gamma == 1.0 else discounted_truths
+        if estimator.family == "fqe" and "outside_range" not in entry:  # kept from before the flag existed
+            entry = {**entry, **_range_flag(values, dataset.rewards, estimator.gamma)}
         offline[estimator.spec] = {**entry, "agreement": agreement(values, own_truths, truths)}
     policies = [
         {
@@ -646,6 +657,7 @@ def evaluate_run(
             "initial_states": fqe_states,
             "loss_history": fqe_history,
             "wall_seconds": fqe_wall,
+            **_range_flag(fqe_values, dataset.rewards, config.gamma),
         },
         "metrics": metrics,
         "offline": offline,
