@@ -20,14 +20,9 @@ import numpy as np
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.termination import inert_fields
 from p3bench.errors import P3BenchError
-from p3bench.evaluation.fqe import (
-    FQE_PRESETS,
-    FQEConfig,
-    critic_step_flops,
-    fitted_q_evaluation,
-)
+from p3bench.evaluation.fqe import FQE_PRESETS, FQEConfig, critic_step_flops, fitted_q_evaluation
 from p3bench.evaluation.lstdq import LSTDQ_PRESETS, LSTDQConfig, lstdq_values
-from p3bench.evaluation.metrics import outside_range, plausible_range
+from p3bench.evaluation.metrics import range_flag
 from p3bench.evaluation.model_based import MODEL_BASED_PRESETS, ModelBasedConfig, model_based_values
 from p3bench.pools import BatchedActor
 from p3bench.runs import config_differences
@@ -188,8 +183,7 @@ def estimate_values(
         flops = estimator.config.steps * critic_step_flops(
             input_dim, tuple(estimator.config.hidden_sizes), actor.policy_count, estimator.config.batch_size
         )
-        bounds = plausible_range(dataset.rewards, estimator.config.gamma)
-        details = {"plausible_range": list(bounds), "outside_range": outside_range(result.values, bounds)}
+        details = range_flag(result.values, dataset.rewards, estimator.config.gamma)
         return Estimate(estimator, result.values, result.wall_seconds, flops, details)
     if estimator.family == "model":
         assert isinstance(estimator.config, ModelBasedConfig)

@@ -116,3 +116,10 @@ def outside_range(values: np.ndarray, bounds: tuple[float, float]) -> list[int]:
     """The indices of ``values`` outside ``bounds`` (:func:`plausible_range`)."""
     low, high = bounds
     return [int(index) for index in np.flatnonzero((values < low) | (values > high))]
+
+
+def range_flag(values: np.ndarray, rewards: Any, gamma: float) -> dict[str, Any]:
+    """What an FQE estimate stores beside its values: ``plausible_range`` (:func:`plausible_range` of the data's
+    rewards) and ``outside_range``, the policies whose V_hat leaves it (a diverged critic shows as one)."""
+    bounds = plausible_range(rewards, gamma)
+    return {"plausible_range": list(bounds), "outside_range": outside_range(values, bounds)}

@@ -53,8 +53,7 @@ from p3bench.evaluation.metrics import (
     agreement,
     finite_or_none,
     hypervolume_2d,
-    outside_range,
-    plausible_range,
+    range_flag,
     rank_correlations,
     regret_at_k,
 )
@@ -303,13 +302,6 @@ def _carried_estimates(
             file=sys.stderr,
         )
     return kept
-
-
-def _range_flag(values: np.ndarray, rewards: np.ndarray, gamma: float) -> dict[str, Any]:
-    """An FQE estimate's plausible range and the policies whose V_hat leaves it
-    (:func:`~p3bench.evaluation.metrics.plausible_range`: a diverged critic shows as one)."""
-    bounds = plausible_range(rewards, gamma)
-    return {"plausible_range": list(bounds), "outside_range": outside_range(values, bounds)}
 
 
 def _nan_for_none(values: list[Any]) -> np.ndarray:
@@ -595,7 +587,7 @@ def evaluate_run(
         # an undiscounted estimator's own truth is the undiscounted return
         own_truths = truths if estimator.gamma == 1.0 else discounted_truths
         if estimator.family == "fqe" and "outside_range" not in entry:  # kept from before the flag existed
-            entry = {**entry, **_range_flag(values, dataset.rewards, estimator.gamma)}
+            entry = {**entry, **range_flag(values, dataset.rewards, estimator.gamma)}
         offline[estimator.spec] = {**entry, "agreement": agreement(values, own_truths, truths)}
     policies = [
         {
@@ -657,7 +649,7 @@ def evaluate_run(
             "initial_states": fqe_states,
             "loss_history": fqe_history,
             "wall_seconds": fqe_wall,
-            **_range_flag(fqe_values, dataset.rewards, config.gamma),
+            **range_flag(fqe_values, dataset.rewards, config.gamma),
         },
         "metrics": metrics,
         "offline": offline,

@@ -14,7 +14,7 @@ import json
 import numpy as np
 
 from p3bench.data.registry import load_dataset
-from p3bench.evaluation.metrics import outside_range, plausible_range
+from p3bench.evaluation.metrics import range_flag
 
 
 def main() -> None:
@@ -33,11 +33,11 @@ def main() -> None:
                 continue
             if name not in rewards:
                 rewards[name] = load_dataset(name).rewards
-            bounds = plausible_range(rewards[name], row["config"]["gamma"])
             values = np.array([np.nan if value is None else value for value in row["values"]], dtype=float)
-            outside = outside_range(values, bounds)
+            flag = range_flag(values, rewards[name], row["config"]["gamma"])
+            (low, high), outside = flag["plausible_range"], flag["outside_range"]
             print(
-                f"{path.split('/')[2]}  {spec}: range {bounds[0]:.0f} to {bounds[1]:.0f}, "
+                f"{path.split('/')[2]}  {spec}: range {low:.0f} to {high:.0f}, "
                 f"{len(outside)} of {len(values)} outside (max V_hat {np.nanmax(values):.4g})"
             )
 
