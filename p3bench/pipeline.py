@@ -49,7 +49,9 @@ from p3bench.dynamics.training import (
 )
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.curves import CURVES_FILE, DEFAULT_CURVE_EPISODES, has_snapshots
+from p3bench.evaluation.estimators import parse_estimator
 from p3bench.evaluation.fqe import fqe_config
+from p3bench.evaluation.model_based import ModelBasedConfig, ensemble_overrides
 from p3bench.evaluation.run import EVALUATION_FILE, estimates_current, evaluate_run, learner_model_seed
 from p3bench.p3.algorithm import ParetoPolicyPool, PoolResult
 from p3bench.p3.config import p3_config
@@ -208,6 +210,35 @@ class ModelOutput:
 def model_done(spec: ModelInput) -> bool:
     """The model's weights and its ``metadata.json`` (written last) exist."""
     return (spec.directory / METADATA_FILE).exists() and (spec.directory / MODEL_FILE).exists()
+
+
+def estimator_ensembles(
+    estimators: tuple[str, ...] | list[str], seed: int
+) -> list[tuple[str, dict[str, Any], int]]:
+    """The ensembles that the model-based estimators among ``estimators`` roll out in, as ``(preset, overrides,
+    seed)`` of a :class:`ModelInput`, each once: the estimator's ``model_preset`` with its caps
+    (:func:`~p3bench.evaluation.model_based.ensemble_config`) at seed ``seed + model_seed_offset``, where
+    ``seed`` is the learner's ensemble seed (:func:`~p3bench.evaluation.run.learner_model_seed`). An evaluation
+    trains a missing one first, to early stopping (hours), so the chain makes it a stage of its own and the
+    sweep's plan prices it."""
+    found: list[tuple[str, dict[str, Any], int]] = []
+    for spec in estimators:
+        config = parse_estimator(spec).config
+        if not isinstance(config, ModelBasedConfig):
+            continue
+        ensemble = (config.model_preset, ensemble_overrides(config), seed + config.model_seed_offset)
+        if ensemble not in found:
+            found.append(ensemble)
+    return found
+
+
+def same_ensemble(
+    first: tuple[str, Mapping[str, Any], int], second: tuple[str, Mapping[str, Any], int]
+) -> bool:
+    """Whether two ``(preset, overrides, seed)`` name one training (one cache directory for a dataset)."""
+    return first[2] == second[2] and get_preset(first[0], **dict(first[1])) == get_preset(
+        second[0], **dict(second[1])
+    )
 
 
 def model_stage(spec: ModelInput) -> ModelOutput:

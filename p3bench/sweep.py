@@ -67,6 +67,7 @@ from p3bench.pipeline import (
     data_done,
     data_stage,
     difference_notes,
+    estimator_ensembles,
     evaluation_done,
     evaluation_stage,
     learner_config,
@@ -81,6 +82,7 @@ from p3bench.pipeline import (
     p3_learner_reference,
     pool_files,
     ran_unclipped,
+    same_ensemble,
     selection_stage,
     settings_differences,
 )
@@ -356,6 +358,19 @@ def _run_stages(
     cached = model_done(model_input)
     model = model_stage(model_input)
     stages.append(("model", time.perf_counter() - start, cached))
+    pending = [
+        algorithm
+        for algorithm in todo
+        if not evaluation_done(spec.evaluation_input(run_directory(identifiers[algorithm]), data.dataset))
+    ]
+    for preset, overrides, seed in _extra_ensembles(spec) if pending else []:
+        # an evaluation would train it inside itself (hours) before writing anything: a stage of its own
+        name = estimator_ensemble_stage(seed)
+        start = _timed(name, report)
+        extra = ModelInput(data, preset, seed, spec.device, overrides=overrides, progress=False)
+        cached = model_done(extra)
+        model_stage(extra)
+        stages.append((name, time.perf_counter() - start, cached))
     reference = spec.p3_reference
     for algorithm in todo:
         overrides = spec.learner_overrides(algorithm)
@@ -401,6 +416,23 @@ def _run_stages(
             evaluation_stage(evaluation_input)
         stages.append((f"{algorithm} evaluation", time.perf_counter() - start, cached))
         hand_over(identifiers[algorithm])
+
+
+def estimator_ensemble_stage(seed: int) -> str:
+    """The stage name of an ensemble that only the model-based estimators use (priced as a model)."""
+    return f"estimators' ensemble (seed {seed})"
+
+
+def _extra_ensembles(spec: ChainSpec) -> list[tuple[str, dict[str, Any], int]]:
+    """The ensembles of the chain's model-based estimators (:func:`~p3bench.pipeline.estimator_ensembles`)
+    other than the one its model stage trains."""
+    trains_own = any(needs_model(algorithm) for algorithm in spec.algorithms)
+    own = (spec.preset, dict(spec.model_overrides), spec.seed)
+    return [
+        ensemble
+        for ensemble in estimator_ensembles(spec.estimators, spec.seed)
+        if not (trains_own and same_ensemble(ensemble, own))
+    ]
 
 
 def place_held_learners(spec: ChainSpec) -> None:
@@ -502,7 +534,8 @@ class CellPlan:
         """:attr:`measured_seconds` by kind of stage: ``data``, ``model``, ``learners``, ``evaluations``."""
         kinds = {"data": 0.0, "model": 0.0, "learners": 0.0, "evaluations": 0.0}
         for stage in self.todo:
-            kind = stage if stage in ("data", "model") else stage.split()[-1] + "s"
+            kind = "model" if stage.startswith("estimators' ensemble") else stage
+            kind = kind if kind in ("data", "model") else stage.split()[-1] + "s"
             kinds[kind] += self.estimates[stage].seconds or 0.0
         return kinds
 
@@ -825,6 +858,7 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
 
     rates = rates or Rates([*config.rates_from, config.results])
     plans = []
+    trainings: list[tuple[str, tuple[str, dict[str, Any], int], str, str, dict[str, Estimate]]] = []
     for dataset in config.datasets:
         data_input = DataInput(dataset, config.preset, config.size)
         data = data_stage(data_input) if data_done(data_input) else None  # loaded once for every seed
@@ -913,8 +947,40 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 estimates[f"{algorithm} evaluation"] = rates.evaluation(
                     algorithm, config.preset, dataset, size
                 )
+            for preset, overrides, model_seed in _extra_ensembles(spec):
+                stage = estimator_ensemble_stage(model_seed)
+                extra = None if data is None else ModelInput(data, preset, model_seed, overrides=overrides)
+                cached[stage] = all(cached[f"{algorithm} evaluation"] for algorithm in config.algorithms) or (
+                    extra is not None and model_done(extra)
+                )
+                estimates[stage] = rates.model(preset, size, to_convergence="max_epochs" not in overrides)
+                if extra is not None and not cached[stage]:
+                    cached[stage], estimates[stage] = _committed_model(extra, estimates[stage])
+                trainings.append((dataset, (preset, overrides, model_seed), spec.cell, stage, estimates))
+            if not cached["model"] and any(needs_model(algorithm) for algorithm in config.algorithms):
+                own = (config.preset, dict(config.model_overrides), seed)
+                trainings.insert(0, (dataset, own, spec.cell, "model", estimates))
             plans.append(CellPlan(spec, cached, estimates))
+    _count_each_training_once(trainings)
     return plans
+
+
+def _count_each_training_once(
+    trainings: list[tuple[str, tuple[str, dict[str, Any], int], str, str, dict[str, Estimate]]],
+) -> None:
+    """An estimators' ensemble that another cell trains anyway (seed 0's ``model_seed_offset=1`` ensemble is
+    seed 1's model) is priced once: where a model stage trains it, else at its first cell."""
+    trainings.sort(key=lambda training: training[3] != "model")  # model stages first, else in plan order
+    counted: list[tuple[str, tuple[str, dict[str, Any], int], str, str]] = []
+    for dataset, ensemble, cell, stage, estimates in trainings:
+        first = next(
+            (c for c in counted if c[0] == dataset and same_ensemble(c[1], ensemble)),
+            None,
+        )
+        if first is None:
+            counted.append((dataset, ensemble, cell, stage))
+        else:
+            estimates[stage] = Estimate(0.0, f"counted once, in {first[2]}'s {first[3]} stage")
 
 
 def _table(rows: list[list[str]]) -> str:

@@ -718,3 +718,28 @@ def test_an_evaluation_killed_after_its_real_episodes_keeps_them_for_the_rerun(p
         with pytest.raises(KeyboardInterrupt):
             evaluate_run(directory, **{**options, "episodes": 4})
     assert read_json(partial)["episodes"] == 4
+
+
+def test_a_model_estimator_says_that_it_trains_its_missing_ensemble_first(p3bench_home, capsys, monkeypatch):
+    """A model-based estimator whose ensemble is not trained trains it inside the evaluation (hours at the
+    paper preset): the evaluation says so, with the command that trains it alone; a trained one is silent."""
+    from p3bench.dynamics.training import METADATA_FILE
+    from p3bench.evaluation.estimators import parse_estimator
+    from p3bench.evaluation.model_based import ensemble_directory
+    from p3bench.evaluation.run import _say_if_it_trains
+
+    monkeypatch.delenv("P3BENCH_MODEL_SOURCES", raising=False)
+    build_dataset("hopper-random", size=600, workers=1)
+    dataset = load_dataset("hopper-random", size=600)
+    other = parse_estimator("model:gamma=1,horizon=10")
+    _say_if_it_trains(other, dataset, 0, "hopper-random")
+    notice = capsys.readouterr().err
+    assert "first trains its ensemble (paper preset, seed 1)" in notice
+    assert "p3bench model train --dataset hopper-random --preset paper --seed 1" in notice
+    _say_if_it_trains(parse_estimator("lstdq-quick"), dataset, 0, "hopper-random")
+    assert capsys.readouterr().err == ""  # not model-based: nothing to train
+    trained = ensemble_directory(dataset, other.config, 0)
+    trained.mkdir(parents=True)
+    (trained / METADATA_FILE).write_text("{}")
+    _say_if_it_trains(other, dataset, 0, "hopper-random")
+    assert capsys.readouterr().err == ""

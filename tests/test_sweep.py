@@ -859,3 +859,63 @@ def test_ray_start_head_and_worker_nodes_give_the_local_results(local_results, t
     assert not (tmp_path / "driver-home" / "datasets").exists()
     assert_same_results(tmp_path / "results", local_results)
     assert json.loads((tmp_path / "results" / "cells" / "hopper-random-s1-quick.json").read_text())["rows"]
+
+
+def test_the_plan_prices_the_ensembles_only_the_estimators_use_and_each_training_once(tmp_path, monkeypatch):
+    """A model-based estimator rolls out in an ensemble of seed ``seed + model_seed_offset``, which its
+    evaluation would train first (hours): the plan makes it a stage priced as a model, counts it once when
+    another cell's model stage trains it anyway (seed 0's offset-1 ensemble is seed 1's model), and adds none
+    for the learner's own ensemble; a cell with no model-based learner trains its offset-0 ensemble too."""
+    from p3bench.sweep import Rates, estimator_ensemble_stage, plan_sweep
+
+    monkeypatch.delenv("P3BENCH_MODEL_SOURCES", raising=False)
+    rates = Rates([], gemm_gflops=50.0, cpu="This CPU")
+    model = {"directory": "m", "wall_time_s": 100.0, "stopped_by": "max_epochs"}
+    rates.records = [({"preset": "quick", "dataset": {"size": 1000}, "model": model}, None)]
+    tiny = "model_preset=quick,model_max_epochs=2,gamma=1,horizon=10"
+    estimators = (f"model:{tiny}", f"model-heldout:{tiny}", f"model:{tiny},member_per=episode", "lstdq-quick")
+    config = tiny_config(tmp_path / "results", estimators=estimators, algorithms=("p3", "bc"))
+    first, second = plan_sweep(config, rates)
+    assert [stage for stage in first.cached if "ensemble" in stage] == [estimator_ensemble_stage(1)]
+    assert [stage for stage in second.cached if "ensemble" in stage] == [estimator_ensemble_stage(2)]
+    counted = first.estimates[estimator_ensemble_stage(1)]
+    assert counted.seconds == 0.0 and counted.source == "counted once, in hopper-random-s1's model stage"
+    own = second.estimates[estimator_ensemble_stage(2)]
+    assert own.seconds == pytest.approx(200.0) and "trained model(s)" in own.source  # 2,000 transitions
+    assert second.stage_seconds()["model"] == pytest.approx(400.0)  # its own model and seed 2's
+    assert not first.cached[estimator_ensemble_stage(1)]
+    model_free = tiny_config(tmp_path / "results", estimators=(f"model-heldout:{tiny}",), algorithms=("bc",))
+    for plan in plan_sweep(model_free, rates):
+        assert estimator_ensemble_stage(plan.spec.seed) in plan.cached
+
+
+def test_a_chain_trains_the_estimators_ensemble_as_a_stage_before_the_evaluation_uses_it():
+    """The ensemble a model-based estimator needs (here seed 1's, for a seed-0 cell of a model-free learner) is a
+    stage of the chain, timed and named in the live table, and the evaluation then rolls out in it."""
+    from p3bench.runs import run_directory
+    from p3bench.sweep import ChainSpec, estimator_ensemble_stage, run_chain
+
+    estimator = "model:model_preset=quick,model_max_epochs=1,gamma=1,horizon=5,rollouts=2"
+    spec = ChainSpec(
+        "hopper-random",
+        0,
+        ("bc",),
+        size=600,
+        episodes=2,
+        selection_episodes=1,
+        baseline_budget="preset",
+        estimators=(estimator,),
+        overrides={"bc": {**BASELINE_TINY, "updates": 5}},
+        curve_episodes=0,
+    )
+    reported: list[str] = []
+    result = run_chain(spec, report=reported.append)
+    assert result.finished, result.error
+    stage = estimator_ensemble_stage(1)
+    assert [name for name, _, _ in result.stages] == ["data", "model", stage, "bc learner", "bc evaluation"]
+    assert stage in reported and not dict((name, skipped) for name, _, skipped in result.stages)[stage]
+    data = data_stage(DataInput("hopper-random", "quick", 600))
+    trained = ModelInput(data, "quick", 1, overrides={"max_epochs": 1}).directory
+    assert model_done(ModelInput(data, "quick", 1, overrides={"max_epochs": 1}))
+    evaluation = read_json(run_directory(spec.run_ids()["bc"]) / "evaluation.json")
+    assert Path(evaluation["offline"][estimator]["model_directory"]).name == trained.name

@@ -176,14 +176,19 @@ class ModelBasedResult:
     model_wall_seconds: float
 
 
-def ensemble_config(config: ModelBasedConfig) -> EnsembleConfig:
-    """The ensemble preset with the estimator's cap and precision."""
+def ensemble_overrides(config: ModelBasedConfig) -> dict[str, object]:
+    """The fields of the ``model_preset`` that the estimator changes: its epoch cap and training precision."""
     overrides: dict[str, object] = {}
     if config.model_max_epochs is not None:
         overrides["max_epochs"] = config.model_max_epochs
     if config.model_precision != "float32":
         overrides["training_precision"] = config.model_precision
-    return get_preset(config.model_preset, **overrides)
+    return overrides
+
+
+def ensemble_config(config: ModelBasedConfig) -> EnsembleConfig:
+    """The ensemble preset with the estimator's cap and precision."""
+    return get_preset(config.model_preset, **ensemble_overrides(config))
 
 
 def ensemble_directory(dataset: OfflineDataset, config: ModelBasedConfig, model_seed: int) -> Path:

@@ -32,6 +32,7 @@ from p3bench.data.dataset import OfflineDataset
 from p3bench.data.names import parse_dataset_name
 from p3bench.data.registry import dataset_path, load_dataset
 from p3bench.dynamics.termination import inert_fields
+from p3bench.dynamics.training import METADATA_FILE, committed_training
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.curves import (
     CURVES_FILE,
@@ -419,6 +420,30 @@ def _one_evaluation_at_a_time(function: Callable[..., dict[str, Any]]) -> Callab
     return locked
 
 
+def _say_if_it_trains(
+    estimator: Estimator, dataset: OfflineDataset, model_seed: int, name: str | None
+) -> None:
+    """Say on stderr that a model-based estimator trains its ensemble before it estimates anything: a missing
+    ensemble is trained to the preset's stopping rule (hours for ``paper``) inside this evaluation."""
+    if estimator.family != "model":
+        return
+    directory = ensemble_directory(dataset, estimator.config, model_seed)
+    committed = committed_training(directory)
+    if (directory / METADATA_FILE).exists() or (
+        committed is not None and (committed / METADATA_FILE).exists()
+    ):
+        return
+    config = estimator.config
+    seed = model_seed + config.model_seed_offset
+    print(
+        f"p3bench: '{estimator.spec}' first trains its ensemble ({config.model_preset} preset, seed {seed}), "
+        f"which is not trained here{' (continuing ' + str(committed) + ')' if committed else ''}: to early "
+        f"stopping that takes hours on one core; `p3bench model train --dataset {name or 'DATASET'} "
+        f"--preset {config.model_preset} --seed {seed}` trains it on its own",
+        file=sys.stderr,
+    )
+
+
 @_one_evaluation_at_a_time
 def evaluate_run(
     directory: str | Path,
@@ -579,6 +604,8 @@ def evaluate_run(
             entry, values = dict(kept), _nan_for_none(kept["values"])
             reused["offline"].append(estimator.spec)
         else:
+            if progress:
+                _say_if_it_trains(estimator, dataset, model_seed, dataset_name)
             other = estimate_values(
                 estimator, dataset, actor, seed=seed, progress=progress, env=task.name, model_seed=model_seed
             )
