@@ -828,6 +828,36 @@ def _committed_model(model_input: ModelInput, estimate: Estimate) -> tuple[bool,
     )
 
 
+def _model_left(model_input: ModelInput, estimate: Estimate) -> tuple[bool, Estimate]:
+    """:func:`_committed_model`, and for a training that will resume from a checkpoint (the cache's own, else a
+    committed one) the estimate less what that checkpoint has spent (:func:`_training_less_spent`)."""
+    cached, estimate = _committed_model(model_input, estimate)
+    if cached:
+        return cached, estimate
+    resumed = model_input.directory / CHECKPOINT_FILE
+    committed = committed_training(model_input.directory)
+    if not resumed.exists() and committed is not None:
+        resumed = committed / CHECKPOINT_FILE
+    return False, _training_less_spent(estimate, resumed) if resumed.exists() else estimate
+
+
+def _training_less_spent(estimate: Estimate, checkpoint: Path) -> Estimate:
+    """A model training resumed from ``checkpoint``: the estimate less the seconds the checkpoint has spent, but
+    never less than the epochs early stopping needs at the least (``patience - epochs_since_update``, at the
+    checkpoint's mean epoch time), since a training past the estimate has not stopped."""
+    progress = training_progress(checkpoint)
+    if not progress or estimate.seconds is None or not progress["epochs"]:
+        return estimate
+    spent, epochs = progress["wall_time_s"], progress["epochs"]
+    patience = int(progress["config"].get("patience") or 5)
+    floor = max(patience - progress["epochs_since_update"], 1) * spent / epochs
+    seconds = max(estimate.seconds - spent, floor)
+    note = f"; less {spent:.0f} s spent by its checkpoint (epoch {epochs})"
+    if seconds == floor:
+        note += f", past the estimate: at least the {seconds / (spent / epochs):.0f} epoch(s) early stopping needs"
+    return Estimate(seconds, estimate.source + note)
+
+
 def check_held_settings(results: Path, spec: ChainSpec) -> None:
     """Refuse, before any work, a cell whose results directory holds a complete run under a learner's id that
     was made under other settings (:func:`~p3bench.pipeline.settings_differences`: a run from before the
@@ -923,7 +953,7 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 else Estimate(0.0, "no model-based learner")
             )
             if model_input is not None and not cached["model"]:
-                cached["model"], estimates["model"] = _committed_model(model_input, estimates["model"])
+                cached["model"], estimates["model"] = _model_left(model_input, estimates["model"])
             for algorithm in config.algorithms:
                 # held under --results (evaluated, or finished and placed in the chain's run directory), or
                 # finished in this node's cache (the chain skips it too)
@@ -955,7 +985,7 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 )
                 estimates[stage] = rates.model(preset, size, to_convergence="max_epochs" not in overrides)
                 if extra is not None and not cached[stage]:
-                    cached[stage], estimates[stage] = _committed_model(extra, estimates[stage])
+                    cached[stage], estimates[stage] = _model_left(extra, estimates[stage])
                 trainings.append((dataset, (preset, overrides, model_seed), spec.cell, stage, estimates))
             if not cached["model"] and any(needs_model(algorithm) for algorithm in config.algorithms):
                 own = (config.preset, dict(config.model_overrides), seed)

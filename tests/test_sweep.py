@@ -919,3 +919,24 @@ def test_a_chain_trains_the_estimators_ensemble_as_a_stage_before_the_evaluation
     assert model_done(ModelInput(data, "quick", 1, overrides={"max_epochs": 1}))
     evaluation = read_json(run_directory(spec.run_ids()["bc"]) / "evaluation.json")
     assert Path(evaluation["offline"][estimator]["model_directory"]).name == trained.name
+
+
+def test_a_resumed_model_training_is_priced_at_what_is_left_and_never_below_early_stoppings_floor(tmp_path):
+    """A training that resumes from a checkpoint costs the estimate less what the checkpoint spent; one already
+    past the estimate still needs ``patience - epochs_since_update`` epochs at its mean epoch time."""
+    from p3bench.sweep import Estimate, _training_less_spent
+
+    checkpoint = tmp_path / "checkpoint.pt"
+    state = {"epoch": 10, "elapsed": 1000.0, "epochs_since_update": 2, "best": [0.1], "history": []}
+    torch.save({**state, "config": {"patience": 5, "elites": 1}}, checkpoint)
+    left = _training_less_spent(Estimate(3600.0, "scaled"), checkpoint)
+    assert (
+        left.seconds == pytest.approx(2600.0)
+        and "less 1000 s spent by its checkpoint (epoch 10)" in left.source
+    )
+    floor = _training_less_spent(Estimate(500.0, "scaled"), checkpoint)
+    assert floor.seconds == pytest.approx(300.0)  # 3 more epochs of 100 s at the least
+    assert "past the estimate: at least the 3 epoch(s) early stopping needs" in floor.source
+    assert _training_less_spent(Estimate(None, "none"), checkpoint).seconds is None
+    (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
+    assert _training_less_spent(Estimate(3600.0, "scaled"), tmp_path / "broken.pt").seconds == 3600.0
