@@ -227,7 +227,7 @@ def estimator_ensembles(
         if not isinstance(config, ModelBasedConfig):
             continue
         ensemble = (config.model_preset, ensemble_overrides(config), seed + config.model_seed_offset)
-        if ensemble not in found:
+        if not any(same_ensemble(ensemble, other) for other in found):
             found.append(ensemble)
     return found
 

@@ -363,9 +363,9 @@ def _run_stages(
         for algorithm in todo
         if not evaluation_done(spec.evaluation_input(run_directory(identifiers[algorithm]), data.dataset))
     ]
-    for preset, overrides, seed in _extra_ensembles(spec) if pending else []:
+    for preset, overrides, seed in _extra_ensembles(spec, model_input.train) if pending else []:
         # an evaluation would train it inside itself (hours) before writing anything: a stage of its own
-        name = estimator_ensemble_stage(seed)
+        name = estimator_ensemble_stage(preset, overrides, seed)
         start = _timed(name, report)
         extra = ModelInput(data, preset, seed, spec.device, overrides=overrides, progress=False)
         cached = model_done(extra)
@@ -418,15 +418,21 @@ def _run_stages(
         hand_over(identifiers[algorithm])
 
 
-def estimator_ensemble_stage(seed: int) -> str:
-    """The stage name of an ensemble that only the model-based estimators use (priced as a model)."""
-    return f"estimators' ensemble (seed {seed})"
+#: The start of the name of a stage that trains an ensemble only the model-based estimators use.
+ESTIMATOR_ENSEMBLE_STAGE = "estimators' ensemble"
 
 
-def _extra_ensembles(spec: ChainSpec) -> list[tuple[str, dict[str, Any], int]]:
+def estimator_ensemble_stage(preset: str, overrides: Mapping[str, Any], seed: int) -> str:
+    """The stage name of an ensemble that only the model-based estimators use (priced as a model): its preset,
+    the fields it changes and its seed, so that two such ensembles of one cell never share a row."""
+    changes = "".join(f", {name}={value}" for name, value in sorted(overrides.items()))
+    return f"{ESTIMATOR_ENSEMBLE_STAGE} ({preset}{changes}, seed {seed})"
+
+
+def _extra_ensembles(spec: ChainSpec, trains_own: bool) -> list[tuple[str, dict[str, Any], int]]:
     """The ensembles of the chain's model-based estimators (:func:`~p3bench.pipeline.estimator_ensembles`)
-    other than the one its model stage trains."""
-    trains_own = any(needs_model(algorithm) for algorithm in spec.algorithms)
+    other than the one its model stage trains (``trains_own``: a learner still to run needs the model; with
+    every model-based learner held, the stage does not train it, so an estimator's use of it is an extra)."""
     own = (spec.preset, dict(spec.model_overrides), spec.seed)
     return [
         ensemble
@@ -534,7 +540,7 @@ class CellPlan:
         """:attr:`measured_seconds` by kind of stage: ``data``, ``model``, ``learners``, ``evaluations``."""
         kinds = {"data": 0.0, "model": 0.0, "learners": 0.0, "evaluations": 0.0}
         for stage in self.todo:
-            kind = "model" if stage.startswith("estimators' ensemble") else stage
+            kind = "model" if stage.startswith(ESTIMATOR_ENSEMBLE_STAGE) else stage
             kind = kind if kind in ("data", "model") else stage.split()[-1] + "s"
             kinds[kind] += self.estimates[stage].seconds or 0.0
         return kinds
@@ -849,12 +855,21 @@ def _training_less_spent(estimate: Estimate, checkpoint: Path) -> Estimate:
     if not progress or estimate.seconds is None or not progress["epochs"]:
         return estimate
     spent, epochs = progress["wall_time_s"], progress["epochs"]
+    per_epoch = spent / epochs
     patience = int(progress["config"].get("patience") or 5)
-    floor = max(patience - progress["epochs_since_update"], 1) * spent / epochs
-    seconds = max(estimate.seconds - spent, floor)
+    least = max(patience - progress["epochs_since_update"], 1)
+    cap = progress["config"].get("max_epochs")
+    most = max(int(cap) - epochs, 0) if cap else None  # an epoch cap ends it sooner
+    if most is not None:
+        least = min(least, most)
+    seconds = max(estimate.seconds - spent, least * per_epoch)
+    if most is not None:
+        seconds = min(seconds, most * per_epoch)
     note = f"; less {spent:.0f} s spent by its checkpoint (epoch {epochs})"
-    if seconds == floor:
-        note += f", past the estimate: at least the {seconds / (spent / epochs):.0f} epoch(s) early stopping needs"
+    if seconds == least * per_epoch and seconds > estimate.seconds - spent:
+        note += f", past the estimate: at least the {least} epoch(s) early stopping needs"
+    elif most is not None and seconds == most * per_epoch:
+        note += f", at most the {most} epoch(s) its cap of {cap} leaves"
     return Estimate(seconds, estimate.source + note)
 
 
@@ -977,8 +992,12 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 estimates[f"{algorithm} evaluation"] = rates.evaluation(
                     algorithm, config.preset, dataset, size
                 )
-            for preset, overrides, model_seed in _extra_ensembles(spec):
-                stage = estimator_ensemble_stage(model_seed)
+            trains_own = any(
+                needs_model(algorithm) and identifiers[algorithm] not in held
+                for algorithm in config.algorithms
+            )
+            for preset, overrides, model_seed in _extra_ensembles(spec, trains_own):
+                stage = estimator_ensemble_stage(preset, overrides, model_seed)
                 extra = None if data is None else ModelInput(data, preset, model_seed, overrides=overrides)
                 cached[stage] = all(cached[f"{algorithm} evaluation"] for algorithm in config.algorithms) or (
                     extra is not None and model_done(extra)
@@ -986,8 +1005,9 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 estimates[stage] = rates.model(preset, size, to_convergence="max_epochs" not in overrides)
                 if extra is not None and not cached[stage]:
                     cached[stage], estimates[stage] = _model_left(extra, estimates[stage])
-                trainings.append((dataset, (preset, overrides, model_seed), spec.cell, stage, estimates))
-            if not cached["model"] and any(needs_model(algorithm) for algorithm in config.algorithms):
+                if not cached[stage]:
+                    trainings.append((dataset, (preset, overrides, model_seed), spec.cell, stage, estimates))
+            if not cached["model"] and trains_own:
                 own = (config.preset, dict(config.model_overrides), seed)
                 trainings.insert(0, (dataset, own, spec.cell, "model", estimates))
             plans.append(CellPlan(spec, cached, estimates))
@@ -999,7 +1019,9 @@ def _count_each_training_once(
     trainings: list[tuple[str, tuple[str, dict[str, Any], int], str, str, dict[str, Estimate]]],
 ) -> None:
     """An estimators' ensemble that another cell trains anyway (seed 0's ``model_seed_offset=1`` ensemble is
-    seed 1's model) is priced once: where a model stage trains it, else at its first cell."""
+    seed 1's model) is priced once: where a model stage trains it, else at its first cell. This holds for the
+    cells of one machine's cache (:func:`~p3bench.dynamics.training.load_or_train` makes a second process wait
+    for the first's training); Ray nodes with caches of their own each train it."""
     trainings.sort(key=lambda training: training[3] != "model")  # model stages first, else in plan order
     counted: list[tuple[str, tuple[str, dict[str, Any], int], str, str]] = []
     for dataset, ensemble, cell, stage, estimates in trainings:

@@ -706,3 +706,27 @@ def test_the_committed_trainings_are_readable_trainings_of_the_paper_recipe():
         else:
             key = torch.load(entry.directory / training.CHECKPOINT_FILE, weights_only=False)["key"]
         assert entry.directory.name.endswith(f"-{key[:16]}"), entry.directory.name
+
+
+def test_a_second_process_asking_for_a_training_in_progress_waits_and_loads_it():
+    """Two askers of one (dataset, config, seed) on one machine (a sweep's seed-0 estimator ensemble is seed 1's
+    model) train it once: the second waits on the training's lock, then loads the first's model."""
+    import threading
+
+    from p3bench.common.files import exclusive_lock
+
+    dataset = linear_dataset(600)
+    config = replace(TINY, max_epochs=2, patience=100)
+    directory = training.model_directory(dataset, config, 0)
+    results: list[training.TrainedModel] = []
+    with exclusive_lock(directory, "model training"):  # held as a first training would hold it
+        waiter = threading.Thread(
+            target=lambda: results.append(load_or_train(dataset, config, progress=False))
+        )
+        waiter.start()
+        waiter.join(timeout=1.0)
+        assert waiter.is_alive() and not directory.exists()  # waiting, not training beside it
+        first = train_ensemble(dataset, config, seed=0, directory=directory, progress=False)
+    waiter.join(timeout=60.0)
+    assert not waiter.is_alive() and len(results) == 1
+    assert results[0].metadata["wall_time_s"] == first.metadata["wall_time_s"]  # loaded, not trained again

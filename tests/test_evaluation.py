@@ -736,6 +736,12 @@ def test_a_model_estimator_says_that_it_trains_its_missing_ensemble_first(p3benc
     notice = capsys.readouterr().err
     assert "first trains its ensemble (paper preset, seed 1)" in notice
     assert "p3bench model train --dataset hopper-random --preset paper --seed 1" in notice
+    capped = parse_estimator("model:model_max_epochs=3,model_precision=bfloat16")
+    _say_if_it_trains(capped, dataset, 2, "hopper-random")  # 600 transitions, not the name's 1M
+    assert (
+        "--preset paper --seed 3 --size 600 --model-max-epochs 3 --model-precision bfloat16`"
+        in capsys.readouterr().err
+    )
     _say_if_it_trains(parse_estimator("lstdq-quick"), dataset, 0, "hopper-random")
     assert capsys.readouterr().err == ""  # not model-based: nothing to train
     trained = ensemble_directory(dataset, other.config, 0)

@@ -876,17 +876,41 @@ def test_the_plan_prices_the_ensembles_only_the_estimators_use_and_each_training
     estimators = (f"model:{tiny}", f"model-heldout:{tiny}", f"model:{tiny},member_per=episode", "lstdq-quick")
     config = tiny_config(tmp_path / "results", estimators=estimators, algorithms=("p3", "bc"))
     first, second = plan_sweep(config, rates)
-    assert [stage for stage in first.cached if "ensemble" in stage] == [estimator_ensemble_stage(1)]
-    assert [stage for stage in second.cached if "ensemble" in stage] == [estimator_ensemble_stage(2)]
-    counted = first.estimates[estimator_ensemble_stage(1)]
+
+    def stage(seed: int) -> str:
+        return estimator_ensemble_stage("quick", {"max_epochs": 2}, seed)
+
+    assert stage(1) == "estimators' ensemble (quick, max_epochs=2, seed 1)"
+    assert [name for name in first.cached if "ensemble" in name] == [stage(1)]
+    assert [name for name in second.cached if "ensemble" in name] == [stage(2)]
+    counted = first.estimates[stage(1)]
     assert counted.seconds == 0.0 and counted.source == "counted once, in hopper-random-s1's model stage"
-    own = second.estimates[estimator_ensemble_stage(2)]
+    own = second.estimates[stage(2)]
     assert own.seconds == pytest.approx(200.0) and "trained model(s)" in own.source  # 2,000 transitions
     assert second.stage_seconds()["model"] == pytest.approx(400.0)  # its own model and seed 2's
-    assert not first.cached[estimator_ensemble_stage(1)]
+    assert not first.cached[stage(1)]
+    # a model-free cell trains no model, so its offset-0 ensemble is an extra, priced as one
     model_free = tiny_config(tmp_path / "results", estimators=(f"model-heldout:{tiny}",), algorithms=("bc",))
     for plan in plan_sweep(model_free, rates):
-        assert estimator_ensemble_stage(plan.spec.seed) in plan.cached
+        assert plan.estimates[stage(plan.spec.seed)].seconds == pytest.approx(200.0)
+    # two ensembles of one seed (two presets) are two rows, each priced
+    both = tiny_config(
+        tmp_path / "results", estimators=(f"model:{tiny}", "model:model_preset=paper"), algorithms=("bc",)
+    )
+    rows = [name for name in plan_sweep(both, rates)[0].cached if "ensemble" in name]
+    assert rows == [stage(1), estimator_ensemble_stage("paper", {}, 1)]
+
+
+def test_an_estimator_of_the_chains_own_ensemble_is_an_extra_only_when_the_model_stage_does_not_train_it():
+    """``model-heldout`` at the chain's preset rolls out in the chain's own model: no stage of its own while a
+    model-based learner still runs (the model stage trains it), one when every such learner is held."""
+    from p3bench.sweep import ChainSpec, _extra_ensembles
+
+    spec = ChainSpec(
+        "hopper-random", 3, ("p3", "bc"), estimators=("model-heldout:model_preset=quick", "model")
+    )
+    assert _extra_ensembles(spec, trains_own=True) == [("paper", {}, 4)]
+    assert _extra_ensembles(spec, trains_own=False) == [("quick", {}, 3), ("paper", {}, 4)]
 
 
 def test_a_chain_trains_the_estimators_ensemble_as_a_stage_before_the_evaluation_uses_it():
@@ -911,7 +935,7 @@ def test_a_chain_trains_the_estimators_ensemble_as_a_stage_before_the_evaluation
     reported: list[str] = []
     result = run_chain(spec, report=reported.append)
     assert result.finished, result.error
-    stage = estimator_ensemble_stage(1)
+    stage = estimator_ensemble_stage("quick", {"max_epochs": 1}, 1)
     assert [name for name, _, _ in result.stages] == ["data", "model", stage, "bc learner", "bc evaluation"]
     assert stage in reported and not dict((name, skipped) for name, _, skipped in result.stages)[stage]
     data = data_stage(DataInput("hopper-random", "quick", 600))
@@ -938,5 +962,11 @@ def test_a_resumed_model_training_is_priced_at_what_is_left_and_never_below_earl
     assert floor.seconds == pytest.approx(300.0)  # 3 more epochs of 100 s at the least
     assert "past the estimate: at least the 3 epoch(s) early stopping needs" in floor.source
     assert _training_less_spent(Estimate(None, "none"), checkpoint).seconds is None
+    torch.save({**state, "config": {"patience": 5, "elites": 1, "max_epochs": 12}}, checkpoint)
+    capped = _training_less_spent(Estimate(3600.0, "scaled"), checkpoint)
+    assert (
+        capped.seconds == pytest.approx(200.0)
+        and "at most the 2 epoch(s) its cap of 12 leaves" in capped.source
+    )
     (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
     assert _training_less_spent(Estimate(3600.0, "scaled"), tmp_path / "broken.pt").seconds == 3600.0

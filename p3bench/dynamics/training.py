@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from p3bench import paths
 from p3bench.common.checks import check_seed, has_fast_bfloat16
-from p3bench.common.files import as_json_values, atomic_path, read_json, write_json
+from p3bench.common.files import as_json_values, atomic_path, exclusive_lock, read_json, write_json
 from p3bench.common.provenance import machine_record, package_versions
 from p3bench.data.dataset import OfflineDataset
 from p3bench.dynamics.card import model_card, prediction_errors
@@ -510,17 +510,20 @@ def load_or_train(
     config = config or EnsembleConfig()
     check_seed(seed)
     directory = model_directory(dataset, config, seed)
-    committed = committed_training(directory)
-    if committed is not None:
-        # a finished committed model is only copied; an unfinished one is trained on from its checkpoint
-        finished = (committed / METADATA_FILE).exists()
-        action = "using the trained model in" if finished else "continuing the training in"
-        print(f"p3bench: {action} {committed}", file=sys.stderr)
-        continue_training_from(committed, dataset, config, seed)
-    if (directory / METADATA_FILE).exists():
-        return load_model(directory, device, dataset)
-    directory.mkdir(parents=True, exist_ok=True)
-    return train_ensemble(dataset, config, seed, device, directory, progress)
+    # two processes of one machine asking for one training (a sweep's seed-0 estimator ensemble is seed 1's
+    # model) would each train it: the second waits for the first and loads its model
+    with exclusive_lock(directory, "model training"):
+        committed = committed_training(directory)
+        if committed is not None:
+            # a finished committed model is only copied; an unfinished one is trained on from its checkpoint
+            finished = (committed / METADATA_FILE).exists()
+            action = "using the trained model in" if finished else "continuing the training in"
+            print(f"p3bench: {action} {committed}", file=sys.stderr)
+            continue_training_from(committed, dataset, config, seed)
+        if (directory / METADATA_FILE).exists():
+            return load_model(directory, device, dataset)
+        directory.mkdir(parents=True, exist_ok=True)
+        return train_ensemble(dataset, config, seed, device, directory, progress)
 
 
 #: Fields a training may change when it continues another's checkpoint (:func:`continue_training_from`): they

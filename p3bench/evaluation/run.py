@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from p3bench.common.files import as_json_values, exclusive_lock, read_json, write_json
+from p3bench.data.build import plan_build
 from p3bench.data.dataset import OfflineDataset
 from p3bench.data.names import parse_dataset_name
 from p3bench.data.registry import dataset_path, load_dataset
@@ -58,7 +59,7 @@ from p3bench.evaluation.metrics import (
     rank_correlations,
     regret_at_k,
 )
-from p3bench.evaluation.model_based import ensemble_directory
+from p3bench.evaluation.model_based import ensemble_directory, ensemble_overrides
 from p3bench.evaluation.real_env import RealEvaluation, episode_seeds, evaluate_in_real_env
 from p3bench.evaluation.selection import held_out_selection, offline_selection, online_selection
 from p3bench.pools import FLAT_MLP_WEIGHTS, MODULE_WEIGHTS, POOL_FILE, load_pool_actor
@@ -435,11 +436,22 @@ def _say_if_it_trains(
         return
     config = estimator.config
     seed = model_seed + config.model_seed_offset
+    options = f"--preset {config.model_preset} --seed {seed}"
+    try:  # a dataset of another size than the name's default is another dataset, and another ensemble
+        if name is not None and plan_build(name).size != len(dataset):
+            options += f" --size {len(dataset)}"
+    except P3BenchError:  # a joined or imported dataset: no default size to differ from
+        pass
+    caps = ensemble_overrides(config)
+    if "max_epochs" in caps:
+        options += f" --model-max-epochs {caps['max_epochs']}"
+    if "training_precision" in caps:
+        options += f" --model-precision {caps['training_precision']}"
     print(
         f"p3bench: '{estimator.spec}' first trains its ensemble ({config.model_preset} preset, seed {seed}), "
         f"which is not trained here{' (continuing ' + str(committed) + ')' if committed else ''}: to early "
         f"stopping that takes hours on one core; `p3bench model train --dataset {name or 'DATASET'} "
-        f"--preset {config.model_preset} --seed {seed}` trains it on its own",
+        f"{options}` trains it on its own",
         file=sys.stderr,
     )
 
