@@ -681,14 +681,39 @@ class Rates:
             lambda pair: _evaluation_seconds((pair[1] or {}).get("wall_seconds") or {}),
         )
 
-    def model(self, preset: str, size: int | None, to_convergence: bool = True) -> Estimate:
+    def model(
+        self, preset: str, size: int | None, to_convergence: bool = True, precision: str = "float32"
+    ) -> Estimate:
         """Training seconds of a model of ``size`` transitions, scaled by size from the stored runs' models.
 
         :param to_convergence: the sweep trains without an epoch or minute cap: only models that early-stopped
             measure that; without any, the capped ones give a floor, and the estimate says so.
+        :param precision: the training's ``training_precision``: models trained in it when any are stored, else
+            the others, and the estimate says that they were trained in another precision.
         """
+
+        def trained_in(record: Mapping[str, Any]) -> str:
+            config = (record.get("model") or {}).get("config") or {}
+            return config.get("training_precision") or "float32"
+
+        same = [pair for pair in self.records if trained_in(pair[0]) == precision]
+        estimate = self._model(same or self.records, preset, size, to_convergence)
+        if not same and estimate.seconds is not None:
+            others = sorted({trained_in(record) for record, _ in self.records})
+            estimate = Estimate(
+                estimate.seconds, f"{estimate.source}, trained in {'/'.join(others)}, not {precision}"
+            )
+        return estimate
+
+    def _model(
+        self,
+        records: list[tuple[dict[str, Any], dict[str, Any] | None]],
+        preset: str,
+        size: int | None,
+        to_convergence: bool,
+    ) -> Estimate:
         rates: dict[bool, dict[Any, tuple[float, float | None]]] = {True: {}, False: {}}
-        for record, _ in self.records:
+        for record, _ in records:
             model = record.get("model") or {}
             transitions = (record.get("dataset") or {}).get("size")
             if (
@@ -963,6 +988,7 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                     config.preset,
                     size,
                     to_convergence=not {"max_epochs", "max_minutes"} & set(config.model_overrides),
+                    precision=config.model_overrides.get("training_precision", "float32"),
                 )
                 if any(needs_model(algorithm) for algorithm in config.algorithms)
                 else Estimate(0.0, "no model-based learner")
@@ -1002,7 +1028,12 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 cached[stage] = all(cached[f"{algorithm} evaluation"] for algorithm in config.algorithms) or (
                     extra is not None and model_done(extra)
                 )
-                estimates[stage] = rates.model(preset, size, to_convergence="max_epochs" not in overrides)
+                estimates[stage] = rates.model(
+                    preset,
+                    size,
+                    to_convergence="max_epochs" not in overrides,
+                    precision=overrides.get("training_precision", "float32"),
+                )
                 if extra is not None and not cached[stage]:
                     cached[stage], estimates[stage] = _model_left(extra, estimates[stage])
                 if not cached[stage]:

@@ -672,6 +672,17 @@ def test_model_cost_comes_from_early_stopped_models_and_capped_ones_are_a_floor(
         2 * (100 + 300 + 900) / 3
     )
     assert rates.model("quick", 2000).source == "no measurement"
+    # a bfloat16 training is priced by bfloat16 models once any is stored, and says so while none is
+    guessed = rates.model("paper", 2000, precision="bfloat16")
+    assert guessed.seconds == converged.seconds and guessed.source.endswith(
+        "trained in float32, not bfloat16"
+    )
+    fast = record("d", 300.0, "early_stopping")
+    fast[0]["model"]["config"] = {"training_precision": "bfloat16"}
+    rates.records.append(fast)
+    measured = rates.model("paper", 2000, precision="bfloat16")
+    assert measured.seconds == pytest.approx(600.0) and "not bfloat16" not in measured.source
+    assert rates.model("paper", 2000).seconds == pytest.approx(1800.0)  # float32 ignores the bfloat16 model
 
 
 def test_an_evaluations_cost_is_the_sum_of_its_parts_not_the_last_invocations_total():

@@ -42,6 +42,29 @@ def card(directory: Path) -> dict:
     }
 
 
+def plot(reference: dict, other: dict, candidate: dict, path: Path) -> None:
+    """Holdout MSE per epoch of the three trainings (each on its own seed's holdout rows)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6.4, 4.0), constrained_layout=True)
+    for model, label in (
+        (reference, "float32 seed 0"),
+        (other, "float32 seed 1"),
+        (candidate, "bfloat16 seed 0"),
+    ):
+        history = model["history"]
+        axis.plot(range(1, len(history) + 1), history, label=f"{label} ({len(history)} epochs)")
+    axis.set(
+        xlabel="epoch", ylabel="mean holdout MSE (standardized)", yscale="log", title="hopper-random, 1M"
+    )
+    axis.legend()
+    figure.savefig(path, dpi=120, metadata={"Software": None})
+    plt.close(figure)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("float32_seed0", type=Path)
@@ -114,6 +137,7 @@ def main() -> int:
             },
         }
         arguments.output.write_text(json.dumps(summary, indent=1) + "\n")
+        plot(reference, other, candidate, arguments.output.with_suffix(".png"))
     return 0
 
 
