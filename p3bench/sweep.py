@@ -55,7 +55,7 @@ from p3bench.data.names import parse_dataset_name
 from p3bench.dynamics.training import CHECKPOINT_FILE, METADATA_FILE, committed_training, training_progress
 from p3bench.errors import P3BenchError
 from p3bench.evaluation.curves import CURVES_FILE, DEFAULT_CURVE_EPISODES
-from p3bench.evaluation.run import EVALUATION_FILE
+from p3bench.evaluation.run import EVALUATION_FILE, estimates_current
 from p3bench.pipeline import (
     UNCLIPPED_RUN_FIX,
     DataInput,
@@ -363,7 +363,10 @@ def _run_stages(
         for algorithm in todo
         if not evaluation_done(spec.evaluation_input(run_directory(identifiers[algorithm]), data.dataset))
     ]
-    for preset, overrides, seed in _extra_ensembles(spec, model_input.train) if pending else []:
+    directories = [run_directory(identifiers[algorithm]) for algorithm in pending]
+    for preset, overrides, seed in _extra_ensembles(spec, model_input.train):
+        if not _ensemble_needed(spec, (preset, overrides, seed), directories, data.dataset):
+            continue
         # an evaluation would train it inside itself (hours) before writing anything: a stage of its own
         name = estimator_ensemble_stage(preset, overrides, seed)
         start = _timed(name, report)
@@ -439,6 +442,30 @@ def _extra_ensembles(spec: ChainSpec, trains_own: bool) -> list[tuple[str, dict[
         for ensemble in estimator_ensembles(spec.estimators, spec.seed)
         if not (trains_own and same_ensemble(ensemble, own))
     ]
+
+
+def _ensemble_needed(
+    spec: ChainSpec,
+    ensemble: tuple[str, dict[str, Any], int],
+    directories: Sequence[Path],
+    dataset: OfflineDataset | None,
+) -> bool:
+    """Whether an evaluation still to run in ``directories`` computes an estimator that rolls out in
+    ``ensemble``: not when each of them already stores that estimator's current estimate, which it reuses
+    (an evaluation redone for another reason, e.g. one more estimator, keeps it)."""
+    specs = tuple(
+        text
+        for text in spec.estimators
+        if any(same_ensemble(ensemble, other) for other in estimator_ensembles((text,), spec.seed))
+    )
+    for directory in directories:
+        try:
+            stored = read_json(directory / EVALUATION_FILE)
+        except (OSError, ValueError):
+            return True
+        if not estimates_current(stored.get("offline") or {}, specs, stored.get("env"), dataset, spec.seed):
+            return True
+    return False
 
 
 def place_held_learners(spec: ChainSpec) -> None:
@@ -1025,8 +1052,17 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
             for preset, overrides, model_seed in _extra_ensembles(spec, trains_own):
                 stage = estimator_ensemble_stage(preset, overrides, model_seed)
                 extra = None if data is None else ModelInput(data, preset, model_seed, overrides=overrides)
-                cached[stage] = all(cached[f"{algorithm} evaluation"] for algorithm in config.algorithms) or (
-                    extra is not None and model_done(extra)
+                pending = [
+                    run_directory(identifiers[algorithm])
+                    for algorithm in config.algorithms
+                    if not cached[f"{algorithm} evaluation"]
+                ]
+                cached[stage] = not pending or (
+                    extra is not None
+                    and (
+                        model_done(extra)
+                        or not _ensemble_needed(spec, (preset, overrides, model_seed), pending, data.dataset)
+                    )
                 )
                 estimates[stage] = rates.model(
                     preset,

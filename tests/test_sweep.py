@@ -954,6 +954,15 @@ def test_a_chain_trains_the_estimators_ensemble_as_a_stage_before_the_evaluation
     assert model_done(ModelInput(data, "quick", 1, overrides={"max_epochs": 1}))
     evaluation = read_json(run_directory(spec.run_ids()["bc"]) / "evaluation.json")
     assert Path(evaluation["offline"][estimator]["model_directory"]).name == trained.name
+    # one more estimator redoes the evaluation, which keeps the stored model estimate: no ensemble is trained
+    shutil.rmtree(trained)
+    again = run_chain(dataclasses.replace(spec, estimators=(estimator, "lstdq-quick")))
+    assert again.finished, again.error
+    assert [name for name, _, _ in again.stages] == ["data", "model", "bc learner", "bc evaluation"]
+    assert not trained.exists()
+    extended = read_json(run_directory(spec.run_ids()["bc"]) / "evaluation.json")
+    assert extended["offline"][estimator]["values"] == evaluation["offline"][estimator]["values"]
+    assert "lstdq-quick" in extended["offline"]
 
 
 def test_a_resumed_model_training_is_priced_at_what_is_left_and_never_below_early_stoppings_floor(tmp_path):
