@@ -692,7 +692,8 @@ def test_termination_functions_agree_with_the_real_environment(env):
 def test_the_committed_trainings_are_readable_trainings_of_the_paper_recipe():
     """``reports/models`` holds trainings other machines continue (README, "Trainings that outlive a machine"):
     each must load, and be the paper preset's recipe (stopping fields aside: a capped copy, such as the one a
-    stored bench used, is committed too) under its own key."""
+    stored bench used, is committed too; and the training precision: the bfloat16 check of README "Mixed
+    precision" is committed beside its float32 twin) under its own key."""
     root = Path(__file__).resolve().parents[1] / "reports" / "models"
     entries = list_models(root)
     assert entries, "reports/models lists no training"
@@ -700,6 +701,7 @@ def test_the_committed_trainings_are_readable_trainings_of_the_paper_recipe():
         assert entry.metadata, f"{entry.directory.name}: unreadable"
         config = EnsembleConfig.from_dict(entry.metadata["config"])
         stopping = {name: getattr(PRESETS["paper"], name) for name in training.CONTINUABLE_FIELDS}
+        stopping["training_precision"] = PRESETS["paper"].training_precision
         assert replace(config, **stopping) == PRESETS["paper"], entry.directory.name
         if entry.state == "trained":
             key = entry.metadata["key"]
