@@ -361,9 +361,18 @@ def command_model_info(arguments: argparse.Namespace) -> None:
     entries = list_models(root)
     for entry in entries:
         meta = entry.metadata
+        precision = ((meta or {}).get("config") or {}).get("training_precision") or "float32"
         if entry.state != "trained":
+            seed = meta.get("seed") if meta else None
             rows.append(
-                [entry.directory.name, _dataset_of(entry.directory), entry.state, *_progress_cells(meta)]
+                [
+                    entry.directory.name,
+                    _dataset_of(entry.directory),
+                    "-" if seed is None else str(seed),
+                    precision if meta else "-",
+                    entry.state,
+                    *_progress_cells(meta),
+                ]
             )
             continue
         elites = meta["config"]["elites"]
@@ -371,6 +380,8 @@ def command_model_info(arguments: argparse.Namespace) -> None:
             [
                 entry.directory.name,
                 str(meta.get("dataset_name")),
+                str(meta.get("seed", "-")),
+                precision,
                 entry.state,
                 f"{np.mean(meta['holdout_mse'][:elites]):.5f}",
                 str(meta["epochs"]),
@@ -382,7 +393,18 @@ def command_model_info(arguments: argparse.Namespace) -> None:
     print(f"models under {root}")
     _print_table(
         rows,
-        ["model", "dataset", "state", "elite MSE", "epochs", "stopped by", "seconds", "Spearman(u, err)"],
+        [
+            "model",
+            "dataset",
+            "seed",
+            "precision",
+            "state",
+            "elite MSE",
+            "epochs",
+            "stopped by",
+            "seconds",
+            "Spearman(u, err)",
+        ],
     )
     for entry in entries:
         if entry.state == "trained":

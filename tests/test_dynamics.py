@@ -548,8 +548,9 @@ def test_a_training_missing_from_the_cache_continues_from_the_model_sources(
     assert main(["model", "info", "--dir", str(sources)]) == 0
     (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith(directory.name)]
     cells = row.split()
-    assert cells[1] == directory.name.rsplit("-", 1)[0] and cells[2] == "interrupted" and cells[4] == "3"
-    assert "still training" in row and float(cells[3]) > 0  # the elites' best holdout MSE so far
+    assert cells[1] == directory.name.rsplit("-", 1)[0] and cells[2:5] == ["1", "float32", "interrupted"]
+    assert cells[6] == "3"  # epochs
+    assert "still training" in row and float(cells[5]) > 0  # the elites' best holdout MSE so far
     assert main(["model", "info", "--dir", str(tmp_path / "absent")]) == 1
     assert "is not a directory" in capsys.readouterr().err
     monkeypatch.setenv("P3BENCH_MODEL_SOURCES", f"{tmp_path / 'empty-but-absent'}")

@@ -362,6 +362,7 @@ def train_ensemble(
                     checkpoint_path,
                     {
                         "key": key,
+                        "seed": seed,
                         "config": config.to_dict(),
                         "continued_from": continued_from,
                         "model": model.checkpoint(),
@@ -695,7 +696,8 @@ def list_models(root: str | Path | None = None) -> list[ModelEntry]:
 
 
 def training_progress(path: Path) -> dict[str, Any]:
-    """How far an interrupted training got (``{}`` for an unreadable checkpoint): ``epochs``, ``wall_time_s``,
+    """How far an interrupted training got (``{}`` for an unreadable checkpoint): ``seed`` (``None`` in a
+    checkpoint written before it was stored), ``epochs``, ``wall_time_s``,
     ``epochs_since_update`` (early stopping comes after ``patience`` of them), the best holdout MSE of the
     members that would be the elites (``elite_best_mse``), the mean holdout MSE of its last epoch and of five
     epochs before, ``config``, ``continued_from`` and ``segments``."""
@@ -707,6 +709,7 @@ def training_progress(path: Path) -> dict[str, Any]:
     best = sorted(float(value) for value in state["best"])
     history = [epoch["holdout_mse"] for epoch in state["history"]]
     return {
+        "seed": state.get("seed"),  # checkpoints before session 41 do not store it
         "epochs": int(state["epoch"]),
         "wall_time_s": float(state["elapsed"]),
         "epochs_since_update": int(state["epochs_since_update"]),
