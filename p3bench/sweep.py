@@ -358,13 +358,14 @@ def _run_stages(
     cached = model_done(model_input)
     model = model_stage(model_input)
     stages.append(("model", time.perf_counter() - start, cached))
-    pending = [
-        algorithm
-        for algorithm in todo
+    extras = _extra_ensembles(spec, model_input.train)
+    # read the evaluations only when an estimator needs an ensemble of its own (most chains have none)
+    directories = [
+        run_directory(identifiers[algorithm])
+        for algorithm in (todo if extras else [])
         if not evaluation_done(spec.evaluation_input(run_directory(identifiers[algorithm]), data.dataset))
     ]
-    directories = [run_directory(identifiers[algorithm]) for algorithm in pending]
-    for preset, overrides, seed in _extra_ensembles(spec, model_input.train):
+    for preset, overrides, seed in extras:
         if not _ensemble_needed(spec, (preset, overrides, seed), directories, data.dataset):
             continue
         # an evaluation would train it inside itself (hours) before writing anything: a stage of its own
@@ -1049,14 +1050,14 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                 needs_model(algorithm) and identifiers[algorithm] not in held
                 for algorithm in config.algorithms
             )
+            pending = [
+                run_directory(identifiers[algorithm])
+                for algorithm in config.algorithms
+                if not cached[f"{algorithm} evaluation"]
+            ]
             for preset, overrides, model_seed in _extra_ensembles(spec, trains_own):
                 stage = estimator_ensemble_stage(preset, overrides, model_seed)
                 extra = None if data is None else ModelInput(data, preset, model_seed, overrides=overrides)
-                pending = [
-                    run_directory(identifiers[algorithm])
-                    for algorithm in config.algorithms
-                    if not cached[f"{algorithm} evaluation"]
-                ]
                 cached[stage] = not pending or (
                     extra is not None
                     and (
@@ -1076,7 +1077,7 @@ def plan_sweep(config: SweepConfig, rates: Rates | None = None) -> list[CellPlan
                     trainings.append((dataset, (preset, overrides, model_seed), spec.cell, stage, estimates))
             if not cached["model"] and trains_own:
                 own = (config.preset, dict(config.model_overrides), seed)
-                trainings.insert(0, (dataset, own, spec.cell, "model", estimates))
+                trainings.append((dataset, own, spec.cell, "model", estimates))
             plans.append(CellPlan(spec, cached, estimates))
     _count_each_training_once(trainings)
     return plans
